@@ -1,0 +1,39 @@
+"""Exception hierarchy of uscenes-tools.
+
+Every message names the file, topic, time or key concerned and what was expected, e.g.
+``Could not read /sonar_node/point_cloud in scene_000.mcap at t=1716815835.840639990: field 'z'
+missing``. The CLI turns these into a one-line error and a non-zero exit.
+"""
+
+from __future__ import annotations
+
+
+class UScenesError(Exception):
+    """Base class of every error this package raises on purpose."""
+
+
+class ConfigError(UScenesError, ValueError):
+    """A pipeline definition or command-line value is invalid (names the key)."""
+
+
+class LogReadError(UScenesError):
+    """A raw log cannot be read or decoded (names the file, topic and time)."""
+
+
+class LogWriteError(UScenesError):
+    """A raw log cannot be written."""
+
+
+class FormatError(UScenesError, ValueError):
+    """An output artefact (shard, index, manifest) is not of the expected format or version."""
+
+
+class StageError(UScenesError):
+    """A pipeline stage could not process its input (names the scene and frame)."""
+
+
+def format_stamp(stamp_ns: int) -> str:
+    """``1716815835840639990`` -> ``'1716815835.840639990'``: exact, for error messages."""
+    sign = "-" if stamp_ns < 0 else ""
+    s, ns = divmod(abs(int(stamp_ns)), 1_000_000_000)
+    return f"{sign}{s}.{ns:09d}"
