@@ -35,7 +35,7 @@ def _parse_section(cls: type, data: Any, where: str) -> Any:
     kwargs: dict[str, Any] = {}
     for name, value in data.items():
         key = f"{where}.{name}" if where else name
-        default = getattr(cls, "__dataclass_fields__")[name].default
+        default = cls.__dataclass_fields__[name].default
         sub = _SECTIONS.get((cls, name))
         if sub is not None:
             kwargs[name] = _parse_section(sub, value, key)
