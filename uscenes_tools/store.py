@@ -1,0 +1,584 @@
+"""The targets format: ``session_NN/targets.zarr`` (Zarr v3, sharded) + ``frames.parquet``.
+
+Layout (``docs/targets_format.md`` is the prose version, ``schemas/`` the machine one):
+
+- ``targets.zarr`` group attributes: ``format`` ("uscenes-targets"), ``format_version`` (1),
+  ``session``, ``scenes``, ``num_frames``, ``grid``, ``polar``, ``pipeline``,
+  ``pipeline_digest``, ``provenance``, ``codes``. Validated against
+  ``schemas/targets.schema.json``.
+- Arrays, N written frames, (X, Y) the grid shape. Per-frame 3-D arrays have one chunk per
+  frame and ``store.frames_per_shard`` frames per shard; every chunk is zstd + crc32c, so a
+  corrupted shard fails loudly on read instead of returning garbage::
+
+      grid        (N, X, Y) uint8    three-state: 0 unknown, 1 free, 2 occupied
+      observed    (N, X, Y) bool     free or occupied
+      visible     (N, X, Y) bool     camera horizontal FOV wedge within the polar sector
+      sector      (X, Y)    bool     polar-sector validity (same for every frame)
+      rgb_bytes   (total,)  uint8    image bytes exactly as they came, concatenated
+      rgb_offsets (N + 1,)  int64    frame i is rgb_bytes[rgb_offsets[i]:rgb_offsets[i + 1]]
+      stamp_ns    (N,)      int64    RGB header stamp (after clock correction)
+      T_world_ref (N, 4, 4) float64  reference (BEV) frame in the world frame
+      scene_index (N,)      int32    index into attrs["scenes"]
+      frame_index (N,)      int32    RGB frame index within its scene (dropped ones count)
+
+- ``frames.parquet``: one row per RGB frame of the session, written (``row`` >= 0) or dropped
+  (``row`` = -1, ``drop_reason`` set), columns as in ``schemas/frames.schema.json``.
+- ``_SUCCESS``: JSON written last by the build; a session directory without it is incomplete
+  and ``TargetsReader`` refuses it.
+
+Writing streams shard-aligned blocks (``TargetsWriter``), so memory does not grow with the
+number of frames. Reading whole shards (``TargetsReader.read_block``) is an order of magnitude
+faster per frame than single-frame reads, which pay zarr's per-call overhead (~2 ms).
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+from collections import OrderedDict
+from collections.abc import Iterator, Sequence
+from dataclasses import dataclass, field, fields
+from functools import cache
+from pathlib import Path
+from typing import Any
+
+import jsonschema
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+import zarr
+from zarr.codecs import Crc32cCodec, ZstdCodec
+
+from .config import GridConfig, PipelineConfig, PolarConfig, StoreConfig
+from .errors import FormatError
+
+log = logging.getLogger(__name__)
+
+FORMAT_NAME = "uscenes-targets"
+FORMAT_VERSION = 1
+INDEX_FORMAT_NAME = "uscenes-frames"
+CODES = {"unknown": 0, "free": 1, "occupied": 2}
+ZARR_NAME = "targets.zarr"
+INDEX_NAME = "frames.parquet"
+SUCCESS_NAME = "_SUCCESS"
+SCHEMAS_DIR = Path(__file__).resolve().parent.parent / "schemas"
+
+# 1-D per-frame arrays and the image bytes are tiny per frame: bigger chunks keep the number
+# of chunk files and index entries small.
+_SMALL_SHARDS_PER_BIG = 16
+_RGB_CHUNK_BYTES = 128 * 1024
+_RGB_CHUNKS_PER_SHARD = 128
+_GRID_ARRAYS = ("grid", "observed", "visible")
+_SMALL_ARRAYS = ("stamp_ns", "T_world_ref", "scene_index", "frame_index")
+
+
+# ---------------------------------------------------------------------------------------------
+# Schemas
+
+
+@cache
+def load_schema(name: str) -> dict[str, Any]:
+    """A JSON file of ``schemas/`` (``targets``, ``frames`` or ``pipeline``), parsed."""
+    path = SCHEMAS_DIR / f"{name}.schema.json"
+    try:
+        return json.loads(path.read_text())
+    except (OSError, json.JSONDecodeError) as exc:
+        raise FormatError(f"schema {path} cannot be read: {exc}") from exc
+
+
+def attrs_problems(attrs: dict[str, Any]) -> list[str]:
+    """Every violation of ``schemas/targets.schema.json`` by group attributes ``attrs``."""
+    registry = _schema_registry()
+    validator = jsonschema.Draft202012Validator(load_schema("targets"), registry=registry)
+    errors = sorted(validator.iter_errors(attrs), key=lambda e: list(e.absolute_path))
+    return [f"attrs.{'.'.join(map(str, e.absolute_path)) or '<root>'}: {e.message}" for e in errors]
+
+
+@cache
+def _schema_registry() -> Any:
+    from referencing import Registry, Resource
+
+    resources = [(load_schema(n)["$id"], Resource.from_contents(load_schema(n)))
+                 for n in ("targets", "pipeline")]
+    return Registry().with_resources(resources)
+
+
+_ARROW_TYPES: dict[str, pa.DataType] = {
+    "int32": pa.int32(), "int64": pa.int64(), "float32": pa.float32(), "float64": pa.float64(),
+    "string": pa.string(), "bool": pa.bool_(), "list<string>": pa.list_(pa.string()),
+}
+
+
+@cache
+def index_schema() -> pa.Schema:
+    """The Arrow schema of ``frames.parquet``, built from ``schemas/frames.schema.json``."""
+    spec = load_schema("frames")
+    arrow_fields = [pa.field(f["name"], _ARROW_TYPES[f["type"]], nullable=f["nullable"])
+                    for f in spec["fields"]]
+    meta = {"format": spec["format"], "format_version": str(spec["format_version"])}
+    return pa.schema(arrow_fields, metadata=meta)
+
+
+def index_problems(table: pa.Table) -> list[str]:
+    """Columns of ``table`` missing, extra, of the wrong type or with forbidden nulls."""
+    problems = []
+    expected = index_schema()
+    have = {f.name: f for f in table.schema}
+    for f in expected:
+        got = have.get(f.name)
+        if got is None:
+            problems.append(f"index: column {f.name!r} missing")
+        elif not got.type.equals(f.type):
+            problems.append(f"index: column {f.name!r} is {got.type}, expected {f.type}")
+        elif not f.nullable and table.column(f.name).null_count:
+            problems.append(f"index: column {f.name!r} has {table.column(f.name).null_count} nulls")
+    extra = sorted(set(have) - set(expected.names))
+    problems += [f"index: unexpected column {name!r}" for name in extra]
+    return problems
+
+
+# ---------------------------------------------------------------------------------------------
+# Records
+
+
+@dataclass(frozen=True)
+class FrameRow:
+    """One row of ``frames.parquet``: an RGB frame, written (``row`` >= 0) or dropped."""
+
+    session: int
+    scene: str
+    scene_index: int
+    frame_index: int
+    stamp_ns: int
+    log_time_ns: int
+    row: int = -1
+    rgb_encoding: str = ""
+    rgb_width: int = 0
+    rgb_height: int = 0
+    sonar_stamp_ns: int | None = None
+    sonar_residual_ns: int | None = None  # t_sonar - t_rgb of the paired scan
+    pose_gap_ns: int | None = None  # span of the two pose samples interpolated between
+    scans_used: int = 0
+    points_before: int = 0
+    points_after: int = 0
+    window_start_ns: int = 0
+    window_stop_ns: int = 0
+    frac_occupied: float | None = None  # fractions of the polar-sector cells
+    frac_free: float | None = None
+    frac_unknown: float | None = None
+    drop_reason: str | None = None
+    flags: tuple[str, ...] = ()
+
+    def to_dict(self) -> dict[str, Any]:
+        out = {f.name: getattr(self, f.name) for f in fields(self)}
+        out["flags"] = list(self.flags)
+        return out
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> FrameRow:
+        return cls(**{**data, "flags": tuple(data.get("flags", ()))})
+
+
+def rows_to_table(rows: Sequence[FrameRow]) -> pa.Table:
+    """Rows -> an Arrow table with exactly the index schema."""
+    schema = index_schema()
+    columns = {name: [getattr(r, name) for r in rows] for name in schema.names}
+    columns["flags"] = [list(r.flags) for r in rows]
+    return pa.table(columns, schema=schema)
+
+
+def write_index(path: Path, rows: Sequence[FrameRow]) -> None:
+    """Write ``frames.parquet`` (zstd) at ``path``."""
+    pq.write_table(rows_to_table(rows), path, compression="zstd")
+
+
+@dataclass(frozen=True)
+class TargetsBlock:
+    """Frames ``[start, start + len)`` of a session, arrays stacked along axis 0.
+
+    ``rgb_offsets`` are relative to this block's ``rgb_bytes`` (they start at 0). The
+    ``rgb_encoding`` / ``rgb_width`` / ``rgb_height`` come from the index and may be empty
+    when a block is built for writing (the writer does not need them).
+    """
+
+    start: int
+    grid: np.ndarray  # (B, X, Y) uint8, CODES
+    observed: np.ndarray  # (B, X, Y) bool
+    visible: np.ndarray  # (B, X, Y) bool
+    rgb_bytes: np.ndarray  # (total,) uint8
+    rgb_offsets: np.ndarray  # (B + 1,) int64, rgb_offsets[0] == 0
+    stamp_ns: np.ndarray  # (B,) int64
+    T_world_ref: np.ndarray  # (B, 4, 4) float64
+    scene_index: np.ndarray  # (B,) int32
+    frame_index: np.ndarray  # (B,) int32
+    rgb_encoding: tuple[str, ...] = field(default=())
+    rgb_width: np.ndarray | None = None  # (B,) int32
+    rgb_height: np.ndarray | None = None  # (B,) int32
+
+    def __len__(self) -> int:
+        return int(self.grid.shape[0])
+
+    def rgb(self, k: int) -> bytes:
+        """Image bytes of the block's k-th frame, as they came from the log."""
+        return self.rgb_bytes[self.rgb_offsets[k]:self.rgb_offsets[k + 1]].tobytes()
+
+
+def concat_blocks(blocks: Sequence[TargetsBlock]) -> TargetsBlock:
+    """Blocks of consecutive rows -> one block (offsets rebased)."""
+    sizes = [int(b.rgb_offsets[-1]) for b in blocks]
+    bases = np.cumsum([0, *sizes[:-1]])
+    offsets = np.concatenate([[0], *[b.rgb_offsets[1:] + base for b, base in zip(blocks, bases, strict=True)]])
+    cat = {name: np.concatenate([getattr(b, name) for b in blocks])
+           for name in ("grid", "observed", "visible", "rgb_bytes", "stamp_ns", "T_world_ref",
+                        "scene_index", "frame_index")}
+    return TargetsBlock(start=blocks[0].start, rgb_offsets=offsets.astype(np.int64), **cat)
+
+
+# ---------------------------------------------------------------------------------------------
+# Writing
+
+
+def grid_attrs(grid: GridConfig) -> dict[str, Any]:
+    return {"resolution": grid.resolution, "x_min": grid.x_min, "x_max": grid.x_max,
+            "y_min": grid.y_min, "y_max": grid.y_max, "shape": list(grid.shape)}
+
+
+def polar_attrs(polar: PolarConfig) -> dict[str, Any]:
+    return {"range_min": polar.range_min, "range_max": polar.range_max,
+            "azimuth_max_deg": polar.azimuth_max_deg, "num_azimuth": polar.num_azimuth,
+            "num_range": polar.num_range}
+
+
+def make_attrs(*, session: int, scenes: Sequence[str], num_frames: int, cfg: PipelineConfig,
+               provenance: dict[str, Any], extra: dict[str, Any] | None = None) -> dict[str, Any]:
+    """Group attributes of a targets store (``schemas/targets.schema.json``)."""
+    return {
+        "format": FORMAT_NAME, "format_version": FORMAT_VERSION, "session": int(session),
+        "scenes": list(scenes), "num_frames": int(num_frames), "grid": grid_attrs(cfg.grid),
+        "polar": polar_attrs(cfg.polar), "pipeline": cfg.to_dict(), "pipeline_digest": cfg.digest(),
+        "provenance": provenance, "codes": dict(CODES), **(extra or {}),
+    }
+
+
+class _ShardAlignedAppender:
+    """Appends rows to a zarr array in writes that cover whole shards (no read-modify-write).
+
+    Holds at most one shard of pending rows plus the block being appended.
+    """
+
+    def __init__(self, array: zarr.Array, shard_len: int) -> None:
+        self.array = array
+        self.shard_len = shard_len
+        self.written = 0
+        self._pending: list[np.ndarray] = []
+        self._pending_len = 0
+
+    def append(self, values: np.ndarray) -> None:
+        if len(values) == 0:
+            return
+        self._pending.append(values)
+        self._pending_len += len(values)
+        if self._pending_len >= self.shard_len:
+            self._write_whole_shards()
+
+    def _write_whole_shards(self) -> None:
+        data = np.concatenate(self._pending) if len(self._pending) > 1 else self._pending[0]
+        whole = (len(data) // self.shard_len) * self.shard_len
+        self.array[self.written:self.written + whole] = data[:whole]
+        self.written += whole
+        rest = data[whole:]
+        self._pending = [rest] if len(rest) else []
+        self._pending_len = len(rest)
+
+    def close(self) -> None:
+        if self._pending_len:
+            data = np.concatenate(self._pending)
+            self.array[self.written:self.written + len(data)] = data
+            self.written += len(data)
+        self._pending, self._pending_len = [], 0
+
+
+class TargetsWriter:
+    """Streams frames into a new ``targets.zarr`` at ``path``, in row order.
+
+    The frame count and the total image bytes must be known up front (the build knows them
+    from the per-scene parts), so every array is created at its final size and written in
+    shard-aligned blocks. ``close()`` checks that exactly that many were appended.
+    """
+
+    def __init__(self, path: Path, *, num_frames: int, rgb_total_bytes: int, grid: GridConfig,
+                 sector: np.ndarray, attrs: dict[str, Any], store_cfg: StoreConfig) -> None:
+        self.path = Path(path)
+        self.num_frames = num_frames
+        self.rgb_total_bytes = rgb_total_bytes
+        self._rgb_written = 0
+        self._root = zarr.open_group(self.path, mode="w-", zarr_format=3, attributes=attrs)
+        self._appenders = self._create_arrays(grid, sector, store_cfg)
+        self._appenders["rgb_offsets"].append(np.zeros(1, np.int64))
+
+    def _create_arrays(self, grid: GridConfig, sector: np.ndarray, cfg: StoreConfig
+                       ) -> dict[str, _ShardAlignedAppender]:
+        X, Y = grid.shape
+        n, fps = self.num_frames, cfg.frames_per_shard
+        small = fps * _SMALL_SHARDS_PER_BIG
+        codecs = (ZstdCodec(level=cfg.compression_level), Crc32cCodec())
+        specs: dict[str, tuple[tuple[int, ...], tuple[int, ...], tuple[int, ...], str]] = {
+            "grid": ((n, X, Y), (1, X, Y), (fps, X, Y), "uint8"),
+            "observed": ((n, X, Y), (1, X, Y), (fps, X, Y), "bool"),
+            "visible": ((n, X, Y), (1, X, Y), (fps, X, Y), "bool"),
+            "stamp_ns": ((n,), (fps,), (small,), "int64"),
+            "T_world_ref": ((n, 4, 4), (fps, 4, 4), (small, 4, 4), "float64"),
+            "scene_index": ((n,), (fps,), (small,), "int32"),
+            "frame_index": ((n,), (fps,), (small,), "int32"),
+            "rgb_offsets": ((n + 1,), (fps,), (small,), "int64"),
+            "rgb_bytes": ((self.rgb_total_bytes,), (_RGB_CHUNK_BYTES,),
+                          (_RGB_CHUNK_BYTES * _RGB_CHUNKS_PER_SHARD,), "uint8"),
+        }
+        appenders = {}
+        for name, (shape, chunks, shards, dtype) in specs.items():
+            array = self._root.create_array(name, shape=shape, chunks=chunks, shards=shards,
+                                            dtype=dtype, compressors=codecs, fill_value=0)
+            appenders[name] = _ShardAlignedAppender(array, shards[0])
+        sector_array = self._root.create_array("sector", shape=(X, Y), chunks=(X, Y), dtype="bool",
+                                               compressors=codecs, fill_value=False)
+        sector_array[...] = np.asarray(sector, dtype=bool)
+        return appenders
+
+    def append(self, block: TargetsBlock) -> None:
+        """Append the next frames (``block.start`` must equal the frames written so far)."""
+        written = self._appenders["grid"].written + self._appenders["grid"]._pending_len
+        if block.start != written:
+            raise FormatError(f"{self.path}: block starts at row {block.start}, expected {written}")
+        for name in (*_GRID_ARRAYS, *_SMALL_ARRAYS, "rgb_bytes"):
+            self._appenders[name].append(np.asarray(getattr(block, name)))
+        self._appenders["rgb_offsets"].append(block.rgb_offsets[1:] + self._rgb_written)
+        self._rgb_written += int(block.rgb_offsets[-1])
+
+    def close(self) -> None:
+        """Flush the last partial shards and check the declared sizes were met."""
+        for appender in self._appenders.values():
+            appender.close()
+        frames = self._appenders["grid"].written
+        if frames != self.num_frames or self._rgb_written != self.rgb_total_bytes:
+            raise FormatError(
+                f"{self.path}: wrote {frames} frames / {self._rgb_written} image bytes, declared "
+                f"{self.num_frames} / {self.rgb_total_bytes}")
+
+
+# ---------------------------------------------------------------------------------------------
+# Reading
+
+
+def read_success(session_dir: Path) -> dict[str, Any] | None:
+    """The completion marker's JSON, or None when the session is not complete."""
+    path = Path(session_dir) / SUCCESS_NAME
+    try:
+        return json.loads(path.read_text())
+    except FileNotFoundError:
+        return None
+    except (OSError, json.JSONDecodeError) as exc:
+        raise FormatError(f"{path}: unreadable completion marker ({exc}); re-run build-targets") from exc
+
+
+def check_format(attrs: dict[str, Any], where: Path) -> None:
+    """Refuse group attributes of another format or version, saying what to do."""
+    name, version = attrs.get("format"), attrs.get("format_version")
+    if name != FORMAT_NAME:
+        raise FormatError(f"{where}: format is {name!r}, expected {FORMAT_NAME!r}; "
+                          "this is not a uscenes-tools targets store")
+    if version != FORMAT_VERSION:
+        raise FormatError(
+            f"{where}: format_version {version!r}, this reader reads {FORMAT_VERSION}; rebuild it "
+            "with `uscenes-tools build-targets` or use the uscenes-tools version that wrote it "
+            f"(provenance: {attrs.get('provenance', {}).get('code_version', 'unknown')})")
+
+
+class _ShardCache:
+    """LRU of whole-shard blocks: sequential single-frame reads cost one shard read per shard."""
+
+    def __init__(self, max_shards: int) -> None:
+        self.max_shards = max_shards
+        self._blocks: OrderedDict[int, TargetsBlock] = OrderedDict()
+
+    def get(self, shard: int) -> TargetsBlock | None:
+        block = self._blocks.get(shard)
+        if block is not None:
+            self._blocks.move_to_end(shard)
+        return block
+
+    def put(self, shard: int, block: TargetsBlock) -> None:
+        self._blocks[shard] = block
+        self._blocks.move_to_end(shard)
+        while len(self._blocks) > self.max_shards:
+            self._blocks.popitem(last=False)
+
+
+class TargetsReader:
+    """Read a complete ``session_NN`` directory written by ``build-targets``.
+
+    ``index`` holds the written rows of ``frames.parquet`` in row order (``index_all`` every
+    RGB frame, dropped ones included). Per-frame metadata (stamps, poses, offsets) is loaded at
+    open; grids and images are read on demand. ``targets(i)`` / ``rgb(i)`` read one frame, or
+    a whole shard into a small LRU when access is sequential; loaders should prefer
+    ``read_block`` over whole shards (``shard_ranges()``): ~0.4 ms/frame instead of ~2 ms.
+    """
+
+    def __init__(self, session_dir: Path, cache_shards: int = 2) -> None:
+        self.path = Path(session_dir)
+        self._check_complete()
+        self._root = self._open_group()
+        self.attrs: dict[str, Any] = dict(self._root.attrs)
+        self._arrays: dict[str, zarr.Array] = {}
+        check_format(self.attrs, self.path / ZARR_NAME)
+        problems = attrs_problems(self.attrs)
+        if problems:
+            raise FormatError(f"{self.path / ZARR_NAME}: attributes do not match the schema: "
+                              + "; ".join(problems))
+        self.session: int = int(self.attrs["session"])
+        self.scenes: tuple[str, ...] = tuple(self.attrs["scenes"])
+        self.grid = GridConfig(**{k: v for k, v in self.attrs["grid"].items() if k != "shape"})
+        self.polar = PolarConfig(**self.attrs["polar"])
+        self._arrays = self._open_arrays()
+        self.frames_per_shard = int(self._arrays["grid"].shards[0])
+        self.index_all = self._read_index()
+        self.index = self._written_rows(self.index_all)
+        self._load_metadata()
+        self._cache = _ShardCache(cache_shards)
+        self._last_index = -2
+
+    def _check_complete(self) -> None:
+        if not (self.path / ZARR_NAME).is_dir():
+            raise FormatError(f"{self.path}: no {ZARR_NAME}; build it with "
+                              "`uscenes-tools build-targets --session N --out DIR`")
+        if read_success(self.path) is None:
+            raise FormatError(f"{self.path}: incomplete session (no {SUCCESS_NAME} marker); "
+                              "re-run `uscenes-tools build-targets` to resume it")
+
+    def _open_group(self) -> zarr.Group:
+        try:
+            return zarr.open_group(self.path / ZARR_NAME, mode="r", zarr_format=3)
+        except Exception as exc:  # zarr raises several unrelated types for a bad store
+            raise FormatError(f"{self.path / ZARR_NAME}: not a Zarr v3 group ({exc})") from exc
+
+    def _open_arrays(self) -> dict[str, zarr.Array]:
+        names = (*_GRID_ARRAYS, *_SMALL_ARRAYS, "rgb_bytes", "rgb_offsets", "sector")
+        missing = [n for n in names if n not in self._root]
+        if missing:
+            raise FormatError(f"{self.path / ZARR_NAME}: array(s) {', '.join(missing)} missing")
+        return {name: self._root[name] for name in names}
+
+    def _read_index(self) -> pa.Table:
+        path = self.path / INDEX_NAME
+        try:
+            table = pq.read_table(path)
+        except (OSError, pa.ArrowException) as exc:
+            raise FormatError(f"{path}: cannot be read as Parquet ({exc})") from exc
+        problems = index_problems(table)
+        if problems:
+            raise FormatError(f"{path}: does not match schemas/frames.schema.json: " + "; ".join(problems))
+        return table.select(index_schema().names)
+
+    def _written_rows(self, table: pa.Table) -> pa.Table:
+        rows = table.column("row").to_numpy()
+        written = table.take(np.flatnonzero(rows >= 0))
+        written = written.take(np.argsort(written.column("row").to_numpy(), kind="stable"))
+        n = int(self.attrs["num_frames"])
+        if written.num_rows != n or not np.array_equal(written.column("row").to_numpy(), np.arange(n)):
+            raise FormatError(f"{self.path / INDEX_NAME}: written rows are not 0..{n - 1} "
+                              f"(found {written.num_rows}); the session is inconsistent, rebuild it")
+        return written
+
+    def _load_metadata(self) -> None:
+        self.stamp_ns: np.ndarray = self._arrays["stamp_ns"][...]  # (N,) int64
+        self.T_world_ref: np.ndarray = self._arrays["T_world_ref"][...]  # (N, 4, 4) float64
+        self.scene_index: np.ndarray = self._arrays["scene_index"][...]  # (N,) int32
+        self.frame_index: np.ndarray = self._arrays["frame_index"][...]  # (N,) int32
+        self.rgb_offsets: np.ndarray = self._arrays["rgb_offsets"][...]  # (N + 1,) int64
+        self.sector: np.ndarray = self._arrays["sector"][...]  # (X, Y) bool
+        self.rgb_encoding: tuple[str, ...] = tuple(self.index.column("rgb_encoding").to_pylist())
+        self.rgb_width = self.index.column("rgb_width").to_numpy()
+        self.rgb_height = self.index.column("rgb_height").to_numpy()
+
+    def __len__(self) -> int:
+        return int(self.stamp_ns.shape[0])
+
+    def _check_row(self, i: int) -> int:
+        i = int(i)
+        if not 0 <= i < len(self):
+            raise IndexError(f"{self.path}: frame {i} out of range [0, {len(self)})")
+        return i
+
+    def shard_ranges(self) -> Iterator[tuple[int, int]]:
+        """``(start, stop)`` of every whole shard of the per-frame arrays, in order."""
+        for start in range(0, len(self), self.frames_per_shard):
+            yield start, min(start + self.frames_per_shard, len(self))
+
+    def _cached_block(self, i: int) -> TargetsBlock | None:
+        """The cached shard holding frame ``i``; loads it when access looks sequential."""
+        shard = i // self.frames_per_shard
+        block = self._cache.get(shard)
+        if block is None and i == self._last_index + 1:
+            start = shard * self.frames_per_shard
+            block = self.read_block(start, min(start + self.frames_per_shard, len(self)))
+            self._cache.put(shard, block)
+        self._last_index = i
+        return block
+
+    def rgb(self, i: int) -> tuple[bytes, str]:
+        """Image bytes of frame ``i`` as they came from the log, and their encoding."""
+        i = self._check_row(i)
+        block = self._cached_block(i)
+        if block is not None:
+            return block.rgb(i - block.start), self.rgb_encoding[i]
+        lo, hi = int(self.rgb_offsets[i]), int(self.rgb_offsets[i + 1])
+        return self._arrays["rgb_bytes"][lo:hi].tobytes(), self.rgb_encoding[i]
+
+    def image(self, i: int) -> np.ndarray:
+        """Frame ``i`` decoded to (H, W, 3) uint8 RGB (mono images are repeated to 3 channels)."""
+        data, encoding = self.rgb(i)
+        return decode_image(data, encoding, int(self.rgb_width[i]), int(self.rgb_height[i]))
+
+    def targets(self, i: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """grid (X, Y) uint8, observed (X, Y) bool, visible (X, Y) bool of frame ``i``."""
+        i = self._check_row(i)
+        block = self._cached_block(i)
+        if block is not None:
+            k = i - block.start
+            return block.grid[k], block.observed[k], block.visible[k]
+        return tuple(self._arrays[name][i] for name in _GRID_ARRAYS)  # type: ignore[return-value]
+
+    def read_block(self, start: int, stop: int) -> TargetsBlock:
+        """Frames ``[start, stop)`` in one read per array (fastest when shard-aligned)."""
+        if not 0 <= start <= stop <= len(self):
+            raise IndexError(f"{self.path}: block [{start}, {stop}) out of range [0, {len(self)}]")
+        lo, hi = int(self.rgb_offsets[start]), int(self.rgb_offsets[stop])
+        arrays = {name: self._arrays[name][start:stop] for name in _GRID_ARRAYS}
+        return TargetsBlock(
+            start=start, **arrays, rgb_bytes=self._arrays["rgb_bytes"][lo:hi],
+            rgb_offsets=self.rgb_offsets[start:stop + 1] - lo, stamp_ns=self.stamp_ns[start:stop],
+            T_world_ref=self.T_world_ref[start:stop], scene_index=self.scene_index[start:stop],
+            frame_index=self.frame_index[start:stop], rgb_encoding=self.rgb_encoding[start:stop],
+            rgb_width=self.rgb_width[start:stop], rgb_height=self.rgb_height[start:stop])
+
+
+def decode_image(data: bytes, encoding: str, width: int = 0, height: int = 0) -> np.ndarray:
+    """Image bytes (jpeg/png or raw rgb8/bgr8/mono8) -> (H, W, 3) uint8 RGB.
+
+    Raises ``FormatError`` when the bytes do not decode or do not match ``width x height``.
+    """
+    import cv2
+
+    if encoding in ("jpeg", "png"):
+        bgr = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
+        if bgr is None:
+            raise FormatError(f"{encoding} image of {len(data)} bytes does not decode")
+        return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+    channels = {"rgb8": 3, "bgr8": 3, "mono8": 1}.get(encoding)
+    if channels is None:
+        raise FormatError(f"unknown image encoding {encoding!r}; expected jpeg, png, rgb8, bgr8, mono8")
+    if len(data) != width * height * channels:
+        raise FormatError(f"{encoding} image of {len(data)} bytes, expected {width}x{height}x{channels}")
+    pixels = np.frombuffer(data, np.uint8).reshape(height, width, channels)
+    if encoding == "bgr8":
+        return pixels[..., ::-1].copy()
+    return np.repeat(pixels, 3, axis=2) if channels == 1 else pixels.copy()
