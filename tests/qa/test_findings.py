@@ -60,14 +60,15 @@ def test_clock_jump_found_once_at_the_step_and_spikes_ignored():
     assert abs(int(jumps[0].stamp_ns) - int(stamps[120])) <= 2 * 50 * MS
 
 
-def test_topic_clock_detects_an_offset_beyond_the_threshold():
+def test_topic_clock_statistics():
     stamps = T0 + np.arange(100, dtype=np.int64) * 100 * MS
-    clock = topic_clock("scene_000", "/sonar", stamps, stamps + 1500 * MS + 50 * MS,
-                        offset_threshold_ns=300 * MS, expected_latency_ns=50 * MS, jump_ns=100 * MS)
-    assert clock.offset_detected and clock.offset_ns == 1500 * MS
+    arrival = stamps.copy()
+    arrival[[10, 11]] = arrival[[11, 10]]  # two messages arrived swapped
+    logs = T0 + np.arange(100, dtype=np.int64) * 100 * MS + 1550 * MS
+    clock = topic_clock("scene_000", "/sonar", arrival, logs, offset_ns=1500 * MS, jump_ns=100 * MS)
+    assert clock.corrected and clock.offset_ns == 1500 * MS
     assert clock.latency.median == pytest.approx(1550 * MS)
-    sane = topic_clock("scene_000", "/camera", stamps, stamps + 30 * MS, 300 * MS, 50 * MS, 100 * MS)
-    assert not sane.offset_detected and sane.offset_ns == 0 and sane.jumps == ()
+    assert clock.non_monotonic == 1 and clock.duplicates == 0 and clock.jumps == ()
 
 
 def test_cell_fractions_and_oracle_agreement():

@@ -10,7 +10,7 @@ apply (no simulator truth, say).
 from __future__ import annotations
 
 import dataclasses
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -207,19 +207,26 @@ class ClockJump(Record):
     """A step in (log time - header stamp) of a topic."""
 
     stamp_ns: int  # header stamp of the first message after the step
-    step_ns: int  # change of the median offset across the step
+    step_ns: int  # change of the median latency across the step
 
 
 @dataclass(frozen=True)
 class TopicClock(Record):
-    """How a topic's header clock relates to the recorder's clock."""
+    """How a topic's header clock relates to the recorder's clock, in one scene.
+
+    ``offset_ns`` and ``corrected`` are what alignment applied (``uscenes_tools.clocks``):
+    the shift added to the header stamps when the median latency is beyond
+    ``time.clock_offset_threshold_ms``. ``jumps`` locate the steps of the latency series.
+    """
 
     scene: str
     topic: str
     latency: Distribution  # of (log time - header stamp), ns
-    offset_detected: bool  # median latency beyond time.clock_offset_threshold_ms
-    offset_ns: int  # estimated clock offset (median latency - expected latency), 0 if none
+    corrected: bool
+    offset_ns: int
     jumps: tuple[ClockJump, ...]
+    non_monotonic: int  # header stamps earlier than the previous one, in arrival order
+    duplicates: int  # header stamps equal to an earlier one
 
 
 def clock_jumps(stamps_ns: np.ndarray, latency_ns: np.ndarray, jump_ns: int,
@@ -256,14 +263,17 @@ def _runs(mask: np.ndarray) -> list[np.ndarray]:
 
 
 def topic_clock(scene: str, topic: str, stamps_ns: np.ndarray, log_times_ns: np.ndarray,
-                offset_threshold_ns: int, expected_latency_ns: int, jump_ns: int) -> TopicClock:
-    """Latency statistics, offset and jumps of one topic (stamps and log times (N,) int64)."""
-    latency = np.asarray(log_times_ns, dtype=np.int64) - np.asarray(stamps_ns, dtype=np.int64)
-    dist = Distribution.of(latency)
-    detected = bool(dist.count and abs(dist.median) > offset_threshold_ns)
-    offset = round(dist.median - expected_latency_ns) if detected else 0
-    return TopicClock(scene, topic, dist, detected, offset,
-                      clock_jumps(stamps_ns, latency, jump_ns))
+                offset_ns: int, jump_ns: int) -> TopicClock:
+    """Latency statistics and jumps of one topic; stamps and log times (N,) int64 in log order.
+
+    ``offset_ns`` is the correction alignment applied to the topic (0 for none).
+    """
+    stamps = np.asarray(stamps_ns, dtype=np.int64)
+    latency = np.asarray(log_times_ns, dtype=np.int64) - stamps
+    return TopicClock(scene, topic, Distribution.of(latency), offset_ns != 0, int(offset_ns),
+                      clock_jumps(stamps, latency, jump_ns),
+                      int(np.count_nonzero(np.diff(stamps) < 0)),
+                      int(stamps.size - np.unique(stamps).size))
 
 
 # --------------------------------------------------------------------------------------------
@@ -374,36 +384,223 @@ def fault_check(scene: str, fault: str, topic: str, injected: float, found: floa
 
 
 # --------------------------------------------------------------------------------------------
+# Per-frame columns of frames.parquet
+
+
+@dataclass(frozen=True)
+class FrameColumns:
+    """The columns of ``frames.parquet`` that QA reads, as numpy arrays (one entry per RGB frame).
+
+    Nullable integer columns hold ``NaN`` (float64) where the index has null.
+    """
+
+    scene: np.ndarray  # (F,) object str
+    frame_index: np.ndarray  # (F,) int64
+    row: np.ndarray  # (F,) int64, -1 for dropped frames
+    stamp_ns: np.ndarray  # (F,) int64
+    log_time_ns: np.ndarray  # (F,) int64
+    sonar_residual_ns: np.ndarray  # (F,) float64 (NaN: no scan paired)
+    pose_gap_ns: np.ndarray  # (F,) float64 (NaN: not interpolated)
+    scans_used: np.ndarray  # (F,) int64
+    points_before: np.ndarray  # (F,) int64
+    points_after: np.ndarray  # (F,) int64
+    window_start_ns: np.ndarray  # (F,) int64
+    window_stop_ns: np.ndarray  # (F,) int64
+    frac_occupied: np.ndarray  # (F,) float64 (NaN for dropped frames)
+    frac_free: np.ndarray
+    frac_unknown: np.ndarray
+    drop_reason: np.ndarray  # (F,) object: str or None
+    flags: tuple[tuple[str, ...], ...]
+
+    @classmethod
+    def from_table(cls, table: Any) -> FrameColumns:
+        """From a pyarrow table with the ``frames.parquet`` schema."""
+        def num(name: str, dtype: Any = np.float64) -> np.ndarray:
+            return np.asarray(table.column(name).to_numpy(zero_copy_only=False), dtype=dtype)
+
+        return cls(
+            scene=np.asarray(table.column("scene").to_pylist(), dtype=object),
+            frame_index=num("frame_index", np.int64), row=num("row", np.int64),
+            stamp_ns=num("stamp_ns", np.int64), log_time_ns=num("log_time_ns", np.int64),
+            sonar_residual_ns=num("sonar_residual_ns"), pose_gap_ns=num("pose_gap_ns"),
+            scans_used=num("scans_used", np.int64), points_before=num("points_before", np.int64),
+            points_after=num("points_after", np.int64),
+            window_start_ns=num("window_start_ns", np.int64), window_stop_ns=num("window_stop_ns", np.int64),
+            frac_occupied=num("frac_occupied"), frac_free=num("frac_free"),
+            frac_unknown=num("frac_unknown"),
+            drop_reason=np.asarray(table.column("drop_reason").to_pylist(), dtype=object),
+            flags=tuple(tuple(f) for f in table.column("flags").to_pylist()),
+        )
+
+    def __len__(self) -> int:
+        return int(self.row.shape[0])
+
+    @property
+    def written(self) -> np.ndarray:
+        return self.row >= 0
+
+    def refs(self, mask: np.ndarray) -> tuple[FrameRef, ...]:
+        """FrameRefs of the frames where ``mask`` (F,) bool holds, in index order."""
+        return tuple(FrameRef(str(self.scene[k]), int(self.frame_index[k]), int(self.stamp_ns[k]))
+                     for k in np.flatnonzero(mask))
+
+    def scenes(self) -> tuple[str, ...]:
+        """Scene names in order of first appearance."""
+        return tuple(dict.fromkeys(str(s) for s in self.scene))
+
+
+@dataclass(frozen=True)
+class AlignmentFindings(Record):
+    """Residuals of the RGB-to-sonar pairing and spans of the pose interpolation."""
+
+    sonar_tolerance_ns: int
+    max_pose_gap_ns: int
+    sonar_residual_ns: Distribution  # written frames: t_sonar - t_rgb
+    abs_sonar_residual_ns: Distribution  # written frames: |t_sonar - t_rgb|
+    pose_gap_ns: Distribution  # written frames: span of the two bracketing pose samples
+    by_scene: dict[str, dict[str, float]]  # scene -> median |residual| and median pose gap, ns
+
+
+def alignment_findings(cols: FrameColumns, tolerance_ns: int, max_pose_gap_ns: int) -> AlignmentFindings:
+    w = cols.written
+    residual = cols.sonar_residual_ns[w]
+    by_scene = {}
+    for scene in cols.scenes():
+        m = w & (cols.scene == scene)
+        by_scene[scene] = {"abs_sonar_residual_median_ns": _median(np.abs(cols.sonar_residual_ns[m])),
+                           "pose_gap_median_ns": _median(cols.pose_gap_ns[m])}
+    return AlignmentFindings(tolerance_ns, max_pose_gap_ns, Distribution.of(residual),
+                             Distribution.of(np.abs(residual)), Distribution.of(cols.pose_gap_ns[w]),
+                             by_scene)
+
+
+def _median(values: np.ndarray) -> float:
+    values = values[np.isfinite(values)]
+    return float(np.median(values)) if values.size else float("nan")
+
+
+@dataclass(frozen=True)
+class DropFindings(Record):
+    """RGB frames that got no target, by reason and by scene."""
+
+    frames: int
+    written: int
+    dropped: int
+    by_reason: dict[str, int]
+    by_scene: dict[str, dict[str, int]]  # scene -> reason -> count ("written" included)
+
+    @property
+    def drop_fraction(self) -> float:
+        return self.dropped / self.frames if self.frames else float("nan")
+
+
+def drop_findings(cols: FrameColumns) -> DropFindings:
+    reasons = [r for r in cols.drop_reason if r is not None]
+    by_reason = {r: reasons.count(r) for r in sorted(set(reasons))}
+    by_scene: dict[str, dict[str, int]] = {}
+    for scene in cols.scenes():
+        m = cols.scene == scene
+        scene_reasons = [r for r in cols.drop_reason[m] if r is not None]
+        by_scene[scene] = {"written": int(np.count_nonzero(cols.written & m)),
+                           **{r: scene_reasons.count(r) for r in sorted(set(scene_reasons))}}
+    written = int(np.count_nonzero(cols.written))
+    return DropFindings(len(cols), written, len(cols) - written, by_reason, by_scene)
+
+
+@dataclass(frozen=True)
+class AccumulationFindings(Record):
+    """How many scans and points went into each written target, and over which window."""
+
+    num_points: int  # accumulate.num_points: the target per frame
+    min_points_warn: int  # qa.min_points_warn
+    scans_used: Distribution
+    points_before: Distribution  # points of the used scans before subsampling
+    points_after: Distribution  # points ray cast
+    window_ns: Distribution  # stop - start of the accumulation window
+    frames_below_warn: int
+
+
+def accumulation_findings(cols: FrameColumns, num_points: int, min_points_warn: int) -> AccumulationFindings:
+    w = cols.written
+    return AccumulationFindings(
+        num_points, min_points_warn, Distribution.of(cols.scans_used[w]),
+        Distribution.of(cols.points_before[w]), Distribution.of(cols.points_after[w]),
+        Distribution.of((cols.window_stop_ns - cols.window_start_ns)[w]),
+        int(np.count_nonzero(w & (cols.points_after < min_points_warn))))
+
+
+@dataclass(frozen=True)
+class TargetFindings(Record):
+    """Cell states of the written targets, per scene, over the polar-sector cells."""
+
+    frames: int
+    session: CellFractions  # from frames.parquet
+    by_scene: dict[str, CellFractions]  # from frames.parquet
+    recomputed: CellFractions  # from the grids themselves (cross-check of the index)
+    visible_fraction: float  # mean fraction of sector cells that are camera-visible
+    observed_visible_fraction: float  # mean fraction of visible cells that are observed
+    unknown_outliers: dict[str, float]  # scene -> robust z of its unknown fraction
+
+
+def index_fractions(cols: FrameColumns, mask: np.ndarray) -> CellFractions:
+    """Mean of the index's per-frame fractions over the frames in ``mask``."""
+    m = mask & cols.written
+    if not m.any():
+        return CellFractions(float("nan"), float("nan"), float("nan"))
+    return CellFractions(float(np.nanmean(cols.frac_occupied[m])), float(np.nanmean(cols.frac_free[m])),
+                         float(np.nanmean(cols.frac_unknown[m])))
+
+
+@dataclass(frozen=True)
+class InvariantFindings(Record):
+    """The checks ``validate`` runs, as run by QA."""
+
+    ok: bool
+    checked: tuple[str, ...]  # names of the checks
+    problems: tuple[str, ...]
+
+
+@dataclass(frozen=True)
+class SimulationFindings(Record):
+    """Targets against the simulator's truth, and the injected faults against QA's findings."""
+
+    manifest: str
+    agreement: tuple[OracleAgreement, ...]
+    faults: tuple[FaultCheck, ...]
+
+    @property
+    def all_faults_found(self) -> bool:
+        return all(f.found_ok for f in self.faults)
+
+
+# --------------------------------------------------------------------------------------------
 # The whole report
 
 
 @dataclass(frozen=True)
 class QAReport(Record):
-    """Everything ``qa.json`` holds. Sections are JSON-ready dicts of the records above."""
+    """Everything ``qa.json`` holds."""
 
-    format: str
-    version: int
+    format: str  # "uscenes-qa"
+    format_version: int
     session: int
     session_dir: str
     raw_dir: str
-    pipeline: dict[str, Any]
+    pipeline: str  # name of the pipeline definition
+    pipeline_digest: str
     provenance: dict[str, Any]
+    verdict: str  # the worst verdict of the checks
     checks: tuple[Check, ...]
     flags: tuple[Flag, ...]
     inputs: tuple[FileInputs, ...]
     clocks: tuple[TopicClock, ...]
-    alignment: dict[str, Any]
-    drops: dict[str, Any]
-    accumulation: dict[str, Any]
-    targets: dict[str, Any]
-    invariants: dict[str, Any]
-    simulation: dict[str, Any] | None
+    alignment: AlignmentFindings
+    drops: DropFindings
+    accumulation: AccumulationFindings
+    targets: TargetFindings
+    invariants: InvariantFindings
+    simulation: SimulationFindings | None
     gallery: tuple[FrameRef, ...]
-    extra: dict[str, Any] = field(default_factory=dict)
-
-    @property
-    def verdict(self) -> str:
-        return worst([c.verdict for c in self.checks])
 
 
 def describe_frame(ref: FrameRef) -> str:
