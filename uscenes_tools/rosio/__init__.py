@@ -1,9 +1,26 @@
 """Raw ROV logs in and out: ROS 2 MCAP, ROS 2 rosbag2 (sqlite3 / mcap), ROS 1 bag, native .sonar.
 
-``LogWriter`` writes logs (used by the simulator); ``pointcloud2`` converts PointCloud2 buffers.
+- ``LogWriter`` writes logs (the simulator's output) with the real container libraries.
+- ``open_log(path)`` opens any supported log as a ``LogSource`` (topics, decoded messages).
+- ``read_streams(path, cfg)`` reads the pipeline's streams into typed ``LogStreams``.
+- ``decode_pointcloud2`` / ``encode_pointcloud2`` convert PointCloud2 buffers.
+
+Formats and failure policy: docs/formats_raw.md.
 """
 
 from .pointcloud2 import PointCloud2Error, decode_pointcloud2, encode_pointcloud2
+from .reader import LogSource, LogStreams, RawMessage, TopicInfo, open_log, read_streams
 from .writer import LogWriter
 
-__all__ = ["LogWriter", "PointCloud2Error", "decode_pointcloud2", "encode_pointcloud2"]
+__all__ = [
+    "LogSource",
+    "LogStreams",
+    "LogWriter",
+    "PointCloud2Error",
+    "RawMessage",
+    "TopicInfo",
+    "decode_pointcloud2",
+    "encode_pointcloud2",
+    "open_log",
+    "read_streams",
+]

@@ -1,0 +1,373 @@
+"""One entry point for every raw log format, and the typed streams the pipeline ingests.
+
+``open_log(path)`` picks the reader from what ``path`` is (a ``.mcap`` file, a rosbag2
+directory with sqlite3 or mcap storage, a ROS 1 ``.bag``, a native ``.sonar`` file);
+``read_streams(path, cfg)`` reads the topics named by the pipeline definition into
+``LogStreams``: images, camera info, sonar scans, poses and transforms, each sorted by header
+stamp.
+
+Failure policy:
+
+- The log cannot serve the pipeline (unreadable or damaged container, required image or sonar
+  topic missing, a topic with another message type than the definition expects): a
+  ``LogReadError`` naming the file, the topic and what was found / expected.
+- One bad message does not cost the log. A message that does not deserialise, an image of an
+  unknown encoding, or a second message with the same header stamp on a topic is left out; a
+  PointCloud2 whose buffer is inconsistent is kept as a scan with 0 points (so that the aligner
+  drops its frame with a reason, like an empty or NaN-only cloud). Each is counted in
+  ``LogStreams.problems``.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections import Counter
+from collections.abc import Iterable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from ruamel.yaml import YAML, YAMLError
+
+from ..config import PipelineConfig
+from ..errors import LogReadError, format_stamp
+from ..geometry import make_transform, rpy_to_quat, split_transform
+from ..records import CameraInfo, ImageFrame, PoseSample, SonarScan, Transform
+from . import convert
+from .mcap_source import McapSource
+from .pointcloud2 import PointCloud2Error
+from .rosbags_source import RosbagsSource
+from .sonar_source import BITMAP_IMAGE, RANGE_IMAGE, NativeSonarSource, range_image_to_scan
+from .source import LogSource, RawMessage, TopicInfo
+
+log = logging.getLogger(__name__)
+
+__all__ = ["LogSource", "LogStreams", "RawMessage", "TopicInfo", "open_log", "read_streams"]
+
+POINTCLOUD2 = "sensor_msgs/msg/PointCloud2"
+CAMERA_INFO = "sensor_msgs/msg/CameraInfo"
+TFMESSAGE = "tf2_msgs/msg/TFMessage"
+POSE_TYPES = ("nav_msgs/msg/Odometry", "geometry_msgs/msg/PoseStamped")
+SUPPORTED = ".mcap file, rosbag2 directory (metadata.yaml), ROS 1 .bag or native .sonar file"
+
+
+# -- opening ---------------------------------------------------------------------------------
+def open_log(path: Path) -> LogSource:
+    """The reader for ``path`` (not yet open: use it as a context manager)."""
+    path = Path(path)
+    if path.is_dir():
+        return _rosbag2_source(path)
+    if not path.exists():
+        raise LogReadError(f"{path}: no such file or directory (expected a {SUPPORTED})")
+    if path.name == "metadata.yaml" or path.suffix == ".db3":
+        return _rosbag2_source(path.parent)
+    readers = {".mcap": McapSource, ".bag": RosbagsSource, ".sonar": NativeSonarSource}
+    reader = readers.get(path.suffix)
+    if reader is None:
+        raise LogReadError(f"{path}: unknown log format {path.suffix or '(no suffix)'!r}; "
+                           f"expected a {SUPPORTED}")
+    return reader(path)
+
+
+def _rosbag2_source(directory: Path) -> LogSource:
+    """rosbag2 with plain mcap storage -> the fast mcap reader; anything else -> rosbags."""
+    metadata = directory / "metadata.yaml"
+    if not metadata.is_file():
+        raise LogReadError(f"{directory}: a directory without metadata.yaml is not a rosbag2 "
+                           f"log (expected a {SUPPORTED})")
+    try:
+        info = YAML(typ="safe").load(metadata.read_text())["rosbag2_bagfile_information"]
+        storage = info["storage_identifier"]
+        files = [directory / Path(name).name for name in info["relative_file_paths"]]
+    except (YAMLError, KeyError, TypeError, OSError, UnicodeDecodeError) as exc:
+        raise LogReadError(f"{metadata}: not a rosbag2 metadata file ({type(exc).__name__}: "
+                           f"{exc})") from None
+    if storage == "mcap" and not info.get("compression_mode") and files:
+        return McapSource(directory, files)
+    return RosbagsSource(directory)
+
+
+# -- streams ---------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class LogStreams:
+    """Everything the pipeline ingests from one log; every list sorted by header stamp."""
+
+    images: list[ImageFrame]
+    camera_info: CameraInfo | None
+    scans: list[SonarScan]
+    poses: list[PoseSample]  # T_world_base
+    static_transforms: list[Transform]  # from /tf_static, completed by cfg.static_transforms
+    dynamic_transforms: list[Transform]  # everything on /tf
+    source: Path
+    topic_counts: dict[str, int]  # every topic of the log, read or not
+    problems: list[str] = field(default_factory=list)  # non-fatal issues, one line each
+
+
+def read_streams(path: Path, cfg: PipelineConfig) -> LogStreams:
+    """Read the streams named by ``cfg.topics`` from the log at ``path``."""
+    with open_log(path) as source:
+        if isinstance(source, NativeSonarSource):
+            return _native_streams(source, cfg)
+        topics = source.topics()
+        plan = _topic_plan(source.path, topics, cfg)
+        collector = _Collector(cfg, plan)
+        for message in source.messages(plan.roles):
+            collector.add(message)
+        return collector.finish(source, topics)
+
+
+@dataclass
+class _TopicPlan:
+    roles: dict[str, str]  # topic -> "image" | "camera_info" | "sonar" | "pose" | "tf" | ...
+    problems: list[str]
+
+
+def _topic_plan(path: Path, topics: dict[str, TopicInfo], cfg: PipelineConfig) -> _TopicPlan:
+    """Which topics to read as what; checks presence and message types against ``cfg``."""
+    t = cfg.topics
+    pose_from_tf = t.pose_type == "tf"
+    expected = [("image", t.image, (t.image_type,), True), ("sonar", t.sonar, (POINTCLOUD2,), True),
+                ("camera_info", t.camera_info, (CAMERA_INFO,), False),
+                ("tf", t.tf, (TFMESSAGE,), pose_from_tf), ("tf_static", t.tf_static, (TFMESSAGE,),
+                                                           False)]
+    if not pose_from_tf:
+        expected.append(("pose", t.pose, (t.pose_type,), False))
+    plan = _TopicPlan({}, [])
+    for role, topic, msgtypes, needed in expected:
+        info = topics.get(topic)
+        if info is None:
+            _missing_topic(path, topics, role, topic, needed, plan)
+            continue
+        if info.msgtype not in msgtypes:
+            raise LogReadError(f"{path}: topic {topic} ({role}) has message type "
+                               f"{info.msgtype or 'unknown'}, expected {' or '.join(msgtypes)}")
+        plan.roles[topic] = role
+    return plan
+
+
+def _missing_topic(path: Path, topics: dict[str, TopicInfo], role: str, topic: str,
+                   needed: bool, plan: _TopicPlan) -> None:
+    present = ", ".join(f"{n} ({i.msgtype})" for n, i in sorted(topics.items())) or "none"
+    if role in ("image", "sonar"):
+        raise LogReadError(f"{path}: required {role} topic {topic} is not in the log; "
+                           f"topics present: {present}")
+    if needed or role in ("camera_info", "pose"):
+        plan.problems.append(f"no {role} topic {topic} in the log")
+
+
+class _Collector:
+    """Turns the planned topics' messages into records and collects non-fatal problems."""
+
+    def __init__(self, cfg: PipelineConfig, plan: _TopicPlan) -> None:
+        self.cfg = cfg
+        self.plan = plan
+        self.problems = list(plan.problems)
+        self.images: list[ImageFrame] = []
+        self.camera_info: CameraInfo | None = None
+        self.scans: list[SonarScan] = []
+        self.poses: list[PoseSample] = []
+        self.dynamic: list[tuple[Transform, int]] = []  # with the log time of its message
+        self.static: list[Transform] = []
+        self.counts: Counter[str] = Counter()  # problem kind -> occurrences
+
+    def add(self, message: RawMessage) -> None:
+        role = self.plan.roles[message.topic]
+        try:
+            getattr(self, f"_add_{role}")(message)
+        except (convert.MessageError, AttributeError, TypeError, ValueError) as exc:
+            self.problems.append(f"skipped {role} message on {message.topic} at log time "
+                                 f"{format_stamp(message.log_time_ns)}: {exc}")
+
+    def _add_image(self, message: RawMessage) -> None:
+        self.images.append(convert.image_frame(message.msg, message.msgtype, message.topic,
+                                               message.log_time_ns))
+
+    def _add_camera_info(self, message: RawMessage) -> None:
+        if self.camera_info is None:  # drivers repeat the same intrinsics with every image
+            self.camera_info = convert.camera_info(message.msg)
+
+    def _add_sonar(self, message: RawMessage) -> None:
+        try:
+            scan = convert.sonar_scan(message.msg, message.topic, message.log_time_ns)
+        except PointCloud2Error as exc:
+            scan = convert.empty_scan(message.msg, message.topic, message.log_time_ns)
+            self.problems.append(f"{message.topic} at t={format_stamp(scan.stamp_ns)}: {exc}; "
+                                 "kept as a scan with 0 points")
+        if scan.num_points == 0:
+            self.counts[f"scans on {message.topic} with no finite points"] += 1
+        self.scans.append(scan)
+
+    def _add_pose(self, message: RawMessage) -> None:
+        self.poses.append(convert.pose_sample(message.msg, message.msgtype, message.log_time_ns,
+                                              self.cfg.frames.base))
+
+    def _add_tf(self, message: RawMessage) -> None:
+        self.dynamic.extend((t, message.log_time_ns) for t in convert.transforms(message.msg))
+
+    def _add_tf_static(self, message: RawMessage) -> None:
+        self.static.extend(convert.transforms(message.msg))
+
+    def finish(self, source: LogSource, topics: dict[str, TopicInfo]) -> LogStreams:
+        frames = self.cfg.frames
+        static = _complete_static(_unique_static(self.static, self.problems), self.cfg)
+        dynamic = sorted(self.dynamic, key=lambda item: item[0].stamp_ns)
+        poses = self.poses
+        if self.cfg.topics.pose_type == "tf":
+            poses = poses_from_tf(dynamic, static, frames.world, frames.base, self.problems)
+        self._check_frames(self.scans, frames.sonar, "sonar")
+        self._check_frames(self.images, frames.camera, "camera")
+        self.problems.extend(f"{n} {what}" for what, n in self.counts.items())
+        return LogStreams(
+            images=_by_stamp(self.images, "images", self.problems),
+            camera_info=self.camera_info,
+            scans=_by_stamp(self.scans, "scans", self.problems),
+            poses=_by_stamp(poses, "poses", self.problems),
+            static_transforms=static, dynamic_transforms=[t for t, _ in dynamic],
+            source=source.path, topic_counts={n: i.count for n, i in sorted(topics.items())},
+            problems=source.problems + self.problems)
+
+    def _check_frames(self, records: Iterable[ImageFrame | SonarScan], expected: str,
+                      what: str) -> None:
+        found = Counter(r.frame_id for r in records)
+        others = {f: n for f, n in found.items() if f != expected}
+        if expected and others:
+            listed = ", ".join(f"{f!r} ({n})" for f, n in sorted(others.items()))
+            self.problems.append(f"{what} messages in frame {listed}; the pipeline's "
+                                 f"frames.{what} is {expected!r}")
+
+
+def _by_stamp(records: list[Any], what: str, problems: list[str]) -> list[Any]:
+    """Records sorted by header stamp; repeats of a (topic, stamp) are dropped and counted."""
+    ordered = sorted(records, key=lambda r: r.stamp_ns)
+    kept: list[Any] = []
+    seen: set[tuple[str, int]] = set()
+    for record in ordered:
+        key = (getattr(record, "topic", ""), record.stamp_ns)
+        if key not in seen:
+            seen.add(key)
+            kept.append(record)
+    duplicates = Counter(getattr(r, "topic", "") for r in ordered) - Counter(
+        getattr(r, "topic", "") for r in kept)
+    for topic, n in sorted(duplicates.items()):
+        problems.append(f"{n} duplicate {what} (same header stamp) on {topic or 'the pose topic'}"
+                        "; kept the first of each")
+    return kept
+
+
+# -- transforms ------------------------------------------------------------------------------
+def _unique_static(static: list[Transform], problems: list[str]) -> list[Transform]:
+    """One transform per (parent, child): /tf_static is latched and often repeated."""
+    unique: dict[tuple[str, str], Transform] = {}
+    for transform in static:
+        key = (transform.parent, transform.child)
+        first = unique.setdefault(key, transform)
+        if first is not transform and not (
+                np.allclose(first.translation, transform.translation)
+                and np.allclose(first.rotation, transform.rotation)):
+            problems.append(f"/tf_static has differing transforms {key[0]} -> {key[1]}; "
+                            "kept the first")
+    return list(unique.values())
+
+
+def _complete_static(static: list[Transform], cfg: PipelineConfig) -> list[Transform]:
+    """Add the definition's ``static_transforms`` for the frame pairs the log does not have."""
+    have = {(t.parent, t.child) for t in static}
+    out = list(static)
+    for item in cfg.static_transforms:
+        if (item.parent, item.child) not in have:
+            roll, pitch, yaw = np.radians(np.asarray(item.rpy_deg, dtype=np.float64))
+            out.append(Transform(0, item.parent, item.child,
+                                 np.asarray(item.translation, dtype=np.float64),
+                                 rpy_to_quat(roll, pitch, yaw)))
+            log.info("static transform %s -> %s from the pipeline definition", item.parent,
+                     item.child)
+    return out
+
+
+def poses_from_tf(dynamic: list[tuple[Transform, int]], static: list[Transform], world: str,
+                  base: str, problems: list[str]) -> list[PoseSample]:
+    """``T_world_base`` samples from the TF tree: the chain world -> ... -> base.
+
+    Static links are constant; the chain's dynamic links are combined at the stamps they share
+    (drivers publish a chain's dynamic links together). No interpolation here: the aligner
+    interpolates poses. ``dynamic`` holds (transform, log time of its message).
+    """
+    chain = _tf_chain(dynamic, static, world, base)
+    if chain is None:
+        problems.append(f"no TF chain {world} -> {base} in /tf and /tf_static: no poses")
+        return []
+    fixed = {(t.parent, t.child): make_transform(t.translation, t.rotation) for t in static}
+    series = {link: _link_samples(dynamic, link) for link in chain if link not in fixed}
+    if not series:
+        problems.append(f"the TF chain {world} -> {base} is all static: no poses")
+        return []
+    stamps = sorted(set.intersection(*(set(samples) for samples in series.values())))
+    if not stamps:
+        problems.append(f"the dynamic links of the TF chain {world} -> {base} share no stamp: "
+                        "no poses")
+    poses = []
+    for stamp in stamps:
+        T_world_base, log_time = np.eye(4), 0
+        for link in chain:
+            if link in fixed:
+                T_link = fixed[link]
+            else:
+                T_link, link_log_time = series[link][stamp]
+                log_time = max(log_time, link_log_time)
+            T_world_base = T_world_base @ T_link
+        translation, rotation = split_transform(T_world_base)
+        poses.append(PoseSample(stamp, log_time, world, base, translation, rotation))
+    return poses
+
+
+def _link_samples(dynamic: list[tuple[Transform, int]],
+                  link: tuple[str, str]) -> dict[int, tuple[np.ndarray, int]]:
+    """stamp -> (T_parent_child (4, 4), log time) of one dynamic TF link (first per stamp)."""
+    samples: dict[int, tuple[np.ndarray, int]] = {}
+    for transform, log_time in dynamic:
+        if (transform.parent, transform.child) == link and transform.stamp_ns not in samples:
+            samples[transform.stamp_ns] = (
+                make_transform(transform.translation, transform.rotation), log_time)
+    return samples
+
+
+def _tf_chain(dynamic: list[tuple[Transform, int]], static: list[Transform], world: str,
+              base: str) -> list[tuple[str, str]] | None:
+    """Links (parent, child) from ``world`` down to ``base``, or None when not connected."""
+    parent_of = {t.child: t.parent for t, _ in dynamic}
+    parent_of.update({t.child: t.parent for t in static})
+    chain, frame = [], base
+    while frame != world:
+        parent = parent_of.get(frame)
+        if parent is None or len(chain) > len(parent_of):
+            return None
+        chain.append((parent, frame))
+        frame = parent
+    return chain[::-1]
+
+
+# -- native .sonar ---------------------------------------------------------------------------
+def _native_streams(source: NativeSonarSource, cfg: PipelineConfig) -> LogStreams:
+    """Scans of a .sonar file (sonar frame ``cfg.frames.sonar``); no images or poses."""
+    range_images, strengths = [], {}
+    counts: Counter[str] = Counter()
+    for message in source.messages():
+        counts[message.topic] += 1
+        if message.topic == RANGE_IMAGE:
+            range_images.append(message.msg)
+        elif message.topic == BITMAP_IMAGE and message.msg.type == 0:  # SIGNAL_STRENGTH_IMAGE
+            strengths[message.msg.header.sequence_id] = message.msg
+    problems: list[str] = []
+    scans = []
+    for image in range_images:
+        try:
+            scans.append(range_image_to_scan(image, cfg.frames.sonar,
+                                             strength=strengths.get(image.header.sequence_id)))
+        except LogReadError as exc:
+            problems.append(f"skipped a range image: {exc}")
+    return LogStreams(images=[], camera_info=None, scans=_by_stamp(scans, "scans", problems),
+                      poses=[], static_transforms=_complete_static([], cfg),
+                      dynamic_transforms=[], source=source.path,
+                      topic_counts=dict(sorted(counts.items())),
+                      problems=source.problems + problems)
