@@ -185,6 +185,12 @@ class QAConfig:
     max_pose_gap_warn_ms: int = 150
     clock_jump_ms: int = 100
     unknown_fraction_z: float = 3.0  # scenes whose unknown fraction is this many sigmas out
+    gap_factor: float = 1.5  # an interval over this many median periods is a message gap
+    max_drop_fraction_warn: float = 0.05  # scenes dropping more RGB frames are flagged
+    max_drop_fraction_fail: float = 0.5
+    min_oracle_iou: float = 0.5  # simulated sessions: occupied-cell IoU with the oracle
+    bands_m: tuple[float, ...] = (0.5, 3.0, 6.0, 10.0)  # near / mid / far edges along x
+    gallery_frames: int = 8  # sample frames in the report's gallery
 
 
 @dataclass(frozen=True)
