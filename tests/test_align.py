@@ -162,7 +162,9 @@ def test_duplicates_out_of_order_and_bad_images() -> None:
     images, scans, poses = scene()
     images = list(images)
     images.insert(11, images[10])  # the same message twice
-    images[20], images[21] = images[21], images[20]  # arrived out of order
+    # Arrived out of order: the later stamp was received first.
+    images[20], images[21] = (dataclasses.replace(images[20], stamp_ns=images[21].stamp_ns),
+                              dataclasses.replace(images[21], stamp_ns=images[20].stamp_ns))
     images[30] = dataclasses.replace(images[30], data=JPEG[: len(JPEG) // 2])  # truncated
     images[31] = dataclasses.replace(images[31], data=b"not a jpeg at all")
     scans = [*scans, scans[5]]  # a duplicate scan is not paired twice

@@ -72,6 +72,9 @@ def test_order_problems_are_counted() -> None:
     stamps[10] = stamps[9]  # duplicate message
     report = clock_report("/camera", stamps, log, TIME, JUMP)
     assert report.non_monotonic == 1 and report.duplicates == 1
+    # Readers hand records over sorted by stamp: arrival order is recovered from log times.
+    by_stamp = np.argsort(stamps, kind="stable")
+    assert clock_report("/camera", stamps[by_stamp], log[by_stamp], TIME, JUMP) == report
 
 
 def test_empty_topic() -> None:

@@ -51,10 +51,12 @@ def clock_report(topic: str, stamps_ns: np.ndarray, log_times_ns: np.ndarray,
                  time_cfg: TimeConfig, jump_threshold_ns: int) -> ClockReport:
     """Statistics and the correction for one topic.
 
-    ``stamps_ns`` and ``log_times_ns`` are (M,) int64 in arrival (log) order.
+    ``stamps_ns`` and ``log_times_ns`` are (M,) int64 in any order: they are put in arrival
+    (log time) order here, which is what order problems and jumps are defined on.
     """
-    stamps = np.asarray(stamps_ns, dtype=np.int64)
-    latency = np.asarray(log_times_ns, dtype=np.int64) - stamps
+    arrival = np.argsort(np.asarray(log_times_ns, dtype=np.int64), kind="stable")
+    stamps = np.asarray(stamps_ns, dtype=np.int64)[arrival]
+    latency = np.asarray(log_times_ns, dtype=np.int64)[arrival] - stamps
     if latency.size == 0:
         return ClockReport(topic, 0, 0, 0, 0, 0, False, 0, 0, 0)
     median = int(np.median(latency))
