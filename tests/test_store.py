@@ -200,3 +200,22 @@ def test_decode_image_raw_and_bad() -> None:
         store.decode_image(b"\xff\xd8garbage", "jpeg")
     with pytest.raises(FormatError, match="expected 3x2x3"):
         store.decode_image(bytes(5), "rgb8", 3, 2)
+
+
+def test_pipeline_schema_matches_config_dataclasses() -> None:
+    """schemas/pipeline.schema.json names exactly the keys of config.py, and the bundled
+    definition validates against it (so attrs.pipeline always does)."""
+    import dataclasses
+
+    import jsonschema
+
+    from uscenes_tools.config import _SECTIONS, StaticTransformConfig, load_pipeline
+
+    schema = store.load_schema("pipeline")
+    top = {f.name for f in dataclasses.fields(PipelineConfig)}
+    assert set(schema["properties"]) == top
+    for (_, name), section in _SECTIONS.items():
+        assert set(schema["properties"][name]["properties"]) == {f.name for f in dataclasses.fields(section)}, name
+    statics = schema["properties"]["static_transforms"]["items"]["properties"]
+    assert set(statics) == {f.name for f in dataclasses.fields(StaticTransformConfig)}
+    jsonschema.validate(load_pipeline("uscenes").to_dict(), schema)
