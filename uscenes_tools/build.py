@@ -1,0 +1,616 @@
+"""``build-targets``: raw logs of a session -> ``targets.zarr`` + ``frames.parquet``.
+
+Per scene (one log; scenes are independent and run in a process pool):
+read -> align -> for each aligned frame: accumulate -> ray cast -> masks -> one part file.
+Then, in the main process, the parts are merged in scene order into the store.
+
+Atomicity and resume (``docs/targets_format.md``):
+
+- ``session_NN/.parts/<scene>.npz`` + ``<scene>.json``: a finished scene, each written under a
+  temporary name and renamed; the JSON, renamed last, is the part's completion marker. It is
+  keyed by the input's size and mtime, the pipeline digest and the code/format version, so a
+  re-run reuses finished scenes and a changed input or definition rebuilds them.
+- ``targets.zarr`` and ``frames.parquet`` are written under temporary names and renamed into
+  place; ``_SUCCESS`` is written last. The build removes an old ``_SUCCESS`` before touching
+  anything, so a session is only ever visible as complete when it is.
+- Same input + definition -> identical arrays: nothing depends on scheduling, wall clock or
+  unseeded randomness (subsampling seeds derive from the frame identity).
+
+Memory does not grow with the session: a worker holds one scene, the merge one part plus one
+shard of pending rows per array.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import logging
+import multiprocessing
+import os
+import shutil
+import sys
+import time
+from collections.abc import Callable, Iterator, Sequence
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import click
+import numpy as np
+
+from . import __version__
+from .accumulate import accumulate, frame_seed
+from .align import AlignedFrame, DropReason, SceneAlignment, align_scene
+from .clocks import MS
+from .config import PipelineConfig, load_pipeline
+from .errors import ConfigError
+from .masks import camera_visible_mask, sector_mask
+from .raycast import raycast_bev_indexed
+from .records import CameraInfo
+from .rosio.reader import read_streams
+from .sessions import DEFAULT_RAW_ROOT, DEFAULT_TARGETS_ROOT, parse_sessions, session_dirname
+from .store import (
+    FORMAT_VERSION,
+    INDEX_NAME,
+    SUCCESS_NAME,
+    ZARR_NAME,
+    FrameRow,
+    TargetsBlock,
+    TargetsWriter,
+    make_attrs,
+    write_index,
+)
+
+log = logging.getLogger(__name__)
+
+PARTS_DIR = ".parts"
+LOG_SUFFIXES = (".mcap", ".bag", ".sonar")
+_HASH_BLOCK = 8 * 1024 * 1024
+
+
+# ---------------------------------------------------------------------------------------------
+# Inputs
+
+
+@dataclass(frozen=True)
+class SceneInput:
+    """One scene of a session: a log file (or rosbag2 directory) and its place in the order."""
+
+    name: str
+    path: Path
+    index: int
+
+
+def session_raw_dir(raw_root: Path, session: int) -> Path:
+    return Path(raw_root) / session_dirname(session)
+
+
+def discover_scenes(raw_root: Path, session: int) -> list[SceneInput]:
+    """Logs of ``raw_root/session_NN`` sorted by name: files ``*.mcap|*.bag|*.sonar`` and
+    rosbag2 directories (holding ``metadata.yaml``)."""
+    directory = session_raw_dir(raw_root, session)
+    if not directory.is_dir():
+        raise ConfigError(
+            f"no raw logs for session {session}: {directory} does not exist; write sample data "
+            f"with `uscenes-tools synth --out {raw_root} --sessions {session}` or pass --raw-root")
+    logs = sorted(p for p in directory.iterdir() if not p.name.startswith(".") and _is_log(p))
+    if not logs:
+        raise ConfigError(f"no logs (*.mcap, *.bag, *.sonar, rosbag2 directories) in {directory}")
+    return [SceneInput(_scene_name(p), p, i) for i, p in enumerate(logs)]
+
+
+def _is_log(path: Path) -> bool:
+    if path.is_dir():
+        return (path / "metadata.yaml").is_file()
+    return path.suffix in LOG_SUFFIXES
+
+
+def _scene_name(path: Path) -> str:
+    return path.name if path.is_dir() else path.stem
+
+
+def _files_of(path: Path) -> list[Path]:
+    return sorted(p for p in path.rglob("*") if p.is_file()) if path.is_dir() else [path]
+
+
+def input_fingerprint(path: Path) -> dict[str, int]:
+    """Total size and newest mtime of a log (cheap; the resume key)."""
+    stats = [p.stat() for p in _files_of(path)]
+    return {"size": sum(s.st_size for s in stats), "mtime_ns": max(s.st_mtime_ns for s in stats)}
+
+
+def sha256_of(path: Path) -> str:
+    """sha256 over the log's bytes (a directory: relative names and bytes, in name order)."""
+    digest = hashlib.sha256()
+    for file in _files_of(path):
+        if path.is_dir():
+            digest.update(str(file.relative_to(path)).encode() + b"\0")
+        with file.open("rb") as fh:
+            while block := fh.read(_HASH_BLOCK):
+                digest.update(block)
+    return digest.hexdigest()
+
+
+# ---------------------------------------------------------------------------------------------
+# One scene: aligned frames -> targets
+
+
+@dataclass
+class SceneTargets:
+    """The targets of one scene's written frames, stacked, and every frame's index row."""
+
+    grid: np.ndarray  # (n, X, Y) uint8
+    observed: np.ndarray  # (n, X, Y) bool
+    visible: np.ndarray  # (n, X, Y) bool
+    rgb_bytes: np.ndarray  # (total,) uint8
+    rgb_offsets: np.ndarray  # (n + 1,) int64
+    stamp_ns: np.ndarray  # (n,) int64
+    T_world_ref: np.ndarray  # (n, 4, 4) float64
+    frame_index: np.ndarray  # (n,) int32
+    rows: list[FrameRow] = field(default_factory=list)  # every RGB frame; row = local index
+    clocks: list[dict[str, Any]] = field(default_factory=list)
+    problems: list[str] = field(default_factory=list)
+
+    ARRAYS = ("grid", "observed", "visible", "rgb_bytes", "rgb_offsets", "stamp_ns", "T_world_ref",
+              "frame_index")
+
+    @property
+    def num_written(self) -> int:
+        return int(self.grid.shape[0])
+
+
+class _FrameMaker:
+    """Turns aligned frames of one scene into targets; holds what is fixed for the scene."""
+
+    def __init__(self, cfg: PipelineConfig, alignment: SceneAlignment, camera_info: CameraInfo | None,
+                 session: int, scene: str, scene_index: int) -> None:
+        self.cfg = cfg
+        self.alignment = alignment
+        self.session, self.scene, self.scene_index = session, scene, scene_index
+        self.sector = sector_mask(cfg.grid, cfg.polar)
+        self.sector_cells = max(int(self.sector.sum()), 1)
+        self.visible = self._visible(camera_info)
+        self.scene_flags = tuple(f"clock_corrected:{c.topic}" for c in alignment.clocks if c.corrected)
+
+    def _visible(self, camera_info: CameraInfo | None) -> np.ndarray:
+        ex = self.alignment.extrinsics
+        if camera_info is None or ex.T_base_sonar is None or ex.T_base_camera is None:
+            return np.zeros_like(self.sector)  # every frame is dropped in this case
+        return camera_visible_mask(self.cfg.grid, self.cfg.polar, camera_info, ex.T_ref_camera())
+
+    def row(self, frame: AlignedFrame, **changes: Any) -> FrameRow:
+        """The index row of ``frame`` from what alignment found (``changes`` override)."""
+        values: dict[str, Any] = dict(
+            session=self.session, scene=self.scene, scene_index=self.scene_index,
+            frame_index=frame.frame_index, stamp_ns=frame.stamp_ns, log_time_ns=frame.image.log_time_ns,
+            rgb_encoding=frame.image.encoding, rgb_width=frame.width, rgb_height=frame.height,
+            sonar_stamp_ns=frame.sonar_stamp_ns, sonar_residual_ns=frame.sonar_residual_ns,
+            pose_gap_ns=frame.pose_gap_ns, window_start_ns=frame.window_start_ns,
+            window_stop_ns=frame.window_stop_ns,
+            drop_reason=frame.drop_reason.value if frame.drop_reason else None,
+            flags=self.scene_flags + frame.flags)
+        values.update(changes)
+        return FrameRow(**values)
+
+    def targets(self, frame: AlignedFrame) -> tuple[np.ndarray | None, FrameRow]:
+        """(X, Y) uint8 three-state grid of an aligned frame (None if dropped), and its row."""
+        scans = [self.alignment.scans[k] for k in frame.scan_indices]
+        seed = frame_seed(self.session, self.scene, frame.frame_index, frame.stamp_ns)
+        cloud = accumulate(scans, list(frame.T_ref_sonar), frame.stamp_ns, self.cfg.accumulate, seed)
+        counts = dict(scans_used=len(np.unique(cloud.scan_index)) if len(cloud.scan_index) else 0,
+                      points_before=int(cloud.points_before), points_after=int(cloud.points_after))
+        if cloud.points.shape[0] < self.cfg.accumulate.min_points:
+            return None, self.row(frame, drop_reason=DropReason.TOO_FEW_POINTS.value, **counts)
+        bev = raycast_bev_indexed(cloud.points[:, :2], cloud.origins[:, :2], cloud.scan_index,
+                                  self.cfg.grid)
+        grid = bev.three_state()
+        return grid, self.row(frame, flags=self._flags(frame, cloud.points.shape[0]),
+                              **counts, **self._fractions(grid))
+
+    def _fractions(self, grid: np.ndarray) -> dict[str, float]:
+        in_sector = grid[self.sector]
+        occupied = np.count_nonzero(in_sector == 2) / self.sector_cells
+        free = np.count_nonzero(in_sector == 1) / self.sector_cells
+        return {"frac_occupied": occupied, "frac_free": free, "frac_unknown": 1.0 - occupied - free}
+
+    def _flags(self, frame: AlignedFrame, points: int) -> tuple[str, ...]:
+        qa = self.cfg.qa
+        flags = self.scene_flags + frame.flags
+        if points < qa.min_points_warn:
+            flags += ("few_points",)
+        if frame.pose_gap_ns is not None and frame.pose_gap_ns > qa.max_pose_gap_warn_ms * MS:
+            flags += ("pose_gap_warn",)
+        return flags
+
+
+def _camera_info(streams: Any) -> CameraInfo | None:
+    """The scene's camera intrinsics (the first message; they are static on this rig)."""
+    info = streams.camera_info
+    if isinstance(info, CameraInfo) or info is None:
+        return info
+    return info[0] if len(info) else None
+
+
+def targets_from_streams(streams: Any, cfg: PipelineConfig, session: int, scene: str,
+                         scene_index: int) -> SceneTargets:
+    """A scene's ``LogStreams`` -> its targets (every RGB frame gets a row)."""
+    camera_info = _camera_info(streams)
+    alignment = align_scene(streams.images, streams.scans, streams.poses, streams.static_transforms,
+                            camera_info, cfg)
+    maker = _FrameMaker(cfg, alignment, camera_info, session, scene, scene_index)
+    collected = _Collector(cfg.grid.shape, len(alignment.frames))
+    for frame in alignment.frames:
+        if frame.drop_reason is not None:
+            collected.add_row(maker.row(frame))
+            continue
+        grid, row = maker.targets(frame)
+        collected.add(frame, grid, maker.visible, row)
+    return collected.finish([c.to_dict() for c in alignment.clocks],
+                            [*getattr(streams, "problems", []), *alignment.problems])
+
+
+class _Collector:
+    """Preallocated per-scene buffers (at most one per RGB frame), trimmed at the end."""
+
+    def __init__(self, shape: tuple[int, int], capacity: int) -> None:
+        self.grid = np.zeros((capacity, *shape), np.uint8)
+        self.visible = np.zeros((capacity, *shape), bool)
+        self.stamps = np.zeros(capacity, np.int64)
+        self.T = np.zeros((capacity, 4, 4))
+        self.frame_index = np.zeros(capacity, np.int32)
+        self.images: list[bytes] = []
+        self.rows: list[FrameRow] = []
+        self.n = 0
+
+    def add_row(self, row: FrameRow) -> None:
+        self.rows.append(row)
+
+    def add(self, frame: AlignedFrame, grid: np.ndarray | None, visible: np.ndarray, row: FrameRow) -> None:
+        if grid is None:
+            self.rows.append(row)
+            return
+        k = self.n
+        self.grid[k], self.visible[k] = grid, visible
+        self.stamps[k], self.T[k], self.frame_index[k] = frame.stamp_ns, frame.T_world_ref, frame.frame_index
+        self.images.append(frame.image.data)
+        self.rows.append(_with_row(row, k))
+        self.n += 1
+
+    def finish(self, clocks: list[dict[str, Any]], problems: list[str]) -> SceneTargets:
+        n = self.n
+        offsets = np.cumsum([0, *map(len, self.images)], dtype=np.int64)
+        return SceneTargets(
+            grid=self.grid[:n], observed=self.grid[:n] != 0, visible=self.visible[:n],
+            rgb_bytes=np.frombuffer(b"".join(self.images), np.uint8), rgb_offsets=offsets,
+            stamp_ns=self.stamps[:n], T_world_ref=self.T[:n], frame_index=self.frame_index[:n],
+            rows=self.rows, clocks=clocks, problems=problems)
+
+
+def _with_row(row: FrameRow, k: int) -> FrameRow:
+    return dataclasses.replace(row, row=k)
+
+
+# ---------------------------------------------------------------------------------------------
+# Parts (resume unit)
+
+
+def part_key(scene: SceneInput, cfg: PipelineConfig) -> dict[str, Any]:
+    """What a finished scene part depends on; a mismatch rebuilds the scene."""
+    return {"input": scene.path.name, **input_fingerprint(scene.path), "index": scene.index,
+            "pipeline_digest": cfg.digest(), "code_version": __version__,
+            "format_version": FORMAT_VERSION}
+
+
+def _part_paths(parts_dir: Path, scene: str) -> tuple[Path, Path]:
+    return parts_dir / f"{scene}.npz", parts_dir / f"{scene}.json"
+
+
+def read_part_meta(parts_dir: Path, scene: SceneInput, cfg: PipelineConfig) -> dict[str, Any] | None:
+    """The metadata of a reusable part of ``scene``, or None (missing, stale or unreadable)."""
+    npz, meta_path = _part_paths(parts_dir, scene.name)
+    try:
+        meta = json.loads(meta_path.read_text())
+    except (OSError, json.JSONDecodeError):
+        return None
+    if meta.get("key") != part_key(scene, cfg) or not npz.is_file():
+        return None
+    return meta
+
+
+def write_part(parts_dir: Path, scene: SceneInput, cfg: PipelineConfig, targets: SceneTargets,
+               sha256: str) -> dict[str, Any]:
+    """Save a finished scene: arrays, then the JSON that marks the part complete."""
+    npz, meta_path = _part_paths(parts_dir, scene.name)
+    tmp = npz.with_name(f".{npz.name}.tmp-{os.getpid()}")
+    with tmp.open("wb") as fh:
+        np.savez(fh, **{name: getattr(targets, name) for name in SceneTargets.ARRAYS})
+    os.replace(tmp, npz)
+    meta = {"key": part_key(scene, cfg), "scene": scene.name, "sha256": sha256,
+            "num_written": targets.num_written, "rgb_bytes": int(targets.rgb_offsets[-1]),
+            "rows": [r.to_dict() for r in targets.rows], "clocks": targets.clocks,
+            "problems": targets.problems}
+    _write_json_atomic(meta_path, meta)
+    return meta
+
+
+def _write_json_atomic(path: Path, data: dict[str, Any]) -> None:
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    tmp.write_text(json.dumps(data, indent=1, sort_keys=True))
+    os.replace(tmp, path)
+
+
+@dataclass(frozen=True)
+class SceneJob:
+    """What a worker needs to build (or reuse) one scene part."""
+
+    session: int
+    scene: SceneInput
+    cfg: PipelineConfig
+    parts_dir: Path
+
+
+@dataclass(frozen=True)
+class SceneOutcome:
+    scene: str
+    meta: dict[str, Any]
+    reused: bool
+    seconds: float
+
+
+def build_scene(job: SceneJob) -> SceneOutcome:
+    """Build one scene's part unless a matching one exists (runs in a worker process)."""
+    start = time.perf_counter()
+    meta = read_part_meta(job.parts_dir, job.scene, job.cfg)
+    if meta is not None:
+        return SceneOutcome(job.scene.name, meta, True, time.perf_counter() - start)
+    streams = read_streams(job.scene.path, job.cfg)
+    targets = targets_from_streams(streams, job.cfg, job.session, job.scene.name, job.scene.index)
+    meta = write_part(job.parts_dir, job.scene, job.cfg, targets, sha256_of(job.scene.path))
+    log.info("scene %s: %d of %d frames written", job.scene.name, targets.num_written, len(targets.rows))
+    return SceneOutcome(job.scene.name, meta, False, time.perf_counter() - start)
+
+
+def _run_jobs(jobs: Sequence[SceneJob], workers: int) -> Iterator[SceneOutcome]:
+    """Outcomes in job order whatever the scheduling (``workers`` <= 1: in this process)."""
+    if workers <= 1 or len(jobs) <= 1:
+        yield from map(build_scene, jobs)
+        return
+    # spawn: workers must not inherit the parent's threads (zarr's event loop, tqdm).
+    context = multiprocessing.get_context("spawn")
+    with ProcessPoolExecutor(max_workers=min(workers, len(jobs)), mp_context=context) as pool:
+        yield from pool.map(build_scene, jobs)
+
+
+# ---------------------------------------------------------------------------------------------
+# Session
+
+
+@dataclass(frozen=True)
+class BuildSummary:
+    """What ``build_session`` did, for the CLI's closing lines and the demo."""
+
+    session: int
+    out_dir: Path
+    scenes: int
+    scenes_reused: int
+    frames_total: int
+    frames_written: int
+    dropped: dict[str, int]
+    seconds: float
+    up_to_date: bool = False
+    clock_corrections: tuple[str, ...] = ()
+    problems: tuple[str, ...] = ()
+
+    @property
+    def frames_per_s(self) -> float:
+        return self.frames_total / self.seconds if self.seconds > 0 else 0.0
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"session": self.session, "scenes": self.scenes, "frames_total": self.frames_total,
+                "frames_written": self.frames_written, "dropped": dict(self.dropped),
+                "clock_corrections": list(self.clock_corrections), "problems": list(self.problems)}
+
+
+ProgressFn = Callable[[str, int], None]  # (scene name, frames of that scene) after each scene
+
+
+def build_session(session: int, raw_root: Path = DEFAULT_RAW_ROOT, out_root: Path = DEFAULT_TARGETS_ROOT,
+                  cfg: PipelineConfig | None = None, workers: int = 1,
+                  progress: ProgressFn | None = None, command: str = "") -> BuildSummary:
+    """Build ``out_root/session_NN`` from ``raw_root/session_NN``; resumable, atomic.
+
+    Returns at once (``up_to_date``) when ``_SUCCESS`` records the same inputs, definition and
+    code version. Raises ``ConfigError`` for a missing session and ``LogReadError`` (naming
+    the file) for an unreadable log; in both cases no complete-looking session is left.
+    """
+    cfg = cfg or load_pipeline()
+    start = time.perf_counter()
+    scenes = discover_scenes(raw_root, session)
+    out_dir = Path(out_root) / session_dirname(session)
+    build_key = _build_key(scenes, cfg)
+    done = _up_to_date(out_dir, build_key, session, start)
+    if done is not None:
+        return done
+    parts_dir = _prepare(out_dir)
+    jobs = [SceneJob(session, s, cfg, parts_dir) for s in scenes]
+    outcomes = []
+    for outcome in _run_jobs(jobs, workers):
+        outcomes.append(outcome)
+        if progress is not None:
+            progress(outcome.scene, len(outcome.meta["rows"]))
+    summary = _merge(out_dir, session, scenes, outcomes, cfg, command, build_key)
+    return _finish(out_dir, summary, start, sum(o.reused for o in outcomes))
+
+
+def _build_key(scenes: Sequence[SceneInput], cfg: PipelineConfig) -> dict[str, Any]:
+    return {"pipeline_digest": cfg.digest(), "code_version": __version__,
+            "format_version": FORMAT_VERSION,
+            "inputs": [{"name": s.path.name, **input_fingerprint(s.path)} for s in scenes]}
+
+
+def _up_to_date(out_dir: Path, build_key: dict[str, Any], session: int, start: float) -> BuildSummary | None:
+    try:
+        marker = json.loads((out_dir / SUCCESS_NAME).read_text())
+    except (OSError, json.JSONDecodeError):
+        return None
+    if marker.get("key") != build_key:
+        return None
+    s = marker["summary"]
+    return BuildSummary(session, out_dir, s["scenes"], s["scenes"], s["frames_total"], s["frames_written"],
+                        s["dropped"], time.perf_counter() - start, True,
+                        tuple(s["clock_corrections"]), tuple(s["problems"]))
+
+
+def _prepare(out_dir: Path) -> Path:
+    """Make the session visibly incomplete before changing anything, and clear leftovers."""
+    out_dir.mkdir(parents=True, exist_ok=True)
+    (out_dir / SUCCESS_NAME).unlink(missing_ok=True)
+    for leftover in out_dir.glob(".*.tmp*"):
+        _remove(leftover)
+    parts_dir = out_dir / PARTS_DIR
+    parts_dir.mkdir(exist_ok=True)
+    for leftover in parts_dir.glob(".*.tmp-*"):
+        _remove(leftover)
+    return parts_dir
+
+
+def _remove(path: Path) -> None:
+    if path.is_dir():
+        shutil.rmtree(path)
+    else:
+        path.unlink(missing_ok=True)
+
+
+def _merge(out_dir: Path, session: int, scenes: Sequence[SceneInput], outcomes: Sequence[SceneOutcome],
+           cfg: PipelineConfig, command: str, build_key: dict[str, Any]) -> BuildSummary:
+    """Stream the parts, in scene order, into fresh store files and rename them into place."""
+    metas = [o.meta for o in outcomes]
+    num_frames = sum(m["num_written"] for m in metas)
+    rows = _global_rows(metas)
+    provenance = {"inputs": [{"path": str(s.path), "size": m["key"]["size"], "sha256": m["sha256"]}
+                             for s, m in zip(scenes, metas, strict=True)],
+                  "code_version": __version__, "command": command}
+    summary = _summary(session, out_dir, scenes, rows, metas)
+    attrs = make_attrs(session=session, scenes=[s.name for s in scenes], num_frames=num_frames,
+                       cfg=cfg, provenance=provenance,
+                       extra={"drops": summary.dropped, "clocks": [c for m in metas for c in m["clocks"]]})
+    zarr_tmp, index_tmp = out_dir / f".{ZARR_NAME}.tmp", out_dir / f".{INDEX_NAME}.tmp"
+    writer = TargetsWriter(zarr_tmp, num_frames=num_frames, rgb_total_bytes=sum(m["rgb_bytes"] for m in metas),
+                           grid=cfg.grid, sector=sector_mask(cfg.grid, cfg.polar), attrs=attrs,
+                           store_cfg=cfg.store)
+    base = 0
+    for scene, meta in zip(scenes, metas, strict=True):
+        writer.append(_part_block(out_dir / PARTS_DIR, scene, base))
+        base += meta["num_written"]
+    writer.close()
+    write_index(index_tmp, rows)
+    _swap_in(zarr_tmp, out_dir / ZARR_NAME)
+    os.replace(index_tmp, out_dir / INDEX_NAME)
+    _write_json_atomic(out_dir / SUCCESS_NAME, {"key": build_key, "num_frames": num_frames,
+                                                "summary": summary.to_dict()})
+    return summary
+
+
+def _part_block(parts_dir: Path, scene: SceneInput, base: int) -> TargetsBlock:
+    npz, _ = _part_paths(parts_dir, scene.name)
+    with np.load(npz) as part:
+        arrays = {name: part[name] for name in SceneTargets.ARRAYS}
+    n = arrays["grid"].shape[0]
+    return TargetsBlock(start=base, scene_index=np.full(n, scene.index, np.int32), **arrays)
+
+
+def _global_rows(metas: Sequence[dict[str, Any]]) -> list[FrameRow]:
+    """Every scene's rows with ``row`` made global (written frames numbered across scenes)."""
+    rows, base = [], 0
+    for meta in metas:
+        for data in meta["rows"]:
+            row = FrameRow.from_dict(data)
+            rows.append(_with_row(row, base + row.row) if row.row >= 0 else row)
+        base += meta["num_written"]
+    return rows
+
+
+def _summary(session: int, out_dir: Path, scenes: Sequence[SceneInput], rows: Sequence[FrameRow],
+             metas: Sequence[dict[str, Any]]) -> BuildSummary:
+    dropped: dict[str, int] = {}
+    for row in rows:
+        if row.drop_reason is not None:
+            dropped[row.drop_reason] = dropped.get(row.drop_reason, 0) + 1
+    corrections = tuple(f"{m['scene']} {c['topic']}: {c['offset_ns'] / MS:+.1f} ms"
+                        for m in metas for c in m["clocks"] if c["corrected"])
+    problems = tuple(f"{m['scene']}: {p}" for m in metas for p in m["problems"])
+    written = sum(r.row >= 0 for r in rows)
+    return BuildSummary(session, out_dir, len(scenes), 0, len(rows), written, dict(sorted(dropped.items())),
+                        0.0, False, corrections, problems)
+
+
+def _swap_in(new: Path, target: Path) -> None:
+    """Rename directory ``new`` onto ``target`` (an old one is moved aside, then deleted)."""
+    old = target.with_name(f".{target.name}.old.tmp")
+    if old.exists():
+        _remove(old)
+    if target.exists():
+        os.replace(target, old)
+    os.replace(new, target)
+    if old.exists():
+        shutil.rmtree(old)
+
+
+def _finish(out_dir: Path, summary: BuildSummary, start: float, reused: int) -> BuildSummary:
+    shutil.rmtree(out_dir / PARTS_DIR, ignore_errors=True)
+    return dataclasses.replace(summary, seconds=time.perf_counter() - start, scenes_reused=reused)
+
+
+# ---------------------------------------------------------------------------------------------
+# CLI
+
+
+def _print_summary(summary: BuildSummary) -> None:
+    name = session_dirname(summary.session)
+    if summary.up_to_date:
+        click.echo(f"{name}: up to date ({summary.frames_written} frames in {summary.out_dir})")
+        return
+    click.echo(f"{name}: {summary.frames_written} of {summary.frames_total} frames written to "
+               f"{summary.out_dir} in {summary.seconds:.1f} s ({summary.frames_per_s:.0f} frames/s; "
+               f"{summary.scenes} scenes, {summary.scenes_reused} reused)")
+    for reason, count in summary.dropped.items():
+        click.echo(f"  dropped {count:6d}  {reason}")
+    for line in summary.clock_corrections:
+        click.echo(f"  clock offset corrected: {line}")
+    for line in summary.problems:
+        click.echo(f"  warning: {line}")
+
+
+@click.command("build-targets")
+@click.option("--session", "session_spec", required=True, help="4, 2,3,5-8 or all.")
+@click.option("--raw-root", type=click.Path(path_type=Path), default=DEFAULT_RAW_ROOT, show_default=True,
+              help="Directory holding session_NN/ folders of raw logs.")
+@click.option("--out", "out_root", type=click.Path(path_type=Path), default=DEFAULT_TARGETS_ROOT,
+              show_default=True, help="Output root; writes OUT/session_NN/.")
+@click.option("--pipeline", default="uscenes", show_default=True, help="Bundled name or TOML path.")
+@click.option("--set", "overrides", multiple=True, metavar="KEY=VALUE",
+              help="Override a definition value, e.g. --set time.sonar_tolerance_ms=80.")
+@click.option("--workers", type=click.IntRange(min=1), default=min(2, os.cpu_count() or 1),
+              show_default=True, help="Scenes built in parallel.")
+def build_targets_command(session_spec: str, raw_root: Path, out_root: Path, pipeline: str,
+                          overrides: tuple[str, ...], workers: int) -> None:
+    """Build BEV occupancy targets (Zarr v3 shards + Parquet index) for sessions."""
+    from tqdm import tqdm
+
+    cfg = load_pipeline(pipeline, list(overrides))
+    command = " ".join(["uscenes-tools", *sys.argv[1:]])
+    for session in parse_sessions(session_spec):
+        scenes = discover_scenes(raw_root, session)
+        with tqdm(total=len(scenes), unit="scene", desc=session_dirname(session)) as bar:
+            frames = 0
+
+            def progress(scene: str, n: int, bar: tqdm = bar) -> None:
+                nonlocal frames
+                frames += n
+                bar.set_postfix(scene=scene, frames=frames)
+                bar.update(1)
+
+            summary = build_session(session, raw_root, out_root, cfg, workers, progress, command)
+        _print_summary(summary)

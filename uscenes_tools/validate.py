@@ -1,0 +1,350 @@
+"""``validate``: check a built session against its schemas and invariants, listing every violation.
+
+Checks (each failing check reports up to ``MAX_EXAMPLES`` examples and a count):
+
+- completeness: ``_SUCCESS``, ``targets.zarr``, ``frames.parquet`` present and readable;
+- attributes: format name and version, ``schemas/targets.schema.json``;
+- arrays: present, dtypes and shapes consistent with ``num_frames`` and the grid, every shard
+  readable (chunks carry crc32c, so a corrupted shard is caught here);
+- index: ``schemas/frames.schema.json``, written rows == ``num_frames`` == ``_SUCCESS``, rows
+  0..N-1 once each, drop reasons known and present exactly for dropped frames, scene names and
+  stamps equal to the arrays;
+- targets: grid values in {0, 1, 2} (free and occupied disjoint by encoding), observed == free
+  or occupied, visible within the sector, sector equal to the polar definition, index cell
+  fractions equal to the arrays, poses rigid;
+- images: offsets start at 0, increase, end at the byte count; every image decodes
+  (header + 1/8-scale decode) with the size the index gives.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import click
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+import zarr
+
+from .align import DropReason, check_image
+from .config import GridConfig, PolarConfig
+from .errors import FormatError
+from .masks import sector_mask
+from .records import ImageFrame
+from .store import (
+    INDEX_NAME,
+    SUCCESS_NAME,
+    ZARR_NAME,
+    attrs_problems,
+    check_format,
+    index_problems,
+)
+
+log = logging.getLogger(__name__)
+
+MAX_EXAMPLES = 10
+FRACTION_TOLERANCE = 1e-5  # float32 storage of the index fractions
+_ARRAY_DTYPES = {"grid": "uint8", "observed": "bool", "visible": "bool", "sector": "bool",
+                 "rgb_bytes": "uint8", "rgb_offsets": "int64", "stamp_ns": "int64",
+                 "T_world_ref": "float64", "scene_index": "int32", "frame_index": "int32"}
+
+
+@dataclass
+class _Problems:
+    """Violations grouped by check; examples capped so a broken session stays readable."""
+
+    examples: dict[str, list[str]] = field(default_factory=dict)
+    counts: dict[str, int] = field(default_factory=dict)
+
+    def add(self, check: str, message: str) -> None:
+        self.counts[check] = self.counts.get(check, 0) + 1
+        examples = self.examples.setdefault(check, [])
+        if len(examples) < MAX_EXAMPLES:
+            examples.append(message)
+
+    def lines(self) -> list[str]:
+        out = []
+        for check, examples in self.examples.items():
+            out += [f"{check}: {m}" for m in examples]
+            if self.counts[check] > len(examples):
+                out.append(f"{check}: ... and {self.counts[check] - len(examples)} more")
+        return out
+
+
+@dataclass(frozen=True)
+class ValidationReport:
+    session_dir: Path
+    num_frames: int
+    checks: tuple[str, ...]  # checks that ran
+    problems: tuple[str, ...]
+
+    @property
+    def ok(self) -> bool:
+        return not self.problems
+
+
+def validate_session(session_dir: Path) -> ValidationReport:
+    """Run every check on ``session_dir`` (``<out>/session_NN``); never raises for bad data."""
+    session_dir = Path(session_dir)
+    problems = _Problems()
+    checker = _Checker(session_dir, problems)
+    ran = checker.run()
+    return ValidationReport(session_dir, checker.num_frames, tuple(ran), tuple(problems.lines()))
+
+
+class _Checker:
+    def __init__(self, session_dir: Path, problems: _Problems) -> None:
+        self.dir = session_dir
+        self.p = problems
+        self.num_frames = 0
+        self.attrs: dict[str, Any] = {}
+        self.arrays: dict[str, zarr.Array] = {}
+        self.index: pa.Table | None = None
+
+    def run(self) -> list[str]:
+        ran = ["completeness"]
+        marker = self._completeness()
+        root = self._open_root()
+        if root is None:
+            return ran
+        ran.append("attributes")
+        if not self._attributes(root):
+            return ran
+        ran += ["arrays", "index"]
+        arrays_ok = self._arrays(root)
+        index_ok = self._index(marker)
+        if arrays_ok:
+            ran += ["targets", "images", "poses"]
+            self._frames(index_ok)
+        return ran
+
+    # -- structure ------------------------------------------------------------------------
+    def _completeness(self) -> dict[str, Any] | None:
+        path = self.dir / SUCCESS_NAME
+        if not path.is_file():
+            self.p.add("completeness", f"{path} missing: the build did not finish; re-run build-targets")
+            return None
+        try:
+            return json.loads(path.read_text())
+        except (OSError, json.JSONDecodeError) as exc:
+            self.p.add("completeness", f"{path} unreadable: {exc}")
+            return None
+
+    def _open_root(self) -> zarr.Group | None:
+        path = self.dir / ZARR_NAME
+        try:
+            return zarr.open_group(path, mode="r", zarr_format=3)
+        except Exception as exc:  # zarr raises several unrelated types for a bad store
+            self.p.add("completeness", f"{path} is not a readable Zarr v3 group: {exc}")
+            return None
+
+    def _attributes(self, root: zarr.Group) -> bool:
+        self.attrs = dict(root.attrs)
+        try:
+            check_format(self.attrs, self.dir / ZARR_NAME)
+        except FormatError as exc:
+            self.p.add("attributes", str(exc))
+            return False
+        for message in attrs_problems(self.attrs):
+            self.p.add("attributes", message)
+        self.num_frames = int(self.attrs.get("num_frames", 0))
+        return "grid" in self.attrs and "polar" in self.attrs
+
+    def _arrays(self, root: zarr.Group) -> bool:
+        n, (X, Y) = self.num_frames, tuple(self.attrs["grid"]["shape"])
+        shapes = {"grid": (n, X, Y), "observed": (n, X, Y), "visible": (n, X, Y), "sector": (X, Y),
+                  "rgb_offsets": (n + 1,), "stamp_ns": (n,), "T_world_ref": (n, 4, 4),
+                  "scene_index": (n,), "frame_index": (n,)}
+        ok = True
+        for name, dtype in _ARRAY_DTYPES.items():
+            if name not in root:
+                self.p.add("arrays", f"array {name!r} missing")
+                ok = False
+                continue
+            array = self.arrays[name] = root[name]
+            if str(array.dtype) != dtype:
+                self.p.add("arrays", f"{name}: dtype {array.dtype}, expected {dtype}")
+                ok = False
+            if name in shapes and array.shape != shapes[name]:
+                self.p.add("arrays", f"{name}: shape {array.shape}, expected {shapes[name]}")
+                ok = False
+        return ok
+
+    # -- index ----------------------------------------------------------------------------
+    def _index(self, marker: dict[str, Any] | None) -> bool:
+        path = self.dir / INDEX_NAME
+        try:
+            table = pq.read_table(path)
+        except (OSError, pa.ArrowException) as exc:
+            self.p.add("index", f"{path} cannot be read: {exc}")
+            return False
+        schema_problems = index_problems(table)
+        for message in schema_problems:
+            self.p.add("index", message)
+        if schema_problems:
+            return False
+        self.index = table
+        self._index_rows(table, marker)
+        return True
+
+    def _index_rows(self, table: pa.Table, marker: dict[str, Any] | None) -> None:
+        rows = table.column("row").to_numpy()
+        reasons = table.column("drop_reason").to_pylist()
+        written = np.sort(rows[rows >= 0])
+        if written.size != self.num_frames or not np.array_equal(written, np.arange(self.num_frames)):
+            self.p.add("index", f"written rows are not 0..{self.num_frames - 1} once each "
+                                f"({written.size} rows >= 0, {np.unique(written).size} distinct)")
+        if marker is not None and marker.get("num_frames") != self.num_frames:
+            self.p.add("index", f"{SUCCESS_NAME} says {marker.get('num_frames')} frames, attrs {self.num_frames}")
+        known = {r.value for r in DropReason}
+        for k, (row, reason) in enumerate(zip(rows, reasons, strict=True)):
+            if (row >= 0) == (reason is not None):
+                self.p.add("index", f"index row {k}: row {row} with drop_reason {reason!r}")
+            elif reason is not None and reason not in known:
+                self.p.add("index", f"index row {k}: unknown drop_reason {reason!r}")
+        scenes = self.attrs.get("scenes", [])
+        for k, (i, name) in enumerate(zip(table.column("scene_index").to_pylist(),
+                                          table.column("scene").to_pylist(), strict=True)):
+            if not 0 <= i < len(scenes) or scenes[i] != name:
+                self.p.add("index", f"index row {k}: scene {name!r} at scene_index {i}, attrs.scenes {scenes}")
+
+    # -- per frame ------------------------------------------------------------------------
+    def _frames(self, index_ok: bool) -> None:
+        written = self._written_index() if index_ok else None
+        offsets = self._offsets()
+        sector = self._sector()
+        for start, stop in self._blocks():
+            self._block_targets(start, stop, sector, written)
+            self._block_metadata(start, stop, written)
+            if offsets is not None:
+                self._block_images(start, stop, offsets, written)
+
+    def _written_index(self) -> dict[str, np.ndarray] | None:
+        table = self.index
+        rows = table.column("row").to_numpy()
+        order = np.argsort(rows, kind="stable")[np.sort(rows) >= 0]
+        table = table.take(order)
+        if table.num_rows != self.num_frames:
+            return None
+        names = ("stamp_ns", "scene_index", "frame_index", "frac_occupied", "frac_free",
+                 "frac_unknown", "rgb_width", "rgb_height")
+        out = {n: table.column(n).to_numpy(zero_copy_only=False) for n in names}
+        out["rgb_encoding"] = np.array(table.column("rgb_encoding").to_pylist(), dtype=object)
+        return out
+
+    def _blocks(self) -> Iterator[tuple[int, int]]:
+        step = int(self.arrays["grid"].shards[0]) if self.arrays["grid"].shards else 64
+        for start in range(0, self.num_frames, step):
+            yield start, min(start + step, self.num_frames)
+
+    def _read(self, name: str, start: int, stop: int) -> np.ndarray | None:
+        try:
+            return self.arrays[name][start:stop]
+        except Exception as exc:  # the codec pipeline raises ValueError, RuntimeError, ...
+            self.p.add("arrays", f"{name}[{start}:{stop}] cannot be read (corrupted shard?): {exc}")
+            return None
+
+    def _sector(self) -> np.ndarray | None:
+        sector = self._read("sector", 0, self.arrays["sector"].shape[0])
+        grid = GridConfig(**{k: v for k, v in self.attrs["grid"].items() if k != "shape"})
+        expected = sector_mask(grid, PolarConfig(**self.attrs["polar"]))
+        if sector is not None and not np.array_equal(sector, expected):
+            self.p.add("targets", f"sector differs from the polar definition in "
+                                  f"{np.count_nonzero(sector != expected)} cells")
+        return sector
+
+    def _block_targets(self, start: int, stop: int, sector: np.ndarray | None,
+                       written: dict[str, np.ndarray] | None) -> None:
+        grid, observed, visible = (self._read(n, start, stop) for n in ("grid", "observed", "visible"))
+        if grid is None:
+            return
+        bad = ~np.isin(grid, (0, 1, 2))
+        for k in np.flatnonzero(bad.any(axis=(1, 2))):
+            self.p.add("targets", f"frame {start + k}: grid values {np.unique(grid[k][bad[k]])} not in 0/1/2")
+        if observed is not None:
+            for k in np.flatnonzero((observed != (grid != 0)).any(axis=(1, 2))):
+                self.p.add("targets", f"frame {start + k}: observed != free | occupied in "
+                                      f"{np.count_nonzero(observed[k] != (grid[k] != 0))} cells")
+        if visible is not None and sector is not None:
+            for k in np.flatnonzero((visible & ~sector).any(axis=(1, 2))):
+                self.p.add("targets", f"frame {start + k}: visible outside the sector in "
+                                      f"{np.count_nonzero(visible[k] & ~sector)} cells")
+        if written is not None and sector is not None:
+            self._fractions(start, grid, sector, written)
+
+    def _fractions(self, start: int, grid: np.ndarray, sector: np.ndarray, written: dict[str, np.ndarray]) -> None:
+        cells = max(int(sector.sum()), 1)
+        in_sector = grid[:, sector]
+        computed = {"frac_occupied": (in_sector == 2).sum(axis=1) / cells,
+                    "frac_free": (in_sector == 1).sum(axis=1) / cells,
+                    "frac_unknown": (in_sector == 0).sum(axis=1) / cells}
+        for name, values in computed.items():
+            stored = written[name][start:start + len(grid)].astype(np.float64)
+            for k in np.flatnonzero(~(np.abs(stored - values) <= FRACTION_TOLERANCE)):
+                self.p.add("index", f"frame {start + k}: index {name} {stored[k]:.6f}, arrays {values[k]:.6f}")
+
+    def _block_metadata(self, start: int, stop: int, written: dict[str, np.ndarray] | None) -> None:
+        T = self._read("T_world_ref", start, stop)
+        if T is not None:
+            R = T[:, :3, :3]
+            rigid = (np.abs(R @ R.transpose(0, 2, 1) - np.eye(3)).max(axis=(1, 2)) < 1e-6) & \
+                np.all(np.abs(T[:, 3] - [0, 0, 0, 1]) < 1e-12, axis=1) & np.isfinite(T).all(axis=(1, 2))
+            for k in np.flatnonzero(~rigid):
+                self.p.add("poses", f"frame {start + k}: T_world_ref is not a rigid transform")
+        if written is None:
+            return
+        for name in ("stamp_ns", "scene_index", "frame_index"):
+            values = self._read(name, start, stop)
+            if values is None:
+                continue
+            for k in np.flatnonzero(values != written[name][start:stop]):
+                self.p.add("index", f"frame {start + k}: {name} {values[k]} in the arrays, "
+                                    f"{written[name][start + k]} in the index")
+
+    def _offsets(self) -> np.ndarray | None:
+        offsets = self._read("rgb_offsets", 0, self.num_frames + 1)
+        if offsets is None:
+            return None
+        total = self.arrays["rgb_bytes"].shape[0]
+        if offsets[0] != 0 or offsets[-1] != total:
+            self.p.add("images", f"rgb_offsets run {offsets[0]}..{offsets[-1]}, expected 0..{total}")
+            return None
+        empty = np.flatnonzero(np.diff(offsets) <= 0)
+        for k in empty:
+            self.p.add("images", f"frame {k}: rgb_offsets not increasing ({offsets[k]} -> {offsets[k + 1]})")
+        return None if empty.size else offsets
+
+    def _block_images(self, start: int, stop: int, offsets: np.ndarray,
+                      written: dict[str, np.ndarray] | None) -> None:
+        lo, hi = int(offsets[start]), int(offsets[stop])
+        data = self._read("rgb_bytes", lo, hi)
+        if data is None or written is None:
+            return
+        for i in range(start, stop):
+            image = ImageFrame(0, 0, "", str(written["rgb_encoding"][i]),
+                               data[offsets[i] - lo:offsets[i + 1] - lo].tobytes(),
+                               int(written["rgb_width"][i]), int(written["rgb_height"][i]))
+            check = check_image(image)
+            if not check.ok:
+                self.p.add("images", f"frame {i}: image does not decode ({check.problem})")
+            elif (check.width, check.height) != (image.width, image.height):
+                self.p.add("images", f"frame {i}: image is {check.width}x{check.height}, "
+                                     f"index says {image.width}x{image.height}")
+
+
+@click.command("validate")
+@click.argument("session_dir", type=click.Path(path_type=Path))
+def validate_command(session_dir: Path) -> None:
+    """Check a built session (OUT/session_NN) against its schema and invariants."""
+    report = validate_session(session_dir)
+    if report.ok:
+        click.echo(f"OK {session_dir}: {report.num_frames} frames; checks: {', '.join(report.checks)}")
+        return
+    for line in report.problems:
+        click.echo(f"  {line}", err=True)
+    raise click.ClickException(f"{session_dir}: {len(report.problems)} violation(s) listed above")
