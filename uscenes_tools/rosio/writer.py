@@ -49,7 +49,7 @@ log = logging.getLogger(__name__)
 LogFormat = Literal["mcap", "db3", "bag"]
 LIBRARY = f"uscenes-tools/{__version__}"  # fixed: the MCAP header must not vary between runs
 ROSBAG2_VERSION = 9
-MCAP_CHUNK_SIZE = 4 * 1024 * 1024
+MCAP_CHUNK_SIZE = 1024 * 1024  # the mcap library default; small chunks bound reader memory
 
 
 class _Storage(Protocol):

@@ -1,0 +1,202 @@
+"""Damaged and unexpected inputs: a LogReadError naming the file (and topic), or a problem line
+when only one message is bad."""
+
+from __future__ import annotations
+
+import dataclasses
+import struct
+from pathlib import Path
+
+import numpy as np
+import pytest
+from rosbags.rosbag2 import Writer as Bag2Writer
+from rosbags.typesys import Stores, get_typestore
+
+from uscenes_tools.config import PipelineConfig, TopicsConfig
+from uscenes_tools.errors import LogReadError, LogWriteError
+from uscenes_tools.records import SonarScan
+from uscenes_tools.rosio import LogWriter, open_log, read_streams
+
+from .conftest import SHARED_DATA, T0, log_path, make_rig_log, write_rig_log
+
+CFG = PipelineConfig()
+
+
+def _read_all(path: Path) -> None:
+    read_streams(path, CFG)
+
+
+def _big_log(tmp_path: Path, fmt: str) -> Path:
+    """A log of several MCAP chunks / bag chunks (clouds of 20k points)."""
+    rig = make_rig_log(12)
+    rng = np.random.default_rng(3)
+    rig.scans = [dataclasses.replace(s, points=rng.normal(size=(20000, 3)).astype(np.float32),
+                                     intensity=None) for s in rig.scans]
+    return write_rig_log(log_path(tmp_path, fmt), fmt, rig)
+
+
+@pytest.mark.parametrize("fraction", [0.1, 0.5, 0.97])
+def test_truncated_mcap(tmp_path: Path, fraction: float) -> None:
+    path = _big_log(tmp_path, "mcap")
+    data = path.read_bytes()
+    path.write_bytes(data[: int(len(data) * fraction)])
+    with pytest.raises(LogReadError, match=str(path)):
+        _read_all(path)
+
+
+def test_corrupted_mcap_chunk_names_file_and_last_good_message(tmp_path: Path) -> None:
+    path = _big_log(tmp_path, "mcap")
+    data = bytearray(path.read_bytes())
+    middle = len(data) // 2
+    data[middle:middle + 64] = bytes(b ^ 0xFF for b in data[middle:middle + 64])
+    path.write_bytes(bytes(data))
+    with pytest.raises(LogReadError, match=str(path)) as info:
+        _read_all(path)
+    assert "after /" in str(info.value) and "at log time" in str(info.value)
+
+
+@pytest.mark.parametrize("fmt", ["bag", "db3"])
+def test_truncated_bag_and_db3(tmp_path: Path, fmt: str) -> None:
+    path = _big_log(tmp_path, fmt)
+    target = path if fmt == "bag" else path / f"{path.name}.db3"
+    data = target.read_bytes()
+    target.write_bytes(data[: len(data) // 2])
+    with pytest.raises(LogReadError, match=str(path)):
+        _read_all(path)
+
+
+@pytest.mark.parametrize("name", ["junk.mcap", "junk.bag", "junk.sonar"])
+def test_garbage_file_with_a_log_suffix(tmp_path: Path, name: str) -> None:
+    path = tmp_path / name
+    path.write_bytes(b"this is not a log" * 50)
+    with pytest.raises(LogReadError, match=str(path)):
+        _read_all(path)
+
+
+def test_garbage_db3(tmp_path: Path) -> None:
+    path = write_rig_log(tmp_path / "bag", "db3", make_rig_log(1))
+    (path / "bag.db3").write_bytes(b"SQLite format 3\x00" + bytes(2000))
+    with pytest.raises(LogReadError, match=str(path)):
+        _read_all(path)
+
+
+@pytest.mark.parametrize("name", ["log.txt", "log", "log.db3"])
+def test_unknown_or_missing_path(tmp_path: Path, name: str) -> None:
+    path = tmp_path / name
+    if name == "log.txt":
+        path.write_text("hello")
+    with pytest.raises(LogReadError, match=str(path)):
+        open_log(path)
+
+
+def test_directory_without_metadata(tmp_path: Path) -> None:
+    with pytest.raises(LogReadError, match="without metadata.yaml"):
+        open_log(tmp_path)
+
+
+def test_missing_required_topic_names_file_topic_and_present_topics(tmp_path: Path) -> None:
+    path = write_rig_log(tmp_path / "x.mcap", "mcap", make_rig_log(2))
+    cfg = dataclasses.replace(CFG, topics=TopicsConfig(sonar="/sonar/points"))
+    with pytest.raises(LogReadError) as info:
+        read_streams(path, cfg)
+    message = str(info.value)
+    assert str(path) in message and "/sonar/points" in message
+    assert "/sonar_node/point_cloud (sensor_msgs/msg/PointCloud2)" in message
+
+
+def test_wrong_message_type_names_topic_found_and_expected(tmp_path: Path) -> None:
+    path = write_rig_log(tmp_path / "x.bag", "bag", make_rig_log(2))
+    cfg = dataclasses.replace(CFG, topics=TopicsConfig(image_type="sensor_msgs/msg/Image"))
+    with pytest.raises(LogReadError, match=r"x\.bag: topic /camera/image_raw/compressed \(image\) "
+                       r"has message type sensor_msgs/msg/CompressedImage, expected "
+                       r"sensor_msgs/msg/Image"):
+        read_streams(path, cfg)
+
+
+@pytest.mark.parametrize("fmt", ["mcap", "db3"])
+def test_nan_only_and_empty_clouds_are_kept_with_zero_points(tmp_path: Path, fmt: str) -> None:
+    rig = make_rig_log(3)
+    nan_grid = np.full((2, 4, 3), np.nan, dtype=np.float32)
+    path = log_path(tmp_path, fmt)
+    with LogWriter(path, fmt) as writer:  # type: ignore[arg-type]
+        writer.write_image(CFG.topics.image, rig.images[0], T0)
+        writer.write_scan(CFG.topics.sonar, rig.scans[0], T0)
+        writer.write_scan(CFG.topics.sonar, dataclasses.replace(
+            rig.scans[1], points=np.empty((0, 3), np.float32), intensity=None), T0 + 1)
+        writer.write_scan(CFG.topics.sonar, dataclasses.replace(
+            rig.scans[2], points=np.empty((0, 3), np.float32), intensity=None), T0 + 2,
+            organized_points=nan_grid)
+    streams = read_streams(path, CFG)
+    assert [s.num_points for s in streams.scans] == [50, 0, 0]
+    assert streams.scans[2].beams_total == 8
+    assert f"2 scans on {CFG.topics.sonar} with no finite points" in streams.problems
+
+
+def _hand_written_db3(path: Path, cloud_data: np.ndarray, width: int,
+                      garbage: bytes | None = None) -> Path:
+    """A db3 from rosbags' own writer: one image, a cloud claiming ``width`` points."""
+    store = get_typestore(Stores.ROS2_HUMBLE)
+    T = store.types
+    header = T["std_msgs/msg/Header"](stamp=T["builtin_interfaces/msg/Time"](sec=9, nanosec=1),
+                                      frame_id="sonar_link")
+    fields = [T["sensor_msgs/msg/PointField"](name=n, offset=4 * i, datatype=7, count=1)
+              for i, n in enumerate("xyz")]
+    cloud = T["sensor_msgs/msg/PointCloud2"](
+        header=header, height=1, width=width, fields=fields, is_bigendian=False, point_step=12,
+        row_step=12 * width, data=cloud_data, is_dense=True)
+    image = T["sensor_msgs/msg/CompressedImage"](header=header, format="jpeg",
+                                                 data=np.zeros(4, np.uint8))
+    with Bag2Writer(path, version=9) as bag:
+        img = bag.add_connection(CFG.topics.image, "sensor_msgs/msg/CompressedImage",
+                                 typestore=store)
+        bag.write(img, 1, store.serialize_cdr(image, "sensor_msgs/msg/CompressedImage"))
+        pc = bag.add_connection(CFG.topics.sonar, "sensor_msgs/msg/PointCloud2", typestore=store)
+        bag.write(pc, 2, store.serialize_cdr(cloud, "sensor_msgs/msg/PointCloud2"))
+        if garbage is not None:
+            bag.write(pc, 3, garbage)
+    return path
+
+
+def test_cloud_with_wrong_data_length_is_kept_empty_and_reported(tmp_path: Path) -> None:
+    path = _hand_written_db3(tmp_path / "bad", np.zeros(100, np.uint8), width=10)
+    streams = read_streams(path, CFG)
+    (scan,) = streams.scans
+    assert scan.num_points == 0 and scan.stamp_ns == 9_000_000_001
+    (problem,) = [p for p in streams.problems if "kept as a scan with 0 points" in p]
+    assert CFG.topics.sonar in problem and "9.000000001" in problem
+    assert "100 bytes, expected height 1 * row_step 120" in problem
+
+
+def test_undecodable_message_is_skipped_and_reported(tmp_path: Path) -> None:
+    good = np.zeros(24, np.uint8)
+    path = _hand_written_db3(tmp_path / "bad", good, width=2, garbage=b"\x00\x01\x00\x00\xff")
+    streams = read_streams(path, CFG)
+    assert [s.num_points for s in streams.scans] == [2]
+    assert any("skipped a message on /sonar_node/point_cloud at log time 0.000000003" in p
+               for p in streams.problems)
+
+
+def test_truncated_sonar_file(tmp_path: Path) -> None:
+    data = (SHARED_DATA / "ship_short.sonar").read_bytes()
+    path = tmp_path / "cut.sonar"
+    path.write_bytes(data[: len(data) // 2])
+    with pytest.raises(LogReadError, match=r"cut\.sonar: broken Range Image Protocol packet"):
+        read_streams(path, CFG)
+
+
+def test_sonar_packet_with_bad_crc_is_skipped(tmp_path: Path) -> None:
+    data = bytearray((SHARED_DATA / "ship_short.sonar").read_bytes())
+    (length,) = struct.unpack_from("<I", data, 4)
+    data[length - 1] ^= 0xFF  # the CRC of the first packet (a RangeImage)
+    path = tmp_path / "crc.sonar"
+    path.write_bytes(bytes(data))
+    streams = read_streams(path, CFG)
+    assert len(streams.scans) == 5
+    assert any("skipped a damaged packet at byte 0" in p and "CRC" in p for p in streams.problems)
+
+
+def test_scan_written_as_organized_needs_matching_shape(tmp_path: Path) -> None:
+    scan = SonarScan(T0, T0, "sonar_link", np.zeros((5, 3), np.float32))
+    with pytest.raises(LogWriteError, match=r"organized_shape \(2, 3\) needs 6 points"), \
+            LogWriter(tmp_path / "x.mcap", "mcap") as writer:
+        writer.write_scan("/s", scan, T0, organized_shape=(2, 3))
