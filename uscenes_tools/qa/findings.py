@@ -22,6 +22,8 @@ VERDICTS = ("pass", "info", "warn", "fail")  # in increasing severity
 # Grid cell states of the targets (contract of the "uscenes-targets" format).
 UNKNOWN, FREE, OCCUPIED = 0, 1, 2
 
+MS_PER_NS = 1e-6
+
 # Quantiles reported for every distribution.
 QUANTILES = (0.0, 0.05, 0.5, 0.95, 1.0)
 

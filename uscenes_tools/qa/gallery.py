@@ -81,20 +81,24 @@ def band_edges(bands_m: Sequence[float]) -> list[tuple[str, float, float]]:
     return [(names[k], float(bands_m[k]), float(bands_m[k + 1])) for k in range(len(bands_m) - 1)]
 
 
-def render_frame(image_rgb: np.ndarray, projection: Projection | None, target: np.ndarray,
+def render_frame(image_rgb: np.ndarray, projection: Projection | None, target: np.ndarray | None,
                  visible: np.ndarray, sector: np.ndarray, grid: GridConfig,
                  bands_m: Sequence[float], title: str, max_range_m: float) -> bytes:
     """The gallery PNG of one frame.
 
-    ``image_rgb`` (H, W, 3) uint8; ``target`` (X, Y) uint8 three-state; ``visible`` and
-    ``sector`` (X, Y) bool; ``projection`` None when the points could not be recomputed.
+    ``image_rgb`` (H, W, 3) uint8; ``target`` (X, Y) uint8 three-state, None for a dropped
+    frame (drawn all unknown); ``visible`` and ``sector`` (X, Y) bool; ``projection`` None
+    when the points could not be recomputed.
     """
     height, width = image_rgb.shape[:2]
     image_width_in = 5.2 * width / max(height, 1) * 0.75
     fig = figures.new_figure(image_width_in + 5.6, 5.0)
     left, right = fig.subplots(1, 2, width_ratios=[image_width_in, 5.0])
     _draw_camera(left, image_rgb, projection, max_range_m, fig)
-    _draw_target(right, target, visible, sector, grid, bands_m)
+    _draw_target(right, np.zeros(sector.shape, np.uint8) if target is None else target, visible,
+                 sector, grid, bands_m)
+    if target is None:
+        right.set_title("no target (frame dropped)", fontsize=10)
     fig.suptitle(title, fontsize=11)
     return figures.to_png(fig)
 

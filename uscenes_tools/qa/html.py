@@ -115,3 +115,25 @@ def fmt_pct(fraction: float) -> str:
     if fraction != fraction:
         return "–"
     return f"{100 * fraction:.1f} %"
+
+
+def fmt_s(ns: float) -> str:
+    """Nanoseconds -> ``'1.234 s'``."""
+    if ns != ns:
+        return "–"
+    return f"{ns * 1e-9:.3f} s"
+
+
+def fmt_num(value: float, digits: int = 0) -> str:
+    if value != value:
+        return "–"
+    return f"{value:,.{digits}f}"
+
+
+def link(anchor: str, text: str) -> str:
+    return f'<a href="#{esc(anchor)}">{esc(text)}</a>'
+
+
+def bullet_list(items: Iterable[str]) -> str:
+    """A list of already-escaped HTML items."""
+    return "<ul>" + "".join(f"<li>{item}</li>" for item in items) + "</ul>"

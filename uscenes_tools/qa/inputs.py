@@ -1,0 +1,140 @@
+"""What QA reads from the raw logs: per-topic header stamps and log times, one scene at a time.
+
+QA reads every message's header stamp itself (``open_log(...).messages()``) instead of using
+the pipeline's ``LogStreams``, which are sorted and de-duplicated: QA must see the log as it
+is (arrival order, repeated stamps) to count what the pipeline had to repair. The logs are
+found through the build's provenance (``attrs.provenance.inputs``), so QA reads exactly the
+files the targets were built from, and checks that they did not change since.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import logging
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ..errors import FormatError, LogReadError
+from ..rosio import open_log
+from .findings import FileInputs, topic_timing
+
+log = logging.getLogger(__name__)
+
+HASH_BLOCK = 8 * 1024 * 1024
+
+
+@dataclass(frozen=True)
+class TopicSamples:
+    """Header stamps and log times of one topic's messages, in log (arrival) order."""
+
+    topic: str
+    msgtype: str
+    stamps_ns: np.ndarray  # (N,) int64 header stamps (log time for messages without one)
+    log_times_ns: np.ndarray  # (N,) int64
+
+
+@dataclass(frozen=True)
+class SceneLog:
+    """One raw log of the session, as the build's provenance records it."""
+
+    scene: str
+    path: Path
+    size: int  # bytes at build time
+    sha256: str  # of the file at build time ("" for a rosbag2 directory's combined digest)
+
+
+def message_stamp_ns(msg: Any, log_time_ns: int) -> int:
+    """Header stamp of a ROS message (the first transform's for TFMessage), else the log time."""
+    header = getattr(msg, "header", None)
+    if header is None:
+        transforms = getattr(msg, "transforms", None)
+        header = getattr(transforms[0], "header", None) if transforms else None
+    stamp = getattr(header, "stamp", None)
+    if stamp is None:
+        return int(log_time_ns)
+    if hasattr(stamp, "nanosec"):
+        return int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec)
+    return int(stamp.seconds) * 1_000_000_000 + int(stamp.nanos)  # protobuf (native .sonar)
+
+
+def read_topic_samples(path: Path) -> tuple[dict[str, TopicSamples], list[str]]:
+    """Every topic's stamps and log times, and the reader's problems (skipped messages)."""
+    stamps: dict[str, list[int]] = {}
+    log_times: dict[str, list[int]] = {}
+    types: dict[str, str] = {}
+    with open_log(path) as source:
+        for name, info in source.topics().items():
+            types[name] = info.msgtype
+            stamps[name], log_times[name] = [], []
+        for m in source.messages():
+            stamps[m.topic].append(message_stamp_ns(m.msg, m.log_time_ns))
+            log_times[m.topic].append(m.log_time_ns)
+        problems = list(source.problems)
+    samples = {name: TopicSamples(name, types[name], np.asarray(stamps[name], dtype=np.int64),
+                                  np.asarray(log_times[name], dtype=np.int64)) for name in types}
+    return samples, problems
+
+
+def file_inputs(scene_log: SceneLog, samples: dict[str, TopicSamples], problems: list[str],
+                gap_factor: float) -> FileInputs:
+    """Timing of every topic of one log (``FileInputs``)."""
+    topics = tuple(topic_timing(s.topic, s.msgtype, s.stamps_ns, gap_factor)
+                   for s in sorted(samples.values(), key=lambda s: s.topic))
+    return FileInputs(scene_log.scene, str(scene_log.path), _size(scene_log.path), topics,
+                      tuple(problems))
+
+
+def _size(path: Path) -> int:
+    if path.is_dir():
+        return sum(p.stat().st_size for p in path.rglob("*") if p.is_file())
+    return path.stat().st_size
+
+
+def scene_logs(attrs: dict[str, Any], raw_session_dir: Path | None) -> list[SceneLog]:
+    """The logs of ``attrs["scenes"]``, from the provenance; ``raw_session_dir`` relocates them.
+
+    Raises ``FormatError`` when a scene has no input in the provenance, and ``LogReadError``
+    when its log is not where the provenance (or ``raw_session_dir``) says.
+    """
+    inputs = attrs["provenance"]["inputs"]
+    by_stem = {_scene_name(Path(item["path"])): item for item in inputs}
+    logs = []
+    for scene in attrs["scenes"]:
+        item = by_stem.get(scene)
+        if item is None:
+            raise FormatError(f"targets provenance lists no input for scene {scene!r} "
+                              f"(inputs: {', '.join(sorted(by_stem)) or 'none'})")
+        recorded = Path(item["path"])
+        path = raw_session_dir / recorded.name if raw_session_dir is not None else recorded
+        if not path.exists():
+            raise LogReadError(f"raw log of scene {scene!r} not found at {path}; pass --raw-root "
+                               "with the directory that holds session_NN/ of the raw logs")
+        logs.append(SceneLog(scene, path, int(item["size"]), str(item["sha256"])))
+    return logs
+
+
+def _scene_name(path: Path) -> str:
+    """Scene name of a log: the file stem (``scene_000.mcap``) or a rosbag2 directory's name."""
+    if path.name in ("metadata.yaml",) or path.suffix == ".db3":
+        return path.parent.name
+    return path.stem if path.suffix in (".mcap", ".bag", ".sonar") else path.name
+
+
+def changed_since_build(scene_log: SceneLog) -> str:
+    """A problem line when the log's size or sha256 differs from the build's, else ``""``."""
+    path = scene_log.path
+    if path.is_dir():
+        return ""  # a rosbag2 directory: its digest convention belongs to the build
+    size = path.stat().st_size
+    if size != scene_log.size:
+        return f"{path}: {size} bytes now, {scene_log.size} when the targets were built"
+    digest = hashlib.sha256()
+    with path.open("rb") as f:
+        while block := f.read(HASH_BLOCK):
+            digest.update(block)
+    if scene_log.sha256 and digest.hexdigest() != scene_log.sha256:
+        return f"{path}: sha256 differs from the one recorded when the targets were built"
+    return ""
