@@ -1,0 +1,67 @@
+"""Checkpoints: ``RUN/best.pt`` (selected on validation Visible IoU) and ``RUN/last.pt`` (resume).
+
+Every checkpoint carries ``model_args`` (the model config, the shard's grid and polar spec and
+the input size: enough to rebuild the network without the shards) and the full experiment
+``config``, as nanoGPT does. ``last.pt`` adds optimizer, scheduler and loop state.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from uscenes_tools.config import GridConfig, PolarConfig
+from uscenes_tools.errors import FormatError
+
+from .config import ExperimentConfig, ModelConfig
+from .model.aquabev import BevModel, build_model
+
+FORMAT = "aquabev-checkpoint"
+VERSION = 1
+
+
+def model_args(cfg: ExperimentConfig, grid: GridConfig, polar: PolarConfig) -> dict[str, Any]:
+    return {"model": dataclasses.asdict(cfg.model), "grid": dataclasses.asdict(grid),
+            "polar": dataclasses.asdict(polar), "image_size": list(cfg.data.image_size)}
+
+
+def save_checkpoint(path: Path, model: BevModel, cfg: ExperimentConfig, **extra: Any) -> None:
+    """Write atomically (temp file + rename): a killed run never leaves a truncated file."""
+    payload = {"format": FORMAT, "version": VERSION,
+               "model_args": model_args(cfg, model.grid_spec, model.polar_spec),
+               "config": cfg.to_dict(), "model": model.state_dict(), **extra}
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    torch.save(payload, tmp)
+    tmp.replace(path)
+
+
+def read_checkpoint(path: Path, device: str | torch.device = "cpu") -> dict[str, Any]:
+    path = Path(path)
+    if not path.is_file():
+        raise FormatError(f"{path}: checkpoint not found")
+    try:
+        payload = torch.load(path, map_location=device, weights_only=True)
+    except Exception as exc:  # torch raises many types for a bad file
+        raise FormatError(f"{path}: not a readable torch checkpoint ({exc})") from exc
+    if not isinstance(payload, dict) or payload.get("format") != FORMAT:
+        raise FormatError(f"{path}: not an {FORMAT} file")
+    if payload.get("version") != VERSION:
+        raise FormatError(f"{path}: checkpoint version {payload.get('version')!r}, this code reads {VERSION}")
+    return payload
+
+
+def load_model(path: Path, device: str | torch.device = "cpu") -> tuple[BevModel, ExperimentConfig, dict[str, Any]]:
+    """Rebuild the network of a checkpoint and load its weights (eval mode, on ``device``)."""
+    payload = read_checkpoint(path, device)
+    args = payload["model_args"]
+    model_cfg = ModelConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in args["model"].items()})
+    # The encoder's weights come from the checkpoint: never fetch pretrained ones again.
+    model_cfg = dataclasses.replace(model_cfg, pretrained="none")
+    model = build_model(model_cfg, GridConfig(**args["grid"]), PolarConfig(**args["polar"]),
+                        tuple(args["image_size"]))
+    model.load_state_dict(payload["model"])
+    cfg = ExperimentConfig.from_dict(payload["config"])
+    return model.to(device).eval(), cfg, payload

@@ -1,0 +1,157 @@
+"""``aquabev`` command line: train, eval, predict, benchmark.
+
+A thin shell: each command parses options, calls one function and reports. torch and timm are
+imported inside the commands, so ``--help`` is instant.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import sys
+from pathlib import Path
+
+import click
+
+from uscenes_tools.errors import UScenesError
+from uscenes_tools.sessions import parse_sessions
+
+from . import __version__
+
+OVERRIDE_HELP = "Override a config value, e.g. --set train.epochs=5 (repeatable)."
+
+
+def _load(config: str, overrides: tuple[str, ...], seed: int | None, pretrained: str | None):
+    from .config import load_config
+
+    extra = list(overrides)
+    if seed is not None:
+        extra.append(f"train.seed={seed}")
+    if pretrained is not None:
+        extra.append(f"model.pretrained={json.dumps(pretrained)}")
+    return load_config(config, extra)
+
+
+@click.group(context_settings={"help_option_names": ["-h", "--help"]})
+@click.version_option(__version__, prog_name="aquabev")
+@click.option("-v", "--verbose", count=True, help="More log output (-v info, -vv debug).")
+def cli(verbose: int) -> None:
+    """AquaBEV: monocular underwater BEV occupancy, trained on uscenes-tools shards."""
+    level = logging.WARNING - 10 * min(verbose, 2)
+    logging.basicConfig(level=level, format="%(levelname)s %(name)s: %(message)s")
+
+
+@cli.command("train")
+@click.option("--shards", type=click.Path(path_type=Path, file_okay=False), required=True,
+              help="Directory holding session_NN/ (output of uscenes-tools build-targets).")
+@click.option("--config", "config", default="paper", show_default=True,
+              help="Bundled config (paper, tiny, prior, cartesian, polar, polar_survival, "
+                   "polar_metric_angular, polar_full_context, aquabev) or a TOML path.")
+@click.option("--out", type=click.Path(path_type=Path, file_okay=False), required=True, help="Run directory.")
+@click.option("--seed", type=int, default=None, help="Random seed (default: the config's).")
+@click.option("--device", default=None, help="cpu, cuda, cuda:1 ... (default: cuda if available).")
+@click.option("--pretrained", default=None, help="Encoder weights: none, hub, or a local checkpoint file.")
+@click.option("--resume", is_flag=True, help="Continue the run in --out from its last.pt.")
+@click.option("--set", "overrides", multiple=True, help=OVERRIDE_HELP)
+@click.option("--no-progress", is_flag=True, help="No progress bar.")
+def train_command(shards: Path, config: str, out: Path, seed: int | None, device: str | None,
+                  pretrained: str | None, resume: bool, overrides: tuple[str, ...], no_progress: bool) -> None:
+    """Train a model on the training sessions; selects best.pt on validation Visible IoU.
+
+    Multi-GPU: torchrun --nproc_per_node N -m aquabev.cli train ...
+    """
+    from .train import train
+
+    cfg = _load(config, overrides, seed, pretrained)
+    best = train(cfg, shards, out, device=device, resume=resume, progress=not no_progress)
+    click.echo(f"best checkpoint: {best}")
+
+
+@cli.command("eval")
+@click.option("--checkpoint", type=click.Path(path_type=Path, dir_okay=False), required=True)
+@click.option("--shards", type=click.Path(path_type=Path, file_okay=False), required=True)
+@click.option("--session", "session_spec", default=None,
+              help="Sessions to evaluate, e.g. 4 or 2,3 or all (default: the config's test sessions).")
+@click.option("--out", type=click.Path(path_type=Path, file_okay=False), required=True)
+@click.option("--device", default=None, help="cpu, cuda, ... (default: cuda if available).")
+@click.option("--batch-size", type=int, default=None, help="Default: the config's eval_batch_size.")
+@click.option("--workers", type=int, default=2, show_default=True, help="Loader worker processes.")
+@click.option("--figure-frames", type=int, default=6, show_default=True, help="Frames in qualitative.png.")
+def eval_command(checkpoint: Path, shards: Path, session_spec: str | None, out: Path, device: str | None,
+                 batch_size: int | None, workers: int, figure_frames: int) -> None:
+    """Evaluate a checkpoint: metrics.json, frames.parquet, table.md/.tex, qualitative.png."""
+    from .evaluate import evaluate
+
+    sessions = parse_sessions(session_spec) if session_spec else None
+    report = evaluate(checkpoint, shards, sessions, out, device, batch_size, workers, figure_frames)
+    m = report["metrics"]
+    click.echo(f"{report['label']} on session(s) {report['sessions']}, {m['frames']} frames:")
+    for key in ("visible_iou", "observed_iou", "near_iou", "mid_iou", "far_iou", "range_macro", "bf1"):
+        click.echo(f"  {key:13s} {100 * m[key]:6.2f}")
+    click.echo(f"  {'chamfer_m':13s} {m['chamfer_m']:6.3f}")
+    click.echo(f"written to {out}")
+
+
+@cli.command("predict")
+@click.option("--checkpoint", type=click.Path(path_type=Path, dir_okay=False), required=True)
+@click.argument("images", nargs=-1, required=True, type=click.Path(path_type=Path, dir_okay=False))
+@click.option("--out", type=click.Path(path_type=Path, file_okay=False), default=Path("predictions"),
+              show_default=True)
+@click.option("--device", default=None, help="cpu, cuda, ... (default: cuda if available).")
+def predict_command(checkpoint: Path, images: tuple[Path, ...], out: Path, device: str | None) -> None:
+    """BEV occupancy of IMAGE... as <stem>_bev.png and <stem>_bev.npz."""
+    from .predict import predict_images
+
+    for path in predict_images(checkpoint, list(images), out, device):
+        click.echo(str(path))
+
+
+@cli.command("benchmark")
+@click.option("--shards", type=click.Path(path_type=Path, file_okay=False), required=True)
+@click.option("--configs", default="cartesian,polar,polar_survival,polar_metric_angular,polar_full_context,aquabev",
+              show_default=True, help="Comma-separated configs, one table row each.")
+@click.option("--encoders", default=None,
+              help="Encoder study instead: comma-separated encoders (e.g. resnet50,convnext_tiny,dinov2_small) "
+                   "on top of the first of --configs.")
+@click.option("--seeds", default="0,1,2", show_default=True, help="Comma-separated seeds.")
+@click.option("--session", "session_spec", default=None, help="Test sessions (default: the config's).")
+@click.option("--out", type=click.Path(path_type=Path, file_okay=False), required=True)
+@click.option("--device", default=None)
+@click.option("--set", "overrides", multiple=True, help=OVERRIDE_HELP + " Applies to every entry.")
+@click.option("--no-progress", is_flag=True)
+def benchmark_command(shards: Path, configs: str, encoders: str | None, seeds: str, session_spec: str | None,
+                      out: Path, device: str | None, overrides: tuple[str, ...], no_progress: bool) -> None:
+    """Train and evaluate variants x seeds; table of mean ± sample std (Tables 1-3 in form)."""
+    from .benchmark import benchmark, config_entries, encoder_entries
+
+    names = [c.strip() for c in configs.split(",") if c.strip()]
+    seed_list = [int(s) for s in seeds.split(",") if s.strip()]
+    if encoders:
+        entries = encoder_entries(names[0], [e.strip() for e in encoders.split(",") if e.strip()], overrides)
+    else:
+        entries = config_entries(names, overrides)
+    sessions = parse_sessions(session_spec) if session_spec else None
+    table = benchmark(shards, entries, seed_list, out, device, sessions,
+                      "encoders" if encoders else "metrics", not no_progress)
+    click.echo(table.read_text())
+
+
+def main(argv: list[str] | None = None) -> None:
+    """Entry point: errors of ours become one readable line and exit status 2."""
+    try:
+        cli.main(args=argv, prog_name="aquabev", standalone_mode=False)
+    except click.exceptions.Abort:
+        click.echo("Aborted.", err=True)
+        sys.exit(130)
+    except click.ClickException as exc:
+        exc.show()
+        sys.exit(exc.exit_code)
+    except UScenesError as exc:
+        click.secho(f"error: {exc}", fg="red", err=True)
+        sys.exit(2)
+    except click.exceptions.Exit as exc:
+        sys.exit(exc.exit_code)
+
+
+if __name__ == "__main__":
+    main()

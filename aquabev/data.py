@@ -1,0 +1,282 @@
+"""Training and evaluation data from ``build-targets`` shards.
+
+``ShardDataset`` serves frames of one or more sessions (``<root>/session_NN``) as samples:
+
+    image     (3, H, W) uint8   RGB, resized to the config's input size (normalised in the model)
+    occupied  (X, Y)    bool    target: occupied cells (everything else is free or unknown)
+    observed  (X, Y)    bool    observation mask M (occupied or observed free)
+    visible   (X, Y)    bool    camera-visible mask V
+    session, row        int64   identity of the frame (row of the session's store)
+
+It opens the stores itself in every process (``TargetsReader`` is never pickled into loader
+workers) and fetches a batch with one ``read_block`` per run of consecutive rows: batches from
+``BlockShuffleSampler`` consist of runs of consecutive frames, so reads are fast.
+
+Augmentation: the BEV flip (``flip_prob``) mirrors the image horizontally together with the
+lateral BEV axis (grid index j -> Y - 1 - j) of target and masks; it needs a grid symmetric
+about y = 0. MixUp is batch-level (``mixup``), applied in the training loop.
+"""
+
+from __future__ import annotations
+
+import itertools
+import logging
+import math
+import os
+from collections.abc import Iterator, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+from torch.utils.data import Dataset, Sampler
+
+from uscenes_tools.config import GridConfig, PolarConfig
+from uscenes_tools.errors import ConfigError, FormatError
+from uscenes_tools.sessions import session_dirname
+from uscenes_tools.store import CODES, TargetsBlock, TargetsReader, decode_image
+
+log = logging.getLogger(__name__)
+
+OCCUPIED = CODES["occupied"]
+_REDUCED_FLAGS = ((8, cv2.IMREAD_REDUCED_COLOR_8), (4, cv2.IMREAD_REDUCED_COLOR_4),
+                  (2, cv2.IMREAD_REDUCED_COLOR_2))
+
+
+def decode_resized(data: bytes, encoding: str, width: int, height: int, size: tuple[int, int]) -> np.ndarray:
+    """Image bytes -> ``(H, W, 3)`` uint8 RGB at ``size = (H, W)``.
+
+    JPEG (and PNG) are decoded at the largest power-of-two reduction that still covers the
+    output size (libjpeg's DCT scaling makes that several times cheaper than a full decode),
+    then area-resized. Aspect ratio is not preserved: the model learns from what it is given.
+    """
+    out_h, out_w = size
+    if encoding in ("jpeg", "png"):
+        flag = next((f for k, f in _REDUCED_FLAGS if width >= k * out_w and height >= k * out_h),
+                    cv2.IMREAD_COLOR)
+        bgr = cv2.imdecode(np.frombuffer(data, np.uint8), flag)
+        if bgr is None:
+            raise FormatError(f"{encoding} image of {len(data)} bytes does not decode")
+        rgb = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+    else:
+        rgb = decode_image(data, encoding, width, height)
+    if rgb.shape[:2] != (out_h, out_w):
+        rgb = cv2.resize(rgb, (out_w, out_h), interpolation=cv2.INTER_AREA)
+    return rgb
+
+
+def check_flip_symmetric(grid: GridConfig) -> None:
+    """The BEV flip maps y -> -y by reversing the j axis: only exact when the grid is
+    symmetric about y = 0."""
+    if not math.isclose(grid.y_min, -grid.y_max, abs_tol=1e-9):
+        raise ConfigError(f"data.flip_prob > 0 needs a grid symmetric about y = 0; got y in "
+                          f"[{grid.y_min}, {grid.y_max}): set data.flip_prob = 0")
+
+
+@dataclass(frozen=True)
+class SessionInfo:
+    session: int
+    path: Path
+    num_frames: int
+
+
+class ShardDataset(Dataset):
+    """Frames of ``sessions`` under ``root`` (see the module docstring for the sample)."""
+
+    def __init__(self, root: Path, sessions: Sequence[int], image_size: tuple[int, int],
+                 flip_prob: float = 0.0) -> None:
+        self.root = Path(root)
+        self.image_size = tuple(image_size)
+        self.flip_prob = flip_prob
+        readers = [self._open(s) for s in sessions]
+        self.sessions = [SessionInfo(r.session, r.path, len(r)) for r in readers]
+        self.grid, self.polar, self.sector = _common_geometry(readers)
+        if flip_prob > 0:
+            check_flip_symmetric(self.grid)
+        self.offsets = np.cumsum([0, *(s.num_frames for s in self.sessions)])
+        self._readers: dict[int, TargetsReader] = {k: r for k, r in enumerate(readers)}
+        self._pid = os.getpid()
+
+    def _open(self, session: int) -> TargetsReader:
+        path = self.root / session_dirname(session)
+        if not path.is_dir():
+            raise FormatError(f"{path}: session {session} has no targets; build them with "
+                              f"`uscenes-tools build-targets --session {session} --out {self.root}`")
+        reader = TargetsReader(path)
+        if reader.session != session:
+            raise FormatError(f"{path}: store says session {reader.session}, expected {session}")
+        return reader
+
+    def __getstate__(self) -> dict:
+        # Readers hold zarr handles and caches: every worker opens its own.
+        return {**self.__dict__, "_readers": {}}
+
+    def reader(self, k: int) -> TargetsReader:
+        """The store of the k-th session, opened once per process."""
+        if self._pid != os.getpid():
+            self._readers, self._pid = {}, os.getpid()
+        if k not in self._readers:
+            self._readers[k] = TargetsReader(self.sessions[k].path)
+        return self._readers[k]
+
+    def __len__(self) -> int:
+        return int(self.offsets[-1])
+
+    def locate(self, index: int) -> tuple[int, int]:
+        """Dataset index -> (session position k, row in that session's store)."""
+        if not 0 <= index < len(self):
+            raise IndexError(f"index {index} out of range [0, {len(self)})")
+        k = int(np.searchsorted(self.offsets, index, side="right") - 1)
+        return k, int(index - self.offsets[k])
+
+    def __getitem__(self, index: int) -> dict[str, torch.Tensor]:
+        return self.__getitems__([index])[0]
+
+    def __getitems__(self, indices: Sequence[int]) -> list[dict[str, torch.Tensor]]:
+        """A batch: one ``read_block`` per run of consecutive rows, samples in input order."""
+        samples: dict[int, dict[str, torch.Tensor]] = {}
+        for k, start, stop in _runs([self.locate(int(i)) for i in indices]):
+            block = self.reader(k).read_block(start, stop)
+            for offset in range(len(block)):
+                samples[int(self.offsets[k]) + start + offset] = self._sample(k, block, offset)
+        return [samples[int(i)] for i in indices]
+
+    def _sample(self, k: int, block: TargetsBlock, offset: int) -> dict[str, torch.Tensor]:
+        image = decode_resized(block.rgb(offset), block.rgb_encoding[offset], int(block.rgb_width[offset]),
+                               int(block.rgb_height[offset]), self.image_size)
+        occupied = block.grid[offset] == OCCUPIED
+        observed, visible = block.observed[offset], block.visible[offset]
+        if self.flip_prob > 0 and float(torch.rand(())) < self.flip_prob:
+            image, occupied, observed, visible = bev_flip(image, occupied, observed, visible)
+        return {
+            "image": torch.from_numpy(np.ascontiguousarray(image.transpose(2, 0, 1))),
+            "occupied": torch.from_numpy(np.ascontiguousarray(occupied)),
+            "observed": torch.from_numpy(np.ascontiguousarray(observed)),
+            "visible": torch.from_numpy(np.ascontiguousarray(visible)),
+            "session": torch.tensor(self.sessions[k].session),
+            "row": torch.tensor(block.start + offset),
+        }
+
+    def iter_targets(self) -> Iterator[TargetsBlock]:
+        """Every frame's targets, one whole shard at a time (no image decoding)."""
+        for k in range(len(self.sessions)):
+            reader = self.reader(k)
+            for start, stop in reader.shard_ranges():
+                yield reader.read_block(start, stop)
+
+
+def bev_flip(image: np.ndarray, *grids: np.ndarray) -> tuple[np.ndarray, ...]:
+    """Mirror left/right: image ``(H, W, 3)`` along W, each ``(X, Y)`` grid along Y.
+
+    Image column u and BEV column j both run right-to-left after the flip: a structure on the
+    left (large j, positive y) moves to the right in both.
+    """
+    return (image[:, ::-1], *(g[:, ::-1] for g in grids))
+
+
+def _runs(located: Sequence[tuple[int, int]]) -> Iterator[tuple[int, int, int]]:
+    """(session k, row) pairs -> ``(k, start, stop)`` runs of consecutive rows (sorted, unique)."""
+    pairs = sorted(set(located))
+    start = 0
+    for n in range(1, len(pairs) + 1):
+        if n == len(pairs) or pairs[n] != (pairs[n - 1][0], pairs[n - 1][1] + 1):
+            yield pairs[start][0], pairs[start][1], pairs[n - 1][1] + 1
+            start = n
+
+
+def _common_geometry(readers: Sequence[TargetsReader]) -> tuple[GridConfig, PolarConfig, np.ndarray]:
+    if not readers:
+        raise ConfigError("no sessions given")
+    first = readers[0]
+    for r in readers[1:]:
+        if r.grid != first.grid or r.polar != first.polar:
+            raise FormatError(f"{r.path}: grid/polar {r.grid}, {r.polar} differ from {first.path}: "
+                              "sessions of one dataset must share the BEV geometry")
+    return first.grid, first.polar, first.sector
+
+
+class BlockShuffleSampler(Sampler[list[int]]):
+    """Batches for training: runs of ``block_size`` consecutive frames in shuffled order.
+
+    Blocks never cross a session boundary; the block order is reshuffled every epoch
+    (``set_epoch``) from ``seed``. Under DDP, rank r takes every ``world_size``-th batch of the
+    same order. Batches are cut from the stream of blocks, so a batch holds
+    ``~batch_size / block_size`` runs (one store read each) from different scenes.
+    """
+
+    def __init__(self, offsets: Sequence[int], batch_size: int, block_size: int, seed: int = 0,
+                 rank: int = 0, world_size: int = 1, max_batches: int = 0) -> None:
+        self.blocks = [(lo, min(lo + block_size, hi)) for lo, hi in itertools.pairwise(offsets)
+                       for lo in range(int(lo), int(hi), block_size)]
+        self.batch_size, self.seed, self.epoch = batch_size, seed, 0
+        self.rank, self.world_size, self.max_batches = rank, world_size, max_batches
+
+    def set_epoch(self, epoch: int) -> None:
+        self.epoch = epoch
+
+    def _batches(self) -> list[list[int]]:
+        rng = np.random.default_rng((self.seed, self.epoch))
+        order = rng.permutation(len(self.blocks))
+        stream = [i for b in order for i in range(*self.blocks[b])]
+        whole = len(stream) // self.batch_size  # drop the last partial batch
+        batches = [stream[n * self.batch_size:(n + 1) * self.batch_size] for n in range(whole)]
+        batches = batches[: len(batches) - len(batches) % self.world_size][self.rank::self.world_size]
+        return batches[: self.max_batches] if self.max_batches else batches
+
+    def __iter__(self) -> Iterator[list[int]]:
+        yield from self._batches()
+
+    def __len__(self) -> int:
+        whole = sum(hi - lo for lo, hi in self.blocks) // self.batch_size
+        per_rank = whole // self.world_size
+        return min(per_rank, self.max_batches) if self.max_batches else per_rank
+
+
+def sequential_batches(indices: Sequence[int], batch_size: int) -> list[list[int]]:
+    """Evaluation batches in order (consecutive rows stay together, so reads are blocks)."""
+    return [list(indices[n:n + batch_size]) for n in range(0, len(indices), batch_size)]
+
+
+def strided_subset(length: int, max_frames: int) -> list[int]:
+    """All indices, or ``max_frames`` evenly spread ones (a cheaper validation pass)."""
+    if not max_frames or max_frames >= length:
+        return list(range(length))
+    return sorted({int(i) for i in np.linspace(0, length - 1, max_frames)})
+
+
+@dataclass(frozen=True)
+class TrainBatch:
+    """A training batch on the device. Float masks: MixUp makes them soft."""
+
+    images: torch.Tensor  # (B, 3, H, W) float in [0, 255]
+    target: torch.Tensor  # (B, X, Y) float occupancy in [0, 1]
+    weight: torch.Tensor  # (B, X, Y) float observation weight (M, soft under MixUp)
+    visible: torch.Tensor  # (B, X, Y) float
+
+
+def to_train_batch(batch: dict[str, torch.Tensor], device: torch.device) -> TrainBatch:
+    return TrainBatch(
+        images=batch["image"].to(device, non_blocking=True).float(),
+        target=batch["occupied"].to(device, non_blocking=True).float(),
+        weight=batch["observed"].to(device, non_blocking=True).float(),
+        visible=batch["visible"].to(device, non_blocking=True).float(),
+    )
+
+
+def mixup(batch: TrainBatch, lam: float, partner: torch.Tensor) -> TrainBatch:
+    """MixUp of frame b with frame ``partner[b]`` at weight ``lam``, consistently:
+
+    image ``lam a + (1 - lam) b``; observation weight ``w = lam M_a + (1 - lam) M_b``; target
+    ``(lam M_a y_a + (1 - lam) M_b y_b) / w`` so that ``w * BCE(p, target)`` equals
+    ``lam M_a BCE(p, y_a) + (1 - lam) M_b BCE(p, y_b)`` exactly (BCE is linear in the target).
+    """
+    other = lambda t: t[partner]  # noqa: E731
+    weight = lam * batch.weight + (1 - lam) * other(batch.weight)
+    mixed_target = lam * batch.weight * batch.target + (1 - lam) * other(batch.weight) * other(batch.target)
+    target = torch.where(weight > 0, mixed_target / weight.clamp(min=1e-12), torch.zeros_like(weight))
+    return TrainBatch(
+        images=lam * batch.images + (1 - lam) * other(batch.images),
+        target=target, weight=weight,
+        visible=lam * batch.visible + (1 - lam) * other(batch.visible),
+    )

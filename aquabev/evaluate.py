@@ -1,0 +1,152 @@
+"""Evaluation under the paper's protocol: predictions thresholded at 0.5, metrics of
+``aquabev.metrics`` (dataset-summed IoUs), per-frame rows, a results table, a figure.
+
+``evaluate`` writes into its output directory::
+
+    metrics.json       dataset metrics, the checkpoint, sessions and metric definitions
+    frames.parquet     one row per frame: identity, TP/FP/FN and IoU per region, bF1, Chamfer
+    table.md/.tex      a Table-1-style row for this model
+    qualitative.png    RGB | prediction | target for a few frames
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+from collections.abc import Iterator, Sequence
+from contextlib import nullcontext
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+import torch
+from torch.utils.data import DataLoader
+
+from . import metrics as metrics_mod
+from .checkpoint import load_model
+from .data import ShardDataset, sequential_batches
+from .metrics import MetricAccumulator
+from .model.aquabev import VARIANTS, BevModel
+from .tables import results_table
+
+log = logging.getLogger(__name__)
+
+THRESHOLD = 0.5
+
+
+def autocast_for(device: torch.device, amp: bool):
+    """bfloat16 autocast on CUDA when ``amp``; a no-op context elsewhere (CPU runs in fp32)."""
+    if amp and device.type == "cuda":
+        return torch.autocast("cuda", dtype=torch.bfloat16)
+    return nullcontext()
+
+
+def pick_device(name: str | None = None) -> torch.device:
+    """``name`` ("cpu", "cuda", "cuda:1", ...) or CUDA when available, else CPU."""
+    if name and name != "auto":
+        return torch.device(name)
+    return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+
+
+def predict_batches(model: BevModel, dataset: ShardDataset, indices: Sequence[int], batch_size: int,
+                    device: torch.device, num_workers: int = 0, amp: bool = True
+                    ) -> Iterator[tuple[dict[str, torch.Tensor], np.ndarray]]:
+    """Yield (batch as loaded, probabilities ``(B, X, Y)`` float32) over ``indices`` in order."""
+    loader = DataLoader(dataset, batch_sampler=sequential_batches(indices, batch_size),
+                        num_workers=num_workers, pin_memory=device.type == "cuda")
+    model.eval()
+    with torch.inference_mode():
+        for batch in loader:
+            with autocast_for(device, amp):
+                logits = model(batch["image"].to(device, non_blocking=True).float()).logits
+            yield batch, torch.sigmoid(logits.float()).cpu().numpy()
+
+
+@dataclass
+class EvalResult:
+    summary: dict[str, float]
+    rows: list[dict[str, Any]]
+    examples: list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]]  # image, prob, grid, valid
+
+
+def evaluate_model(model: BevModel, dataset: ShardDataset, indices: Sequence[int] | None = None,
+                   batch_size: int = 32, device: torch.device | None = None, num_workers: int = 0,
+                   amp: bool = True, example_indices: Sequence[int] = ()) -> EvalResult:
+    """Metrics of ``model`` over ``dataset`` (all frames unless ``indices``)."""
+    device = device or next(model.buffers()).device
+    indices = list(range(len(dataset))) if indices is None else list(indices)
+    valid = model.valid.cpu().numpy() & dataset.sector
+    acc = MetricAccumulator(dataset.grid)
+    rows: list[dict[str, Any]] = []
+    examples, wanted = [], set(example_indices)
+    position = 0
+    for batch, probs in predict_batches(model, dataset, indices, batch_size, device, num_workers, amp):
+        for b in range(len(probs)):
+            occupied = batch["occupied"][b].numpy()
+            target = np.where(occupied, metrics_mod.OCCUPIED, batch["observed"][b].numpy().astype(np.uint8))
+            row = acc.update(probs[b] > THRESHOLD, target, batch["observed"][b].numpy(),
+                             batch["visible"][b].numpy(), valid)
+            rows.append({"session": int(batch["session"][b]), "row": int(batch["row"][b]), **row})
+            if indices[position] in wanted:
+                examples.append((batch["image"][b].permute(1, 2, 0).numpy(), probs[b], target, valid))
+            position += 1
+    return EvalResult(acc.summary(), rows, examples)
+
+
+def _identity_columns(dataset: ShardDataset, rows: list[dict[str, Any]]) -> None:
+    """Add scene, frame index and RGB stamp from each session's frame index (in place)."""
+    by_session = {info.session: k for k, info in enumerate(dataset.sessions)}
+    for row in rows:
+        index = dataset.reader(by_session[row["session"]]).index
+        r = row["row"]
+        row["scene"] = index.column("scene")[r].as_py()
+        row["frame"] = int(index.column("frame_index")[r].as_py())
+        row["stamp_ns"] = int(index.column("stamp_ns")[r].as_py())
+
+
+def json_safe(value: Any) -> Any:
+    """NaN -> None (JSON null), recursively; numpy scalars -> Python."""
+    if isinstance(value, dict):
+        return {k: json_safe(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [json_safe(v) for v in value]
+    if isinstance(value, np.generic):
+        value = value.item()
+    if isinstance(value, float) and math.isnan(value):
+        return None
+    return value
+
+
+def evaluate(checkpoint: Path, shards: Path, sessions: Sequence[int] | None, out: Path,
+             device: str | None = None, batch_size: int | None = None, num_workers: int = 2,
+             figure_frames: int = 6) -> dict[str, Any]:
+    """Evaluate a checkpoint on ``sessions`` (default: the config's test sessions); write
+    ``out/metrics.json``, ``frames.parquet``, ``table.md``, ``table.tex``, ``qualitative.png``."""
+    dev = pick_device(device)
+    model, cfg, payload = load_model(checkpoint, dev)
+    sessions = tuple(sessions or cfg.data.test_sessions)
+    dataset = ShardDataset(shards, sessions, cfg.data.image_size)
+    examples = np.linspace(0, len(dataset) - 1, min(figure_frames, len(dataset))).astype(int).tolist()
+    result = evaluate_model(model, dataset, None, batch_size or cfg.train.eval_batch_size, dev,
+                            num_workers, cfg.train.amp, examples)
+    out.mkdir(parents=True, exist_ok=True)
+    _identity_columns(dataset, result.rows)
+    pq.write_table(pa.Table.from_pylist(result.rows), out / "frames.parquet", compression="zstd")
+    label = VARIANTS[cfg.model.variant].label
+    report = {"checkpoint": str(checkpoint), "config": cfg.name, "variant": cfg.model.variant,
+              "label": label, "sessions": list(sessions), "threshold": THRESHOLD,
+              "epoch": payload.get("epoch"), "metrics": result.summary,
+              "definitions": metrics_mod.__doc__}
+    (out / "metrics.json").write_text(json.dumps(json_safe(report), indent=2) + "\n")
+    markdown, latex = results_table([(label, {k: [v] for k, v in result.summary.items()})])
+    (out / "table.md").write_text(markdown)
+    (out / "table.tex").write_text(latex)
+    if result.examples:
+        from .figures import qualitative_figure
+
+        qualitative_figure(result.examples, dataset.grid, out / "qualitative.png")
+    return report

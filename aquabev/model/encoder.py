@@ -1,0 +1,105 @@
+"""Image encoder: a timm backbone whose feature maps become C-dimensional image tokens.
+
+Pretrained weights never come from the network unless asked for: ``pretrained="none"`` is a
+random init, a path loads a local checkpoint file through timm's ``pretrained_cfg_overlay``,
+``"hub"`` downloads through timm and fails with a clear message when the machine is offline.
+"""
+
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+
+import timm
+import torch
+from torch import nn
+
+from uscenes_tools.errors import ConfigError
+
+from .posenc import sincos_2d
+
+log = logging.getLogger(__name__)
+
+
+def create_backbone(timm_name: str, pretrained: str, image_size: tuple[int, int]) -> nn.Module:
+    """A timm feature-pyramid model (``features_only``) with the requested weights."""
+    kwargs: dict = {"features_only": True}
+    if "vit" in timm_name or "dinov2" in timm_name:
+        # ViTs have a fixed token grid unless told otherwise; pad to the patch size.
+        kwargs.update(img_size=image_size, dynamic_img_size=True, dynamic_img_pad=True)
+    if pretrained == "none":
+        return _create(timm_name, False, kwargs)
+    if pretrained == "hub":
+        try:
+            return _create(timm_name, True, kwargs)
+        except OSError as exc:
+            raise ConfigError(
+                f"model.pretrained='hub': could not fetch weights of {timm_name} ({exc.__class__.__name__}); "
+                "the machine may be offline: pass a local file (--pretrained PATH) or 'none'"
+            ) from exc
+    path = Path(pretrained)
+    if not path.is_file():
+        raise ConfigError(f"model.pretrained: {path} is not a file (expected 'none', 'hub' or a checkpoint path)")
+    return _create(timm_name, True, {**kwargs, "pretrained_cfg_overlay": {"file": str(path)}})
+
+
+def _create(timm_name: str, pretrained: bool, kwargs: dict) -> nn.Module:
+    try:
+        return timm.create_model(timm_name, pretrained=pretrained, **kwargs)
+    except RuntimeError as exc:
+        if "Unknown model" in str(exc):
+            raise ConfigError(f"model.encoder: timm has no model {timm_name!r}") from exc
+        raise
+
+
+class ImageEncoder(nn.Module):
+    """RGB ``(B, 3, H, W)`` float in [0, 255] -> image tokens ``(B, N_img, C)``.
+
+    Each selected pyramid level is projected to C channels by a 1x1 convolution, flattened and
+    given a fixed 2-D sinusoidal position (normalised image coordinates) plus a learned level
+    embedding: the cross-attention needs to know where in the image a token comes from,
+    because no camera geometry is given to the model.
+    """
+
+    def __init__(self, timm_name: str, embed_dim: int, feature_levels: tuple[int, ...],
+                 image_size: tuple[int, int], pretrained: str = "none") -> None:
+        super().__init__()
+        self.backbone = create_backbone(timm_name, pretrained, image_size)
+        channels = self.backbone.feature_info.channels()
+        self.levels = _resolve_levels(feature_levels, len(channels), timm_name)
+        self.proj = nn.ModuleList(nn.Conv2d(channels[i], embed_dim, 1) for i in self.levels)
+        self.level_embed = nn.Parameter(torch.zeros(len(self.levels), embed_dim))
+        self.norm = nn.LayerNorm(embed_dim)
+        self.embed_dim = embed_dim
+        cfg = getattr(self.backbone, "pretrained_cfg", None) or {}
+        mean = torch.tensor(cfg.get("mean", (0.485, 0.456, 0.406))) * 255.0
+        std = torch.tensor(cfg.get("std", (0.229, 0.224, 0.225))) * 255.0
+        self.register_buffer("pixel_mean", mean.view(1, 3, 1, 1), persistent=False)
+        self.register_buffer("pixel_std", std.view(1, 3, 1, 1), persistent=False)
+
+    def forward(self, images: torch.Tensor) -> torch.Tensor:
+        x = (images.float() - self.pixel_mean) / self.pixel_std
+        features = self.backbone(x)
+        tokens = [self._tokens(k, features[i]) for k, i in enumerate(self.levels)]
+        return self.norm(torch.cat(tokens, dim=1))
+
+    def _tokens(self, k: int, feature: torch.Tensor) -> torch.Tensor:
+        """One level ``(B, c, h, w)`` -> ``(B, h * w, C)`` with position and level embedding."""
+        f = self.proj[k](feature)
+        h, w = f.shape[-2:]
+        rows = (torch.arange(h, device=f.device) + 0.5) / h
+        cols = (torch.arange(w, device=f.device) + 0.5) / w
+        pos = sincos_2d(rows, cols, self.embed_dim, scale=1.0 / torch.pi).to(f.dtype)
+        return f.flatten(2).transpose(1, 2) + pos + self.level_embed[k].to(f.dtype)
+
+
+def _resolve_levels(levels: tuple[int, ...], available: int, timm_name: str) -> list[int]:
+    resolved = []
+    for level in levels:
+        index = level + available if level < 0 else level
+        if not 0 <= index < available:
+            raise ConfigError(
+                f"model.feature_levels: level {level} does not exist; {timm_name} has {available} levels"
+            )
+        resolved.append(index)
+    return sorted(set(resolved))

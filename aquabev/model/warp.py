@@ -1,0 +1,72 @@
+"""Differentiable polar -> Cartesian warp of BEV logits (``grid_sample``).
+
+Polar logits ``(B, A, R)``: azimuth bin a covers ``[-az_max + a * dtheta, ... + dtheta)``
+(positive azimuth = left, REP-103), range bin k covers ``[r_min + k * dr, ... + dr)``.
+Cartesian cell (i, j) has centre ``x = x_min + (i + 0.5) res`` (forward),
+``y = y_min + (j + 0.5) res`` (left, so larger j is further left). Each cell samples the polar
+map bilinearly at ``(theta, r) = (atan2(y, x), hypot(x, y))``. Cells whose centre lies outside
+the sector (``r`` outside ``[r_min, r_max)`` or ``|theta| > az_max``) are flagged in ``valid``
+and must be masked out of loss and metrics.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from uscenes_tools.config import GridConfig, PolarConfig
+
+
+def cell_centres(grid: GridConfig) -> tuple[torch.Tensor, torch.Tensor]:
+    """``x`` ``(X, Y)`` and ``y`` ``(X, Y)`` float64 metres of every Cartesian cell centre."""
+    nx, ny = grid.shape
+    x = grid.x_min + (torch.arange(nx, dtype=torch.float64) + 0.5) * grid.resolution
+    y = grid.y_min + (torch.arange(ny, dtype=torch.float64) + 0.5) * grid.resolution
+    return torch.meshgrid(x, y, indexing="ij")
+
+
+def sector_mask(grid: GridConfig, polar: PolarConfig) -> torch.Tensor:
+    """``(X, Y)`` bool: cell centre inside the polar sector."""
+    x, y = cell_centres(grid)
+    r = torch.hypot(x, y)
+    theta = torch.atan2(y, x)
+    half = math.radians(polar.azimuth_max_deg)
+    return (r >= polar.range_min) & (r < polar.range_max) & (theta.abs() <= half)
+
+
+def sampling_grid(grid: GridConfig, polar: PolarConfig) -> torch.Tensor:
+    """``(X, Y, 2)`` float32 ``grid_sample`` coordinates into a ``(A, R)`` polar map.
+
+    With ``align_corners=False``, -1 and +1 are the outer edges of the first and last bin,
+    so an edge-based bin layout maps linearly: last dim is (range -> width, azimuth -> height).
+    """
+    x, y = cell_centres(grid)
+    r = torch.hypot(x, y)
+    theta = torch.atan2(y, x)
+    half = math.radians(polar.azimuth_max_deg)
+    u = 2.0 * (r - polar.range_min) / (polar.range_max - polar.range_min) - 1.0
+    v = theta / half
+    return torch.stack([u, v], dim=-1).float()
+
+
+class PolarToCartesian(nn.Module):
+    """``(B, A, R)`` polar logits -> ``(B, X, Y)`` Cartesian logits; ``valid`` ``(X, Y)`` bool.
+
+    The sampling grid is computed once from the grid spec and kept as a buffer.
+    """
+
+    def __init__(self, grid: GridConfig, polar: PolarConfig) -> None:
+        super().__init__()
+        self.register_buffer("grid", sampling_grid(grid, polar).unsqueeze(0), persistent=False)
+        self.register_buffer("valid", sector_mask(grid, polar), persistent=False)
+
+    def forward(self, polar_logits: torch.Tensor) -> torch.Tensor:
+        b = polar_logits.shape[0]
+        grid = self.grid.to(polar_logits.dtype).expand(b, -1, -1, -1)
+        # "border" keeps out-of-sector cells finite; they are masked by ``valid`` anyway.
+        out = F.grid_sample(polar_logits.unsqueeze(1), grid, mode="bilinear",
+                            padding_mode="border", align_corners=False)
+        return out.squeeze(1)

@@ -1,0 +1,94 @@
+"""Result tables in the form of the paper's Tables 1-3 (Markdown and LaTeX).
+
+A row is a label and, per metric, the values of its seeds; a cell shows the mean, and
+``mean ± s`` with the sample standard deviation (ddof = 1) when there are several seeds.
+IoUs and bF1 are shown in percent, Chamfer in metres; the best mean of each column is bold.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class Column:
+    key: str  # metric key in the summaries
+    title: str
+    scale: float  # 100 for fractions shown in percent
+    digits: int
+    higher_is_better: bool = True
+
+
+METRIC_COLUMNS = (
+    Column("visible_iou", "Vis.", 100, 1), Column("observed_iou", "Obs.", 100, 1),
+    Column("near_iou", "Near", 100, 1), Column("mid_iou", "Mid", 100, 1), Column("far_iou", "Far", 100, 1),
+    Column("range_macro", "R Macro", 100, 1), Column("bf1", "bF1@2", 100, 1),
+    Column("chamfer_m", "Chamfer", 1, 3, higher_is_better=False),
+)
+ENCODER_COLUMNS = (
+    Column("params_m", "Params (M)", 1, 1, higher_is_better=False), Column("val_visible_iou", "Val.", 100, 1),
+    Column("visible_iou", "Vis.", 100, 1), Column("near_iou", "Near", 100, 1),
+)
+
+Row = tuple[str, dict[str, Sequence[float]]]
+
+
+def mean_std(values: Sequence[float]) -> tuple[float, float]:
+    """Mean and sample standard deviation of the finite values (NaN when undefined)."""
+    finite = np.array([v for v in values if v is not None and not math.isnan(v)], dtype=float)
+    if finite.size == 0:
+        return math.nan, math.nan
+    return float(finite.mean()), float(finite.std(ddof=1)) if finite.size > 1 else math.nan
+
+
+def _cell(values: Sequence[float], col: Column, best: bool, latex: bool) -> str:
+    mean, std = mean_std(values)
+    if math.isnan(mean):
+        return "–"
+    text = f"{mean * col.scale:.{col.digits}f}"
+    if not math.isnan(std):
+        text += (r" $\pm$ " if latex else " ± ") + f"{std * col.scale:.{col.digits}f}"
+    if best:
+        text = rf"\textbf{{{text}}}" if latex else f"**{text}**"
+    return text
+
+
+def _best_rows(rows: Sequence[Row], col: Column) -> set[int]:
+    means = [mean_std(metrics.get(col.key, []))[0] for _, metrics in rows]
+    finite = [m for m in means if not math.isnan(m)]
+    if len(finite) < 2:
+        return set()
+    target = max(finite) if col.higher_is_better else min(finite)
+    return {i for i, m in enumerate(means) if m == target}
+
+
+def results_table(rows: Sequence[Row], columns: Sequence[Column] = METRIC_COLUMNS,
+                  caption: str = "AquaBEV results") -> tuple[str, str]:
+    """(Markdown, LaTeX) tables of ``rows``."""
+    best = {c.key: _best_rows(rows, c) for c in columns}
+    arrows = {True: "↑", False: "↓"}
+    head = ["Method", *(f"{c.title} {arrows[c.higher_is_better]}" for c in columns)]
+    md = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    tex_arrows = {True: r"$\uparrow$", False: r"$\downarrow$"}
+    tex = [r"\begin{tabular}{@{}l" + "c" * len(columns) + "@{}}", r"\toprule",
+           " & ".join([r"\textbf{Method}", *(rf"\textbf{{{c.title}}} {tex_arrows[c.higher_is_better]}"
+                                            for c in columns)]) + r" \\", r"\midrule"]
+    for i, (label, metrics) in enumerate(rows):
+        md.append("| " + " | ".join([label, *(_cell(metrics.get(c.key, []), c, i in best[c.key], False)
+                                            for c in columns)]) + " |")
+        tex.append(" & ".join([_latex_escape(label), *(_cell(metrics.get(c.key, []), c, i in best[c.key], True)
+                                                       for c in columns)]) + r" \\")
+    tex += [r"\bottomrule", r"\end{tabular}"]
+    latex = "\n".join([r"\begin{table}[t]", r"\centering", *tex, rf"\caption{{{_latex_escape(caption)}}}",
+                       r"\end{table}"]) + "\n"
+    return "\n".join(md) + "\n", latex
+
+
+def _latex_escape(text: str) -> str:
+    for char in ("&", "%", "_", "#"):
+        text = text.replace(char, "\\" + char)
+    return text
