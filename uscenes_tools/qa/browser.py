@@ -150,8 +150,10 @@ def _start(binary: str, profile: str, command_fd: int, reply_fd: int) -> subproc
 
     args = [binary, *CHROMIUM_FLAGS, f"--user-data-dir={profile}", "about:blank"]
     log.debug("starting %s", " ".join(args))
+    # Chromium leaves scratch directories in $TMPDIR; keep them inside the profile we delete.
+    env = {**os.environ, "TMPDIR": profile}
     return subprocess.Popen(args, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
-                            stderr=subprocess.DEVNULL, preexec_fn=wire_fds, pass_fds=(3, 4))
+                            stderr=subprocess.DEVNULL, preexec_fn=wire_fds, pass_fds=(3, 4), env=env)
 
 
 def _stop(proc: subprocess.Popen[bytes]) -> None:
