@@ -21,25 +21,31 @@ and ``data = grid.T.ravel()``; the origin is the corner of cell (0, 0): ``(x_min
 
 from __future__ import annotations
 
+import dataclasses
 import logging
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from types import TracebackType
 from typing import Any, BinaryIO, Self
 
+import click
 import numpy as np
 from mcap.writer import CompressionType
 from mcap.writer import Writer as McapFileWriter
 
 from .. import __version__
-from ..config import GridConfig
-from ..errors import LogWriteError, format_stamp
-from ..geometry import split_transform
+from ..config import GridConfig, PipelineConfig
+from ..errors import ConfigError, LogWriteError, format_stamp
+from ..geometry import invert_transform, make_transform, split_transform
 from ..records import CameraInfo, ImageFrame, Transform
 from ..rosio._ros import MessageBuilder, stamp_parts
 from ..rosio.pointcloud2 import encode_pointcloud2
+from ..sessions import DEFAULT_TARGETS_ROOT, parse_sessions, session_dirname
+from ..store import TargetsReader
 from .findings import FREE, OCCUPIED, UNKNOWN
+from .inputs import scene_logs
+from .render import SceneReplay, replay_scene
 
 log = logging.getLogger(__name__)
 
@@ -199,3 +205,91 @@ class SceneMcapWriter:
             cloud = encode_pointcloud2(np.asarray(frame.points_ref, dtype=np.float32), None)
             self.write(TOPIC_POINTS, *self.builder.pointcloud2(TOPIC_POINTS, t, REF_FRAME, cloud), log_time)
         log.debug("exported frame at t=%s", format_stamp(t))
+
+
+# --------------------------------------------------------------------------------------------
+# A scene of a built session
+
+
+@dataclass(frozen=True)
+class ExportSummary:
+    path: Path
+    scene: str
+    frames: int
+    counts: dict[str, int]  # messages per topic
+
+
+def static_tree(replay: SceneReplay, cfg: PipelineConfig) -> list[Transform]:
+    """The rig's static links (as the log gives them) plus ``sonar -> uscenes_ref``."""
+    ex = replay.alignment.extrinsics
+    out = [transform_record(make_transform(t.translation, t.rotation), t.parent, t.child, 0)
+           for t in replay.static_transforms]
+    if ex.T_base_sonar is not None:
+        out.append(transform_record(ex.T_sonar_ref, cfg.frames.sonar, REF_FRAME, 0))
+    return out
+
+
+def export_frames(reader: TargetsReader, replay: SceneReplay, cfg: PipelineConfig,
+                  with_points: bool) -> Iterator[ExportFrame]:
+    """The scene's written frames, in stamp order, as ``ExportFrame`` records."""
+    ex = replay.alignment.extrinsics
+    if ex.T_base_sonar is None:
+        return
+    T_ref_base = invert_transform(ex.T_base_sonar @ ex.T_sonar_ref)
+    scene_index = reader.scenes.index(replay.scene)
+    for row in np.flatnonzero(reader.scene_index == scene_index):
+        frame_index, stamp = int(reader.frame_index[row]), int(reader.stamp_ns[row])
+        aligned = replay.frame(frame_index, stamp)
+        grid, _observed, visible = reader.targets(int(row))
+        data, encoding = reader.rgb(int(row))
+        image = dataclasses.replace(aligned.image, stamp_ns=stamp, data=data, encoding=encoding)
+        points = replay.points_ref(aligned, cfg) if with_points else None
+        yield ExportFrame(stamp, aligned.image.log_time_ns, image, grid, visible,
+                          reader.T_world_ref[row] @ T_ref_base, points)
+
+
+def export_scene(session_dir: Path, scene: str, out_path: Path, raw_session_dir: Path | None = None,
+                 with_points: bool = True, overrides: Sequence[str] = ()) -> ExportSummary:
+    """Write the MCAP of one scene of the built session at ``session_dir``."""
+    from .report import session_pipeline
+
+    reader = TargetsReader(session_dir)
+    cfg = session_pipeline(reader, overrides)
+    logs = [s for s in scene_logs(reader.attrs, raw_session_dir) if s.scene == scene]
+    if not logs:
+        raise ConfigError(f"{session_dir}: no scene {scene!r}; scenes: {', '.join(reader.scenes)}")
+    replay = replay_scene(logs[0], cfg, int(reader.session))
+    frames = 0
+    with SceneMcapWriter(out_path, cfg.grid) as out:
+        for frame in export_frames(reader, replay, cfg, with_points):
+            if frames == 0:
+                out.write_static(static_tree(replay, cfg), frame.log_time_ns)
+                if replay.camera_info is not None:
+                    out.write_camera_info(replay.camera_info, frame.log_time_ns)
+            out.write_frame(frame, cfg.frames.world, cfg.frames.base)
+            frames += 1
+    return ExportSummary(out_path, scene, frames, dict(out.counts))
+
+
+@click.command("export-mcap")
+@click.option("--session", "session_spec", required=True, help="Session number, e.g. 4.")
+@click.option("--scene", required=True, help="Scene name (log file stem), e.g. scene_000.")
+@click.option("--out", "out_path", type=click.Path(path_type=Path), default=None,
+              help="MCAP to write (default: <targets>/session_NN/qa/<scene>.targets.mcap).")
+@click.option("--targets-root", type=click.Path(path_type=Path), default=DEFAULT_TARGETS_ROOT,
+              show_default=True, help="Where build-targets wrote session_NN/.")
+@click.option("--raw-root", type=click.Path(path_type=Path), default=None,
+              help="Directory holding session_NN/ of the raw logs (default: where the build read them).")
+@click.option("--points/--no-points", default=True, show_default=True,
+              help="Re-accumulate and export each target's sonar points (PointCloud2).")
+def export_mcap_command(session_spec: str, scene: str, out_path: Path | None, targets_root: Path,
+                        raw_root: Path | None, points: bool) -> None:
+    """Export a scene's targets to MCAP for Foxglove / RViz."""
+    sessions = parse_sessions(session_spec)
+    if len(sessions) != 1:
+        raise click.BadParameter("export-mcap takes one session", param_hint="--session")
+    name = session_dirname(sessions[0])
+    path = out_path or targets_root / name / "qa" / f"{scene}.targets.mcap"
+    summary = export_scene(targets_root / name, scene, path, raw_root / name if raw_root else None, points)
+    topics = ", ".join(f"{t} {n}" for t, n in sorted(summary.counts.items()))
+    click.echo(f"wrote {summary.path} ({summary.frames} frames; {topics})")

@@ -22,7 +22,7 @@ from ..align import AlignedFrame, SceneAlignment, align_scene
 from ..config import PipelineConfig
 from ..errors import ConfigError, StageError, format_stamp
 from ..geometry import invert_transform
-from ..records import CameraInfo
+from ..records import CameraInfo, Transform
 from ..rosio import read_streams
 from ..sessions import DEFAULT_TARGETS_ROOT, parse_sessions, session_dirname
 from ..store import FrameRow, TargetsReader, decode_image
@@ -41,6 +41,7 @@ class SceneReplay:
     alignment: SceneAlignment
     camera_info: CameraInfo | None
     session: int
+    static_transforms: tuple[Transform, ...]  # the log's /tf_static, completed by the definition
 
     def frame(self, frame_index: int, stamp_ns: int) -> AlignedFrame:
         """The aligned frame with this index; checks its stamp against the index's."""
@@ -73,7 +74,7 @@ def replay_scene(scene_log: SceneLog, cfg: PipelineConfig, session: int) -> Scen
     info = streams.camera_info
     alignment = align_scene(streams.images, streams.scans, streams.poses, streams.static_transforms,
                             info, cfg)
-    return SceneReplay(scene_log.scene, alignment, info, session)
+    return SceneReplay(scene_log.scene, alignment, info, session, tuple(streams.static_transforms))
 
 
 def frame_row(reader: TargetsReader, scene: str, frame_index: int) -> FrameRow:
