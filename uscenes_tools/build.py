@@ -45,7 +45,7 @@ from .accumulate import accumulate, frame_seed
 from .align import AlignedFrame, DropReason, SceneAlignment, align_scene
 from .clocks import MS
 from .config import PipelineConfig, load_pipeline
-from .errors import ConfigError
+from .errors import ConfigError, LogReadError
 from .masks import camera_visible_mask, sector_mask
 from .raycast import raycast_bev_indexed
 from .records import CameraInfo
@@ -365,11 +365,26 @@ def build_scene(job: SceneJob) -> SceneOutcome:
     meta = read_part_meta(job.parts_dir, job.scene, job.cfg)
     if meta is not None:
         return SceneOutcome(job.scene.name, meta, True, time.perf_counter() - start)
-    streams = read_streams(job.scene.path, job.cfg)
+    streams = _read(job.scene.path, job.cfg)
     targets = targets_from_streams(streams, job.cfg, job.session, job.scene.name, job.scene.index)
     meta = write_part(job.parts_dir, job.scene, job.cfg, targets, sha256_of(job.scene.path))
     log.info("scene %s: %d of %d frames written", job.scene.name, targets.num_written, len(targets.rows))
     return SceneOutcome(job.scene.name, meta, False, time.perf_counter() - start)
+
+
+def _read(path: Path, cfg: PipelineConfig) -> Any:
+    """``read_streams``, with any failure of a container library reported as a LogReadError.
+
+    Readers translate the errors they know; a decompressor or parser error they did not
+    anticipate (e.g. a zstd error in a damaged chunk) must still name the file, not crash the
+    build with a bare traceback from a worker process.
+    """
+    try:
+        return read_streams(path, cfg)
+    except LogReadError:
+        raise
+    except Exception as exc:
+        raise LogReadError(f"{path}: cannot be read ({type(exc).__name__}: {exc})") from exc
 
 
 def _run_jobs(jobs: Sequence[SceneJob], workers: int) -> Iterator[SceneOutcome]:

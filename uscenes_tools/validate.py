@@ -215,7 +215,7 @@ class _Checker:
 
     # -- per frame ------------------------------------------------------------------------
     def _frames(self, index_ok: bool) -> None:
-        written = self._written_index() if index_ok else None
+        written = self._written_index() if index_ok and self.index is not None else None
         offsets = self._offsets()
         sector = self._sector()
         for start, stop in self._blocks():
@@ -224,17 +224,21 @@ class _Checker:
             if offsets is not None:
                 self._block_images(start, stop, offsets, written)
 
-    def _written_index(self) -> dict[str, np.ndarray] | None:
-        table = self.index
-        rows = table.column("row").to_numpy()
-        order = np.argsort(rows, kind="stable")[np.sort(rows) >= 0]
-        table = table.take(order)
-        if table.num_rows != self.num_frames:
-            return None
-        names = ("stamp_ns", "scene_index", "frame_index", "frac_occupied", "frac_free",
-                 "frac_unknown", "rgb_width", "rgb_height")
-        out = {n: table.column(n).to_numpy(zero_copy_only=False) for n in names}
-        out["rgb_encoding"] = np.array(table.column("rgb_encoding").to_pylist(), dtype=object)
+    def _written_index(self) -> dict[str, np.ndarray]:
+        """Index columns laid out by array row (N,); ``present`` marks rows the index has."""
+        rows = self.index.column("row").to_numpy()
+        keep = np.flatnonzero((rows >= 0) & (rows < self.num_frames))
+        table, at = self.index.take(keep), rows[keep]
+        out: dict[str, np.ndarray] = {"present": np.zeros(self.num_frames, bool)}
+        out["present"][at] = True
+        for name in ("stamp_ns", "scene_index", "frame_index", "rgb_width", "rgb_height"):
+            out[name] = np.full(self.num_frames, -1, np.int64)
+            out[name][at] = table.column(name).to_numpy()
+        for name in ("frac_occupied", "frac_free", "frac_unknown"):
+            out[name] = np.full(self.num_frames, np.nan)
+            out[name][at] = table.column(name).to_numpy(zero_copy_only=False)
+        out["rgb_encoding"] = np.full(self.num_frames, "", dtype=object)
+        out["rgb_encoding"][at] = table.column("rgb_encoding").to_pylist()
         return out
 
     def _blocks(self) -> Iterator[tuple[int, int]]:
@@ -284,8 +288,9 @@ class _Checker:
                     "frac_free": (in_sector == 1).sum(axis=1) / cells,
                     "frac_unknown": (in_sector == 0).sum(axis=1) / cells}
         for name, values in computed.items():
-            stored = written[name][start:start + len(grid)].astype(np.float64)
-            for k in np.flatnonzero(~(np.abs(stored - values) <= FRACTION_TOLERANCE)):
+            stored = written[name][start:start + len(grid)]
+            present = written["present"][start:start + len(grid)]
+            for k in np.flatnonzero(present & ~(np.abs(stored - values) <= FRACTION_TOLERANCE)):
                 self.p.add("index", f"frame {start + k}: index {name} {stored[k]:.6f}, arrays {values[k]:.6f}")
 
     def _block_metadata(self, start: int, stop: int, written: dict[str, np.ndarray] | None) -> None:
@@ -302,7 +307,8 @@ class _Checker:
             values = self._read(name, start, stop)
             if values is None:
                 continue
-            for k in np.flatnonzero(values != written[name][start:stop]):
+            mismatch = (values != written[name][start:stop]) & written["present"][start:stop]
+            for k in np.flatnonzero(mismatch):
                 self.p.add("index", f"frame {start + k}: {name} {values[k]} in the arrays, "
                                     f"{written[name][start + k]} in the index")
 
@@ -326,6 +332,8 @@ class _Checker:
         if data is None or written is None:
             return
         for i in range(start, stop):
+            if not written["present"][i]:
+                continue
             image = ImageFrame(0, 0, "", str(written["rgb_encoding"][i]),
                                data[offsets[i] - lo:offsets[i + 1] - lo].tobytes(),
                                int(written["rgb_width"][i]), int(written["rgb_height"][i]))
