@@ -243,45 +243,86 @@ def _clip_to_box(u0: float, v0: float, du: float, dv: float, nx: int, ny: int) -
     return _clip_edge(dv, ny - v0, t0, t1)
 
 
-@njit(cache=True, nogil=True, inline="always")
-def _mark_columns(free, a0, b0, a1, b1, n_major, n_minor, stride_major, stride_minor):
-    """Mark the cells of a segment whose major axis is ``a`` (|b1 - b0| <= |a1 - a0|, a1 != a0).
+# Grids inside the kernels are flat uint8 arrays of (nx + 1) x (ny + 1) cells, row stride
+# ny + 1: the extra row and column catch writes at index nx / ny (a segment ending exactly on
+# the grid's high face), so the inner loops need no bounds tests; they are cut off at the end.
+# Blocks of BLOCK x BLOCK cells that are already entirely free are skipped by later rays: the
+# union of free cells does not change, and most of the sector fills within the first rays.
+BLOCK_SHIFT = 3  # 8 x 8 cell blocks
+FIRST_REFRESH = 256  # rays cast before the first look at which blocks are full
+REFRESH_EVERY = 2048  # then every (doubling up to) this many rays
 
-    Column ``i`` (``a`` in [i, i+1)) holds the points with b between b_enter and b_exit; the
-    exit at a = i+1 belongs to the next column, so it is excluded unless it is the endpoint.
+
+@njit(cache=True, nogil=True, inline="always")
+def _block_is_free(full, a, lo, hi, block_stride_major, block_stride_minor):
+    """Are the blocks of major block ``a`` and minor cells ``lo..hi`` all entirely free?"""
+    for b in range(lo >> BLOCK_SHIFT, (hi >> BLOCK_SHIFT) + 1):
+        if not full[a * block_stride_major + b * block_stride_minor]:
+            return False
+    return True
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _mark_run(free, first, stop, a0, b0, slope, rising, stride_major, stride_minor):
+    """Columns ``first..stop`` (a in [i, i+1), exit at a = i+1 excluded) of a segment.
+
+    A column holds the points with b from b_enter (included) to b_exit (excluded). With
+    |slope| <= 1 that is at most two cells: floor(b_enter) and floor(b_exit), one less than the
+    latter when b rises onto an integer at the excluded exit. Both are written (maybe the same
+    cell): no data-dependent branch. b >= 0 inside the box, so int() is floor.
+    """
+    cell_enter = int(b0 + (first - a0) * slope) if first > a0 else int(b0)
+    for i in range(first, stop + 1):
+        b_exit = b0 + (i + 1 - a0) * slope
+        cell_exit = int(b_exit)
+        # (cell_exit > cell_enter guards a rising b that underflows onto the entry integer)
+        cell_last = cell_exit - rising * ((cell_exit == b_exit) & (cell_exit > cell_enter))
+        base = i * stride_major
+        free[np.uint64(base + cell_enter * stride_minor)] = 1
+        free[np.uint64(base + cell_last * stride_minor)] = 1
+        cell_enter = cell_exit
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _mark_columns(free, full, a0, b0, a1, b1, n_major, stride_major, stride_minor,
+                  block_stride_major, block_stride_minor):
+    """Mark the cells of a segment whose major axis is ``a`` (|b1 - b0| <= |a1 - a0|).
+
+    Ends in cell units inside the closed box [0, n_major] x [0, n_minor]. Walks the columns a
+    block (8 columns) at a time and skips a block whose cells around the segment are all free.
     """
     if a1 < a0:  # the cell set does not depend on direction: walk with increasing a
         a0, b0, a1, b1 = a1, b1, a0, b0
+    if a1 == a0:  # a single point (b1 == b0 too, as a is the major axis)
+        free[np.uint64(int(a0) * stride_major + int(b0) * stride_minor)] = 1
+        return
     slope = (b1 - b0) / (a1 - a0)
-    last = math.floor(a1)
-    first = max(math.floor(a0), 0)
-    stop = min(last, n_major - 1)
-    b_enter = b0 if first <= a0 else b0 + (first - a0) * slope
-    for i in range(first, stop + 1):
-        if i < last:
-            b_exit = b0 + (i + 1 - a0) * slope
-        else:
-            b_exit = b1
-        if slope > 0.0:
-            lo = math.floor(b_enter)
-            hi = math.ceil(b_exit) - 1 if i < last else math.floor(b_exit)
-            hi = max(hi, lo)  # rounding can make b_exit == b_enter on an integer
-        else:  # b decreasing (or constant): the excluded exit is the low end, floor either way
-            lo = math.floor(b_exit)
-            hi = math.floor(b_enter)
-        lo = max(lo, 0)
-        hi = min(hi, n_minor - 1)
-        base = i * stride_major
-        for j in range(lo, hi + 1):
-            free[base + j * stride_minor] = 1
-        b_enter = b_exit
+    rising = 1 if slope > 0.0 else 0
+    last = int(a1)
+    stop = min(last - 1, n_major - 1)  # columns whose exit is excluded
+    first = int(a0)
+    while first <= stop:
+        run_stop = min(stop, ((first >> BLOCK_SHIFT) + 1 << BLOCK_SHIFT) - 1)
+        b_first = b0 + (first - a0) * slope if first > a0 else b0
+        b_stop = b0 + (run_stop + 1 - a0) * slope
+        lo, hi = int(min(b_first, b_stop)), int(max(b_first, b_stop))
+        if not _block_is_free(full, first >> BLOCK_SHIFT, lo, hi,
+                              block_stride_major, block_stride_minor):
+            _mark_run(free, first, run_stop, a0, b0, slope, rising, stride_major, stride_minor)
+        first = run_stop + 1
+    if last < n_major:  # the column of the segment's end, whose exit is included
+        cell_enter = int(b0 + (last - a0) * slope) if last > a0 else int(b0)
+        base = last * stride_major
+        free[np.uint64(base + cell_enter * stride_minor)] = 1
+        free[np.uint64(base + int(b1) * stride_minor)] = 1
 
 
 @njit(cache=True, nogil=True, inline="always")
-def _cast_one(free, occupied, ou, ov, eu, ev, nx, ny):
+def _cast_one(free, occupied, full, ou, ov, eu, ev, nx, ny):
     """One ray in cell units: endpoint cell occupied, the clipped segment's cells free."""
+    stride = ny + 1
     if 0.0 <= eu < nx and 0.0 <= ev < ny:
-        occupied[int(eu) * ny + int(ev)] = 1
+        occupied[int(eu) * stride + int(ev)] = 1
     du = eu - ou
     dv = ev - ov
     if du == 0.0 and dv == 0.0:
@@ -294,48 +335,85 @@ def _cast_one(free, occupied, ou, ov, eu, ev, nx, ny):
     av = ov if t0 == 0.0 else min(max(ov + t0 * dv, 0.0), ny)
     bu = eu if t1 == 1.0 else min(max(ou + t1 * du, 0.0), nx)
     bv = ev if t1 == 1.0 else min(max(ov + t1 * dv, 0.0), ny)
+    block_stride = ((ny + 1) >> BLOCK_SHIFT) + 1
     if abs(du) >= abs(dv):
-        _mark_columns(free, au, av, bu, bv, nx, ny, ny, 1)
+        _mark_columns(free, full, au, av, bu, bv, nx, stride, 1, block_stride, 1)
     else:
-        _mark_columns(free, av, au, bv, bu, ny, nx, 1, ny)
+        _mark_columns(free, full, av, au, bv, bu, ny, 1, stride, 1, block_stride)
+
+
+@njit(cache=True, nogil=True)
+def _refresh_full_blocks(free, full, nx, ny):
+    """full[block] = 1 where every in-grid cell of the block is free (padding is ignored)."""
+    stride = ny + 1
+    block_stride = ((ny + 1) >> BLOCK_SHIFT) + 1
+    size = 1 << BLOCK_SHIFT
+    for bi in range(full.size // block_stride):
+        for bj in range(block_stride):
+            all_free = 1
+            for i in range(bi * size, min((bi + 1) * size, nx)):
+                for j in range(bj * size, min((bj + 1) * size, ny)):
+                    all_free &= free[i * stride + j]
+            full[bi * block_stride + bj] = all_free
 
 
 @njit(cache=True, nogil=True, inline="always")
-def _occupied_wins(occupied, free):
+def _new_canvas(nx, ny):
+    """Padded flat free / occupied grids and the block flags (see BLOCK_SHIFT)."""
+    free = np.zeros((nx + 1) * (ny + 1), dtype=np.uint8)
+    occupied = np.zeros((nx + 1) * (ny + 1), dtype=np.uint8)
+    blocks = (((nx + 1) >> BLOCK_SHIFT) + 1) * (((ny + 1) >> BLOCK_SHIFT) + 1)
+    return free, occupied, np.zeros(blocks, dtype=np.uint8)
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _next_refresh(k):
+    return k + min(k, REFRESH_EVERY)
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _finish(occupied, free, nx, ny):
+    """Occupied wins over free; cut off the padding -> (nx, ny) uint8 pair."""
     for c in range(free.size):
         if occupied[c]:
             free[c] = 0
+    occ = occupied.reshape(nx + 1, ny + 1)[:nx, :ny].copy()
+    return occ, free.reshape(nx + 1, ny + 1)[:nx, :ny].copy()
 
 
 @njit(cache=True, nogil=True)
 def _cast_indexed(endpoints, origins, scan_index, x_min, y_min, resolution, nx, ny):
     """(N, 2), (S, 2), (N,) -> occupied, free as (nx, ny) uint8 (0/1)."""
-    occupied = np.zeros(nx * ny, dtype=np.uint8)
-    free = np.zeros(nx * ny, dtype=np.uint8)
+    free, occupied, full = _new_canvas(nx, ny)
     origin_u = np.empty(origins.shape[0])
     origin_v = np.empty(origins.shape[0])
     for s in range(origins.shape[0]):
         origin_u[s] = _to_cells(origins[s, 0], x_min, resolution)
         origin_v[s] = _to_cells(origins[s, 1], y_min, resolution)
+    refresh = FIRST_REFRESH
     for k in range(endpoints.shape[0]):
+        if k == refresh:
+            _refresh_full_blocks(free, full, nx, ny)
+            refresh = _next_refresh(k)
         s = scan_index[k]
         eu = _to_cells(endpoints[k, 0], x_min, resolution)
         ev = _to_cells(endpoints[k, 1], y_min, resolution)
-        _cast_one(free, occupied, origin_u[s], origin_v[s], eu, ev, nx, ny)
-    _occupied_wins(occupied, free)
-    return occupied.reshape(nx, ny), free.reshape(nx, ny)
+        _cast_one(free, occupied, full, origin_u[s], origin_v[s], eu, ev, nx, ny)
+    return _finish(occupied, free, nx, ny)
 
 
 @njit(cache=True, nogil=True)
 def _cast_paired(endpoints, origins, x_min, y_min, resolution, nx, ny):
     """(N, 2), (N, 2) -> occupied, free as (nx, ny) uint8 (0/1)."""
-    occupied = np.zeros(nx * ny, dtype=np.uint8)
-    free = np.zeros(nx * ny, dtype=np.uint8)
+    free, occupied, full = _new_canvas(nx, ny)
+    refresh = FIRST_REFRESH
     for k in range(endpoints.shape[0]):
+        if k == refresh:
+            _refresh_full_blocks(free, full, nx, ny)
+            refresh = _next_refresh(k)
         ou = _to_cells(origins[k, 0], x_min, resolution)
         ov = _to_cells(origins[k, 1], y_min, resolution)
         eu = _to_cells(endpoints[k, 0], x_min, resolution)
         ev = _to_cells(endpoints[k, 1], y_min, resolution)
-        _cast_one(free, occupied, ou, ov, eu, ev, nx, ny)
-    _occupied_wins(occupied, free)
-    return occupied.reshape(nx, ny), free.reshape(nx, ny)
+        _cast_one(free, occupied, full, ou, ov, eu, ev, nx, ny)
+    return _finish(occupied, free, nx, ny)

@@ -1,0 +1,74 @@
+"""Ray-casting speed: exact numba traversal vs. the straightforward numpy sampler.
+
+Realistic frames: 16,384 returns from 2-3 scan origins near (0, 0) (the vehicle moves a few
+centimetres between scans, so some origins lie just behind the grid's x = 0 face), ranges 0.5-15 m
+inside the 90 deg sector, elevation up to +-20 deg folded into the horizontal range. The
+default 100 x 150 grid (0.1 m). JIT compilation is excluded (one warm-up call).
+
+    taskset -c 0 .venv/bin/python benchmarks/bench_raycast.py [--frames 300] [--sampler-frames 5]
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import time
+
+import numpy as np
+
+from uscenes_tools.config import GridConfig
+from uscenes_tools.raycast import raycast_bev, raycast_bev_indexed, raycast_bev_sampled
+
+
+def synthetic_frame(rng: np.random.Generator, num_points: int = 16384):
+    """(N, 2) endpoints, (S, 2) origins, (N,) scan index of one accumulated frame."""
+    num_scans = int(rng.integers(2, 4))
+    origins = rng.normal(0.0, 0.08, size=(num_scans, 2))
+    scan_index = np.sort(rng.integers(0, num_scans, size=num_points))
+    azimuth = rng.uniform(-np.pi / 4, np.pi / 4, size=num_points)
+    elevation = rng.uniform(-np.radians(20), np.radians(20), size=num_points)
+    slant = rng.uniform(0.5, 15.0, size=num_points)
+    horizontal = slant * np.cos(elevation)
+    endpoints = origins[scan_index] + np.stack(
+        [horizontal * np.cos(azimuth), horizontal * np.sin(azimuth)], axis=1
+    )
+    return endpoints.astype(np.float32), origins.astype(np.float32), scan_index.astype(np.int16)
+
+
+def median_ms(fn, frames) -> float:
+    times = []
+    for frame in frames:
+        start = time.perf_counter()
+        fn(*frame)
+        times.append(time.perf_counter() - start)
+    return 1e3 * float(np.median(times))
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    parser.add_argument("--frames", type=int, default=300)
+    parser.add_argument("--sampler-frames", type=int, default=5)
+    parser.add_argument("--seed", type=int, default=0)
+    args = parser.parse_args()
+    grid = GridConfig()
+    rng = np.random.default_rng(args.seed)
+    frames = [synthetic_frame(rng) for _ in range(args.frames)]
+    paired = [(e, o[i], grid) for e, o, i in frames]
+    indexed = [(e, o, i, grid) for e, o, i in frames]
+    raycast_bev_indexed(*indexed[0])  # JIT compile (or load from cache) outside the timing
+    raycast_bev(*paired[0])
+    t_indexed = median_ms(raycast_bev_indexed, indexed)
+    t_paired = median_ms(raycast_bev, paired)
+    t_sampler = median_ms(raycast_bev_sampled, paired[: args.sampler_frames])
+    affinity = sorted(os.sched_getaffinity(0))
+    load = os.getloadavg()
+    print(f"grid {grid.shape} res {grid.resolution} m, 16,384 rays/frame, CPUs {affinity}, "
+          f"load avg {load[0]:.2f} {load[1]:.2f} {load[2]:.2f}")
+    print(f"raycast_bev_indexed  median {t_indexed:8.3f} ms/frame over {len(indexed)} frames")
+    print(f"raycast_bev (paired) median {t_paired:8.3f} ms/frame over {len(paired)} frames")
+    print(f"numpy sampler (res/4) median {t_sampler:7.1f} ms/frame over {args.sampler_frames} frames")
+    print(f"speed-up indexed vs sampler: {t_sampler / t_indexed:.0f}x")
+
+
+if __name__ == "__main__":
+    main()
