@@ -93,18 +93,30 @@ def decode_pointcloud2(
     layout = _field_layout(msg_fields)
     _check_geometry(layout, fields, height, width, point_step, row_step, len_bytes(data))
     buffer = data if isinstance(data, np.ndarray) else np.frombuffer(data, dtype=np.uint8)
-    xyz = _xyz_view(layout, fields, buffer, height, width, point_step, row_step, is_bigendian)
-    finite = np.isfinite(xyz).all(axis=-1)
-    all_finite = bool(finite.all())
-    points = xyz.reshape(-1, 3) if all_finite else xyz[finite]
-    points = np.ascontiguousarray(points, dtype=np.float32)
+    cloud = _Cloud(layout, buffer, height, width, point_step, row_step, is_bigendian)
+    points = cloud.xyz(fields)
+    keep = _finite_rows(points)
+    if keep is not None:
+        points = points.take(keep, axis=0)
     intensity = None
     if intensity_field is not None and intensity_field in layout:
-        column = _field_view(layout[intensity_field], buffer, height, width, point_step,
-                             row_step, is_bigendian, intensity_field)
-        intensity = column.reshape(-1) if all_finite else column[finite]
-        intensity = np.ascontiguousarray(intensity, dtype=np.float32)
+        column = cloud.column(intensity_field).reshape(-1)
+        intensity = (column.astype(np.float32) if keep is None
+                     else column.take(keep).astype(np.float32, copy=False))
     return points, intensity
+
+
+def _finite_rows(points: np.ndarray) -> np.ndarray | None:
+    """Indices (M,) int64 of the rows of (N, 3) ``points`` that are all finite; None if all are.
+
+    ``isfinite`` on the contiguous array, then the 3 columns combined with ``&`` and a
+    ``take``: numpy's ``all(axis=-1)`` and boolean indexing over an axis of length 3 are
+    10-50x slower.
+    """
+    finite = np.isfinite(points)
+    if finite.all():
+        return None
+    return np.flatnonzero(finite[:, 0] & finite[:, 1] & finite[:, 2])
 
 
 def len_bytes(data: bytes | bytearray | memoryview | np.ndarray) -> int:
@@ -142,33 +154,41 @@ def _check_geometry(layout: dict[str, tuple[int, int]], fields: tuple[str, ...],
             f"{row_step} = {height * row_step}")
 
 
-def _xyz_view(layout: dict[str, tuple[int, int]], fields: tuple[str, ...], buffer: np.ndarray,
-              height: int, width: int, point_step: int, row_step: int,
-              is_bigendian: bool) -> np.ndarray:
-    """(height, width, 3) array of the three coordinate fields; a zero-copy view when possible."""
-    if height * width == 0:
-        return np.empty((height, width, 3), dtype=np.float32)
-    offsets = [layout[name][0] for name in fields]
-    datatypes = {layout[name][1] for name in fields}
-    if datatypes == {FLOAT32} and offsets[1] == offsets[0] + 4 and offsets[2] == offsets[0] + 8:
-        # The common layout (x, y, z adjacent float32): one strided view over the buffer.
-        dtype = np.dtype(">f4" if is_bigendian else "<f4")
-        return np.ndarray((height, width, 3), dtype=dtype, buffer=buffer, offset=offsets[0],
-                          strides=(row_step, point_step, 4))
-    columns = [_field_view(layout[name], buffer, height, width, point_step, row_step,
-                           is_bigendian, name) for name in fields]
-    return np.stack(columns, axis=-1).astype(np.float32, copy=False)
+class _Cloud:
+    """Strided numpy views onto a PointCloud2 buffer whose layout was checked."""
 
+    def __init__(self, layout: dict[str, tuple[int, int]], buffer: np.ndarray, height: int,
+                 width: int, point_step: int, row_step: int, is_bigendian: bool) -> None:
+        self.layout = layout
+        self.buffer = buffer
+        self.shape = (height, width)
+        self.strides = (row_step, point_step)
+        self.is_bigendian = is_bigendian
 
-def _field_view(offset_datatype: tuple[int, int], buffer: np.ndarray, height: int, width: int,
-                point_step: int, row_step: int, is_bigendian: bool, name: str) -> np.ndarray:
-    """(height, width) strided view of one field, in the datatype and byte order of the cloud."""
-    offset, datatype = offset_datatype
-    dtype = _scalar_dtype(datatype, is_bigendian)
-    if height * width == 0:
-        return np.empty((height, width), dtype=dtype)
-    return np.ndarray((height, width), dtype=dtype, buffer=buffer, offset=offset,
-                      strides=(row_step, point_step))
+    def xyz(self, fields: tuple[str, ...]) -> np.ndarray:
+        """(N, 3) float32, C-contiguous: a view of the buffer for packed native x, y, z float32
+        (point_step 12, no row padding), else gathered field by field (one copy)."""
+        height, width = self.shape
+        offsets = [self.layout[name][0] for name in fields]
+        packed = (offsets == [0, 4, 8] and self.strides == (12 * width, 12)
+                  and all(self.layout[name][1] == FLOAT32 for name in fields)
+                  and _scalar_dtype(FLOAT32, self.is_bigendian).isnative)
+        if packed and height * width > 0:
+            return np.ndarray((height * width, 3), dtype=np.float32, buffer=self.buffer)
+        out = np.empty((height, width, 3), dtype=np.float32)
+        for axis, name in enumerate(fields):
+            # 1-D strided copies: numpy copies an (N, 3) strided block ~5x slower
+            out[..., axis] = self.column(name)
+        return out.reshape(-1, 3)
+
+    def column(self, name: str) -> np.ndarray:
+        """(height, width) strided view of one field, in the cloud's datatype and byte order."""
+        offset, datatype = self.layout[name]
+        dtype = _scalar_dtype(datatype, self.is_bigendian)
+        if self.shape[0] * self.shape[1] == 0:
+            return np.empty(self.shape, dtype=dtype)
+        return np.ndarray(self.shape, dtype=dtype, buffer=self.buffer, offset=offset,
+                          strides=self.strides)
 
 
 @functools.cache
