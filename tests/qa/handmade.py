@@ -8,6 +8,7 @@ reasons, point counts, pose gaps and residuals. QA must find exactly what was pu
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from dataclasses import dataclass
 from pathlib import Path
@@ -101,7 +102,7 @@ def write_raw_log(path: Path, cfg: PipelineConfig) -> tuple[np.ndarray, int]:
         for k in camera_k:
             stamp = T0 + k * 100 * MS
             image = ImageFrame(stamp, stamp + 30 * MS, cfg.frames.camera, "jpeg", _jpeg(k))
-            out.write_camera_info(t.camera_info, info, stamp + 30 * MS)
+            out.write_camera_info(t.camera_info, dataclasses.replace(info, stamp_ns=stamp), stamp + 30 * MS)
             out.write_image(t.image, image, stamp + 30 * MS)
             if k == 30:  # the driver published this frame twice
                 out.write_image(t.image, image, stamp + 35 * MS)
@@ -156,7 +157,7 @@ def write_store(session_dir: Path, raw_log: Path, rows: list[FrameRow], grids: n
                 visible: np.ndarray, sector: np.ndarray, cfg: PipelineConfig) -> None:
     session_dir.mkdir(parents=True)
     written = [r for r in rows if r.row >= 0]
-    images = [_jpeg(int(round((r.stamp_ns - T0) / (100 * MS)))) for r in written]
+    images = [_jpeg((r.stamp_ns - T0) // (100 * MS)) for r in written]
     n = len(written)
     provenance = {"inputs": [{"path": str(raw_log), "size": raw_log.stat().st_size, "sha256": sha256_of(raw_log)}],
                   "code_version": "test", "command": "handmade"}

@@ -55,14 +55,14 @@ def show_bev(ax: Axes, image: np.ndarray, grid: GridConfig, **kwargs: object) ->
 def heatmaps(maps: Mapping[str, np.ndarray], grid: GridConfig, sector: np.ndarray | None,
              title: str) -> bytes:
     """One panel per (X, Y) frequency map in [0, 1]; cells outside ``sector`` are greyed."""
-    fig = new_figure(4.2 * len(maps), 4.4)
+    fig = new_figure(4.2 * len(maps), 3.6)
     axes = fig.subplots(1, len(maps), squeeze=False)[0]
     for ax, (name, values) in zip(axes, maps.items(), strict=True):
         shown = np.ma.masked_where(~sector, values) if sector is not None else values
         artist = show_bev(ax, shown, grid, cmap="magma", vmin=0.0, vmax=1.0)
         ax.set_facecolor("#d9d9d9")
         ax.set_title(name, fontsize=10)
-        fig.colorbar(artist, ax=ax, shrink=0.8, label="fraction of frames")
+        fig.colorbar(artist, ax=ax, shrink=0.6, label="fraction of frames")
     fig.suptitle(title, fontsize=11)
     return to_png(fig)
 
@@ -76,7 +76,10 @@ def histograms(panels: Sequence[tuple[str, np.ndarray, str, Sequence[tuple[float
         values = np.asarray(values, dtype=np.float64)
         values = values[np.isfinite(values)]
         if values.size:
-            ax.hist(values, bins=40, color="#1565c0", alpha=0.85)
+            # A constant sample gets one bar of unit width instead of 40 bins of width zero.
+            bins = 40 if np.ptp(values) > 0 else np.array([values[0] - 0.5, values[0] + 0.5])
+            ax.hist(values, bins=bins, color="#1565c0", alpha=0.85)
+            ax.ticklabel_format(axis="x", useOffset=False, style="plain")
         else:
             ax.text(0.5, 0.5, "no data", ha="center", va="center", transform=ax.transAxes)
         for x, label in lines:

@@ -22,6 +22,7 @@ body { font: 14px/1.45 -apple-system, "Segoe UI", "DejaVu Sans", Helvetica, Aria
 header { background: #0b3d5c; color: white; padding: 18px 32px; }
 header h1 { margin: 0 0 4px; font-size: 22px; }
 header .meta { color: #c9dbe6; font-size: 12.5px; }
+header code { background: #174e70; color: white; }
 main { padding: 8px 32px 48px; max-width: 1500px; }
 nav { font-size: 13px; margin: 12px 0; color: var(--muted); }
 nav a { margin-right: 12px; }
@@ -128,6 +129,13 @@ def fmt_num(value: float, digits: int = 0) -> str:
     if value != value:
         return "–"
     return f"{value:,.{digits}f}"
+
+
+def fmt_bytes(size: int) -> str:
+    for unit, scale in (("GB", 1e9), ("MB", 1e6), ("kB", 1e3)):
+        if size >= scale:
+            return f"{size / scale:.1f} {unit}"
+    return f"{size} B"
 
 
 def link(anchor: str, text: str) -> str:

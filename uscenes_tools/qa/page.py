@@ -98,21 +98,21 @@ def _flag(flag: Flag) -> str:
 def _inputs(inputs: Sequence[FileInputs]) -> tuple[str, str]:
     parts = []
     for f in inputs:
-        start = min((t.start_ns for t in f.topics if t.count), default=0)
         rows = [[t.topic, t.msgtype, h.fmt_num(t.count), f"{t.rate_hz:.2f}", h.fmt_ms(t.median_period_ns),
-                 h.fmt_s(t.start_ns - start), h.fmt_s(t.stop_ns - start), len(t.gaps), t.missing, t.duplicates]
+                 format_stamp(t.start_ns) if t.count else "–", h.fmt_s(t.stop_ns - 1 - t.start_ns),
+                 len(t.gaps), t.missing, t.duplicates]
                 for t in f.topics]
         parts.append(f"<h3>{h.esc(f.scene)} <span class=\"muted\">{h.esc(f.path)} · "
-                     f"{f.size_bytes / 1e6:.1f} MB</span></h3>")
-        parts.append(h.table(["topic", "type", "messages", "rate (Hz)", "median period", "first",
-                              "last", "gaps", "missing (est.)", "duplicates"], rows,
+                     f"{h.fmt_bytes(f.size_bytes)}</span></h3>")
+        parts.append(h.table(["topic", "type", "messages", "rate (Hz)", "median period", "first stamp",
+                              "span", "gaps", "missing (est.)", "duplicates"], rows,
                              numeric=[False, False, True, True, True, True, True, True, True, True]))
         if f.problems:
             parts.append("<p>Reader problems:</p>" + h.bullet_list(h.esc(p) for p in f.problems))
-    lead = ("Messages per topic from the header stamps. A gap is a stretch longer than "
-            "<code>qa.gap_factor</code> median periods; <i>missing</i> estimates the messages the "
-            "nominal rate would have put there; a duplicate repeats an earlier header stamp. "
-            "Times are relative to the file's first message.")
+    lead = ("Messages per topic from the header stamps, as recorded (before any repair). A gap is "
+            "an interval longer than <code>qa.gap_factor</code> median periods; <i>missing</i> "
+            "estimates the messages the nominal rate would have put there; a duplicate repeats an "
+            "earlier header stamp of its topic.")
     return lead, "".join(parts)
 
 
@@ -224,7 +224,8 @@ def _gallery(gallery: Sequence[GalleryEntry]) -> tuple[str, str]:
             "sector, the camera-visible wedge and the near / mid / far bands.")
     figs = "".join(h.figure(e.png, e.caption, f"gallery {e.ref.scene} frame {e.ref.frame}",
                             gallery_anchor(e.ref.scene, e.ref.frame)) for e in gallery)
-    return lead, f'<div class="gallery">{figs or "<p class=muted>No written frames.</p>"}</div>'
+    empty = '<p class="muted">No gallery frames (no written frame, or qa.gallery_frames = 0).</p>'
+    return lead, f'<div class="gallery">{figs or empty}</div>'
 
 
 def _invariants(report: QAReport) -> tuple[str, str]:

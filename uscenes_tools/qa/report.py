@@ -299,12 +299,12 @@ def run_qa(session_dir: Path, raw_session_dir: Path | None = None, overrides: Se
 def simulation_findings(reader: TargetsReader, cols: FrameColumns, evidence: Sequence[SceneEvidence],
                         logs: Sequence[SceneLog], cfg: PipelineConfig) -> SimulationFindings | None:
     """Agreement with the simulator's truth, when the raw logs come with a manifest."""
-    from .simcheck import find_manifest, simulation_check
+    from . import simcheck
 
-    manifest = find_manifest(logs)
+    manifest = simcheck.find_manifest(logs)
     if manifest is None:
         return None
-    return simulation_check(manifest, reader, cols, [e.inputs for e in evidence],
+    return simcheck.simulation_check(manifest, reader, cols, [e.inputs for e in evidence],
                             [c for e in evidence for c in e.clocks], logs, cfg)
 
 
