@@ -9,6 +9,7 @@ reasons, point counts, pose gaps and residuals. QA must find exactly what was pu
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import json
 from dataclasses import dataclass
 from pathlib import Path
@@ -16,7 +17,6 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from uscenes_tools.build import sha256_of
 from uscenes_tools.config import PipelineConfig, load_pipeline
 from uscenes_tools.geometry import rpy_to_quat
 from uscenes_tools.records import CameraInfo, ImageFrame, PoseSample, SonarScan, Transform
@@ -159,7 +159,7 @@ def write_store(session_dir: Path, raw_log: Path, rows: list[FrameRow], grids: n
     written = [r for r in rows if r.row >= 0]
     images = [_jpeg((r.stamp_ns - T0) // (100 * MS)) for r in written]
     n = len(written)
-    provenance = {"inputs": [{"path": str(raw_log), "size": raw_log.stat().st_size, "sha256": sha256_of(raw_log)}],
+    provenance = {"inputs": [{"path": str(raw_log), "size": raw_log.stat().st_size, "sha256": hashlib.sha256(raw_log.read_bytes()).hexdigest()}],
                   "code_version": "test", "command": "handmade"}
     attrs = make_attrs(session=4, scenes=[SCENE], num_frames=n, cfg=cfg, provenance=provenance)
     writer = TargetsWriter(session_dir / ZARR_NAME, num_frames=n, rgb_total_bytes=sum(map(len, images)),

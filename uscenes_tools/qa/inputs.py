@@ -126,15 +126,22 @@ def _scene_name(path: Path) -> str:
 def changed_since_build(scene_log: SceneLog) -> str:
     """A problem line when the log's size or sha256 differs from the build's, else ``""``."""
     path = scene_log.path
-    if path.is_dir():
-        return ""  # a rosbag2 directory: its digest convention belongs to the build
-    size = path.stat().st_size
+    size = _size(path)
     if size != scene_log.size:
         return f"{path}: {size} bytes now, {scene_log.size} when the targets were built"
+    if scene_log.sha256 and log_sha256(path) != scene_log.sha256:
+        return f"{path}: sha256 differs from the one recorded when the targets were built"
+    return ""
+
+
+def log_sha256(path: Path) -> str:
+    """sha256 of a log file; a rosbag2 directory is hashed the way the build does it."""
+    if path.is_dir():
+        from ..build import sha256_of
+
+        return sha256_of(path)
     digest = hashlib.sha256()
     with path.open("rb") as f:
         while block := f.read(HASH_BLOCK):
             digest.update(block)
-    if scene_log.sha256 and digest.hexdigest() != scene_log.sha256:
-        return f"{path}: sha256 differs from the one recorded when the targets were built"
-    return ""
+    return digest.hexdigest()

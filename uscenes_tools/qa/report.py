@@ -335,6 +335,8 @@ def assemble(reader: TargetsReader, cols: FrameColumns, evidence: Sequence[Scene
 def gallery_entries(reader: TargetsReader, logs: Sequence[SceneLog], refs: Sequence[FrameRef],
                     cfg: PipelineConfig) -> list[GalleryEntry]:
     """The gallery pictures, re-accumulating the points of each scene's chosen frames."""
+    if not refs:
+        return []
     from .render import render_scene_frames
 
     entries = []
