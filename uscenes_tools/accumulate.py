@@ -1,0 +1,176 @@
+"""Accumulation: the scans of a frame's window, moved into the reference frame, to N points.
+
+Policy (issue 3): scans nearest in time to the RGB stamp first (ties: earlier stamp first),
+taken one by one until ``cfg.num_points`` points have passed the filters or ``cfg.max_scans``
+scans are used; each scan's points are moved into the reference frame (the sonar frame at the
+RGB stamp, REP-103 axes) with the transform the aligner computed, then the optional height band
+and radius outlier filter apply; finally a deterministic subsample (seeded by the frame
+identity, indices sorted so the order is stable: nearest scan first) keeps exactly
+``cfg.num_points``. Every point keeps the index of its scan, whose origin is the translation of
+``T_ref_sonar``: the ray caster casts from there.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import logging
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from .config import AccumulateConfig
+from .errors import ConfigError, StageError, format_stamp
+from .geometry import transform_points
+from .records import SonarScan
+
+logger = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class AccumulatedCloud:
+    """The points of one frame in the reference frame, each with the scan it came from."""
+
+    points: np.ndarray  # (num_points, 3) float32 in the reference frame
+    origins: np.ndarray  # (S, 3) float32, origin of each used scan in the reference frame
+    scan_index: np.ndarray  # (num_points,) int16, which origin each point came from
+    scan_stamps_ns: np.ndarray  # (S,) int64, in the order of ``origins`` (nearest first)
+    points_before: int  # points available in the used scans (after filters), before subsampling
+    points_after: int  # == num_points unless fewer were available
+
+    @property
+    def num_scans(self) -> int:
+        return int(self.origins.shape[0])
+
+
+def accumulate(
+    scans: Sequence[SonarScan],
+    T_ref_sonar: Sequence[np.ndarray],
+    ref_stamp_ns: int,
+    cfg: AccumulateConfig,
+    seed: int,
+) -> AccumulatedCloud:
+    """Accumulate the window's scans into one cloud of at most ``cfg.num_points`` points.
+
+    scans: the scans of the window, any order; points (N_i, 3) float32 in the sonar frame.
+    T_ref_sonar: for each scan, (4, 4) float64 ``T_ref_sonar_i = T_ref_world(t_rgb) @
+        T_world_sonar(t_scan_i)``.
+    ref_stamp_ns: the RGB stamp the reference frame belongs to.
+    seed: subsampling seed, from ``frame_seed`` (the frame identity).
+    Fewer points than ``cfg.num_points`` available: all are kept (``points_after`` says so).
+    """
+    _check_config(cfg)
+    transforms = _checked_transforms(scans, T_ref_sonar)
+    order = nearest_first([s.stamp_ns for s in scans], ref_stamp_ns)
+    taken, points, scan_index = _take_scans(order, scans, transforms, cfg)
+    keep = _subsample(points.shape[0], cfg.num_points, seed)
+    cloud = AccumulatedCloud(
+        points=points[keep],
+        origins=np.array([transforms[k][:3, 3] for k in taken], dtype=np.float32).reshape(-1, 3),
+        scan_index=scan_index[keep],
+        scan_stamps_ns=np.array([scans[k].stamp_ns for k in taken], dtype=np.int64),
+        points_before=int(points.shape[0]),
+        points_after=int(keep.size),
+    )
+    logger.debug("accumulated t=%s: %d scans, %d -> %d points", format_stamp(ref_stamp_ns),
+                 cloud.num_scans, cloud.points_before, cloud.points_after)
+    return cloud
+
+
+def nearest_first(stamps_ns: Sequence[int], ref_stamp_ns: int) -> list[int]:
+    """Indices of ``stamps_ns`` by |stamp - ref|, ties by earlier stamp, then by position."""
+    return sorted(range(len(stamps_ns)),
+                  key=lambda k: (abs(int(stamps_ns[k]) - int(ref_stamp_ns)), int(stamps_ns[k]), k))
+
+
+def frame_seed(session: int, scene: str, frame_index: int, stamp_ns: int) -> int:
+    """Subsampling seed of a frame, in [0, 2**63): sha256 of its identity, stable everywhere."""
+    identity = f"uscenes-frame-seed/v1|{int(session)}|{scene}|{int(frame_index)}|{int(stamp_ns)}"
+    digest = hashlib.sha256(identity.encode("utf-8")).digest()
+    return int.from_bytes(digest[:8], "little") >> 1
+
+
+def _take_scans(order, scans, transforms, cfg) -> tuple[list[int], np.ndarray, np.ndarray]:
+    """Take scans in ``order`` until enough points pass the filters -> taken, points, index."""
+    taken: list[int] = []
+    clouds: list[np.ndarray] = []
+    points, scan_index = _union(clouds, cfg)
+    candidates = order[: cfg.max_scans]
+    for k in candidates:
+        taken.append(k)
+        clouds.append(_height_band(_to_reference(scans[k], transforms[k]), cfg))
+        more = len(taken) < len(candidates)
+        if more and sum(c.shape[0] for c in clouds) < cfg.num_points:
+            continue  # not enough even before the outlier filter: no need to run it yet
+        points, scan_index = _union(clouds, cfg)
+        if points.shape[0] >= cfg.num_points:
+            break
+    return taken, points, scan_index
+
+
+def _to_reference(scan: SonarScan, T_ref_sonar: np.ndarray) -> np.ndarray:
+    """(N, 3) float32 sonar frame -> (N, 3) float32 reference frame (computed in float64)."""
+    return transform_points(T_ref_sonar, scan.points.astype(np.float64)).astype(np.float32)
+
+
+def _height_band(points: np.ndarray, cfg: AccumulateConfig) -> np.ndarray:
+    """Points with z in [z_min, z_max] (reference frame); all of them with the default band."""
+    z = points[:, 2]
+    return points[(z >= cfg.z_min) & (z <= cfg.z_max)]
+
+
+def _union(clouds: list[np.ndarray], cfg: AccumulateConfig) -> tuple[np.ndarray, np.ndarray]:
+    """Concatenate per-scan clouds -> (M, 3) float32, (M,) int16 scan index; outliers removed."""
+    if not clouds:
+        return np.empty((0, 3), dtype=np.float32), np.empty(0, dtype=np.int16)
+    points = np.concatenate(clouds, axis=0)
+    scan_index = np.repeat(np.arange(len(clouds), dtype=np.int16), [c.shape[0] for c in clouds])
+    if cfg.outlier_radius > 0.0 and points.shape[0] > 0:
+        keep = _radius_inliers(points, cfg.outlier_radius, cfg.outlier_min_neighbours)
+        points, scan_index = points[keep], scan_index[keep]
+    return points, scan_index
+
+
+def _radius_inliers(points: np.ndarray, radius: float, min_neighbours: int) -> np.ndarray:
+    """(M,) bool: points with at least ``min_neighbours`` others within ``radius`` metres."""
+    counts = cKDTree(points).query_ball_point(points, r=radius, return_length=True)
+    return counts - 1 >= min_neighbours  # the point itself is in its own ball
+
+
+def _subsample(available: int, wanted: int, seed: int) -> np.ndarray:
+    """Sorted indices of ``min(available, wanted)`` points drawn without replacement."""
+    if available <= wanted:
+        return np.arange(available)
+    rng = np.random.default_rng(seed)
+    return np.sort(rng.choice(available, size=wanted, replace=False))
+
+
+def _check_config(cfg: AccumulateConfig) -> None:
+    if cfg.num_points <= 0 or cfg.max_scans <= 0 or cfg.max_scans > np.iinfo(np.int16).max:
+        raise ConfigError(
+            f"accumulate.num_points must be > 0 and accumulate.max_scans in [1, 32767], got "
+            f"{cfg.num_points} and {cfg.max_scans}"
+        )
+    if cfg.z_min > cfg.z_max:
+        raise ConfigError(f"accumulate.z_min {cfg.z_min} is above accumulate.z_max {cfg.z_max}")
+
+
+def _checked_transforms(scans: Sequence[SonarScan], transforms: Sequence[np.ndarray]) -> list:
+    if len(scans) != len(transforms):
+        raise StageError(f"accumulate: {len(scans)} scans but {len(transforms)} transforms")
+    checked = []
+    for scan, T in zip(scans, transforms, strict=True):
+        T = np.asarray(T, dtype=np.float64)
+        if T.shape != (4, 4) or not np.isfinite(T).all():
+            raise StageError(
+                f"accumulate: T_ref_sonar of the scan at t={format_stamp(scan.stamp_ns)} "
+                f"({scan.topic or scan.frame_id}) must be a finite (4, 4) matrix, got {T.shape}"
+            )
+        if scan.points.ndim != 2 or scan.points.shape[1] != 3:
+            raise StageError(
+                f"accumulate: scan at t={format_stamp(scan.stamp_ns)} has points of shape "
+                f"{scan.points.shape}, expected (N, 3)"
+            )
+        checked.append(T)
+    return checked
