@@ -7,12 +7,15 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from mcap.writer import Writer as McapWriter
 from rosbags.rosbag2 import Writer as Bag2Writer
 from rosbags.typesys import Stores, get_typestore
 
 from uscenes_tools.config import PipelineConfig, StaticTransformConfig, TopicsConfig
 from uscenes_tools.records import ImageFrame, SonarScan, Transform
 from uscenes_tools.rosio import LogWriter, open_log, read_streams
+from uscenes_tools.rosio._ros import MessageBuilder
+from uscenes_tools.rosio.pointcloud2 import encode_pointcloud2
 
 from .conftest import FORMATS, PERIOD, T0, log_path, make_rig_log, write_rig_log
 from .test_rosio_writer import mcap_metadata_yaml
@@ -209,3 +212,31 @@ def test_rosbags_written_db3_with_other_layouts_reads(tmp_path: Path) -> None:
     assert streams.images[0].data == bytes(range(1, 13))
     assert streams.scans[0].num_points == 0
     assert any("1 scans on /cloud with no finite points" in p for p in streams.problems)
+
+
+def test_ros1_profile_mcap_reads(tmp_path: Path) -> None:
+    """An MCAP of ROS 1 messages (as ``mcap convert`` makes from a .bag) reads like a ROS 2 one."""
+    rig = make_rig_log(2)
+    builder = MessageBuilder(1)
+    path = tmp_path / "ros1.mcap"
+    with path.open("wb") as stream:
+        writer = McapWriter(stream)
+        writer.start(profile="ros1", library="test")
+        channels = {}
+        for topic, msgtype in [(CFG.topics.image, "sensor_msgs/msg/CompressedImage"),
+                               (CFG.topics.sonar, "sensor_msgs/msg/PointCloud2")]:
+            text, _ = builder.store.generate_msgdef(msgtype)
+            schema = writer.register_schema(msgtype.replace("/msg/", "/"), "ros1msg", text.encode())
+            channels[topic] = writer.register_channel(topic, "ros1", schema)
+        for image, scan in zip(rig.images, rig.scans, strict=True):
+            for topic, (msgtype, msg) in [
+                    (CFG.topics.image, builder.image(CFG.topics.image, image)),
+                    (CFG.topics.sonar, builder.pointcloud2(
+                        CFG.topics.sonar, scan.stamp_ns, scan.frame_id,
+                        encode_pointcloud2(scan.points, scan.intensity)))]:
+                data = bytes(builder.store.serialize_ros1(msg, msgtype))
+                writer.add_message(channels[topic], image.stamp_ns, data, image.stamp_ns)
+        writer.finish()
+    streams = read_streams(path, CFG)
+    np.testing.assert_array_equal(streams.scans[1].points, rig.scans[1].points)
+    assert [i.data for i in streams.images] == [i.data for i in rig.images]

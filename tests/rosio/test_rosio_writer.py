@@ -234,3 +234,20 @@ def test_tf_message_carries_each_transform_stamp(tmp_path: Path) -> None:
             stream, decoder_factories=[DecoderFactory()]).iter_decoded_messages()
     assert message.log_time == T0 + 99
     assert [_stamp(t) - T0 for t in msg.transforms] == [0, 1]
+
+
+@pytest.mark.parametrize("options", [{}, {"embed_definitions": False}])
+def test_tf_static_is_recorded_latched_in_db3(tmp_path: Path, options: dict) -> None:
+    path = write_rig_log(tmp_path / "bag", "db3", make_rig_log(1), **options)
+    with AnyReader([path], default_typestore=get_typestore(Stores.ROS2_HUMBLE)) as reader:
+        qos = {c.topic: c.ext.offered_qos_profiles for c in reader.connections}
+    assert [q.durability.name for q in qos["/tf_static"]] == ["TRANSIENT_LOCAL"]
+    assert qos["/odometry"] == []
+
+
+def test_tf_static_is_recorded_latched_in_mcap(tmp_path: Path) -> None:
+    path = write_rig_log(tmp_path / "x.mcap", "mcap", make_rig_log(1))
+    with path.open("rb") as stream:
+        channels = make_reader(stream).get_summary().channels.values()
+    qos = {c.topic: c.metadata["offered_qos_profiles"] for c in channels}
+    assert "durability: 1" in qos["/tf_static"] and qos["/odometry"] == ""

@@ -4,7 +4,9 @@ Messages are deserialised by a rosbags typestore built from the schemas embedded
 (``get_types_from_msg`` / ``get_types_from_idl``): generated code, several times faster than
 ``mcap_ros2``'s dynamic decoder. Chunk CRCs are checked, so a damaged chunk is reported
 instead of decoding into garbage. Several files (a rosbag2 directory with mcap storage) are
-merged in log-time order.
+merged in log-time order. MCAP files of the ``ros1`` profile (``ros1msg`` schemas, ``ros1``
+messages, names like ``sensor_msgs/PointCloud2``) read too; type names are reported in the ROS 2
+form ``sensor_msgs/msg/PointCloud2`` for both.
 """
 
 from __future__ import annotations
@@ -71,7 +73,7 @@ class McapSource(LogSource):
             summary = self._summary(reader, index)
             counts = _channel_counts(summary, reader)
             for channel in summary.channels.values():
-                msgtype = _schema_name(summary.schemas.get(channel.schema_id))
+                msgtype = normalize_msgtype(_schema_name(summary.schemas.get(channel.schema_id)))
                 previous = infos.get(channel.topic)
                 count = counts.get(channel.id, 0) + (previous.count if previous else 0)
                 infos[channel.topic] = TopicInfo(channel.topic, msgtype, count)
@@ -105,26 +107,29 @@ class McapSource(LogSource):
 
     def _decode(self, index: int, schema: Schema | None, channel: Channel,
                 message: Message) -> RawMessage | None:
-        msgtype = _schema_name(schema)
+        msgtype = normalize_msgtype(_schema_name(schema))
         try:
-            deserialize = self._deserializer(index, schema)
+            deserialize = self._deserializer(index, schema, channel.message_encoding)
             msg = deserialize(message.data)
         except Exception as exc:  # any failure of one message's bytes: skip that message only
             self.skip_message(channel.topic, message.log_time, exc)
             return None
         return RawMessage(channel.topic, msgtype, message.log_time, msg)
 
-    def _deserializer(self, index: int, schema: Schema | None) -> Callable[[bytes], Any]:
-        """CDR deserialiser of ``schema``'s type, from a typestore of the file's schemas."""
+    def _deserializer(self, index: int, schema: Schema | None,
+                      encoding: str) -> Callable[[bytes], Any]:
+        """Deserialiser of ``schema``'s type, from a typestore of the file's schemas."""
         key = (index, schema.id if schema else 0)
         deserialize = self._deserializers.get(key)
         if deserialize is None:
             if schema is None or not schema.name:
-                raise LookupError("channel without a schema; cannot decode ROS 2 messages")
+                raise LookupError("channel without a schema; cannot decode ROS messages")
+            if encoding not in ("cdr", "ros1"):
+                raise LookupError(f"message encoding {encoding!r}; expected cdr or ros1")
             store = _schema_typestore(schema)
-            name = schema.name
-            deserialize = self._deserializers[key] = (
-                lambda data: store.deserialize_cdr(data, name))
+            name = normalize_msgtype(schema.name)
+            method = store.deserialize_cdr if encoding == "cdr" else store.deserialize_ros1
+            deserialize = self._deserializers[key] = lambda data: method(data, name)
         return deserialize
 
     def _summary(self, reader: SeekingReader, index: int) -> Any:
@@ -144,6 +149,12 @@ class McapSource(LogSource):
         return self.corrupt(detail, exc, last)
 
 
+def normalize_msgtype(name: str) -> str:
+    """``sensor_msgs/PointCloud2`` (ROS 1) -> ``sensor_msgs/msg/PointCloud2``."""
+    parts = name.split("/")
+    return f"{parts[0]}/msg/{parts[1]}" if len(parts) == 2 else name
+
+
 def _schema_name(schema: Schema | None) -> str:
     return schema.name if schema is not None else ""
 
@@ -159,7 +170,7 @@ def _schema_typestore(schema: Schema) -> Typestore:
                     part = part.split("\n", 1)[1]
                 types.update(get_types_from_idl(part) if part.strip() else {})
         else:
-            types = get_types_from_msg(text, schema.name)
+            types = get_types_from_msg(text, normalize_msgtype(schema.name))
     except TypesysError as exc:
         raise LookupError(f"schema {schema.name!r} does not parse: {exc}") from exc
     store = get_typestore(Stores.EMPTY)

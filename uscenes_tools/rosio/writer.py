@@ -21,6 +21,7 @@ byte-identical files (tested for all three formats, including the sqlite file).
 
 from __future__ import annotations
 
+import json
 import logging
 import os
 import shutil
@@ -33,9 +34,18 @@ from typing import Any, Literal, Protocol, Self
 import numpy as np
 from mcap.writer import CompressionType
 from mcap.writer import Writer as McapFileWriter
+from rosbags.interfaces import (
+    Qos,
+    QosDurability,
+    QosHistory,
+    QosLiveliness,
+    QosReliability,
+    QosTime,
+)
 from rosbags.rosbag1 import Writer as Bag1Writer
 from rosbags.rosbag2 import StoragePlugin
 from rosbags.rosbag2 import Writer as Bag2Writer
+from rosbags.rosbag2.metadata import dump_qos_v8
 from rosbags.typesys.store import Typestore
 
 from .. import __version__
@@ -49,6 +59,10 @@ log = logging.getLogger(__name__)
 LogFormat = Literal["mcap", "db3", "bag"]
 LIBRARY = f"uscenes-tools/{__version__}"  # fixed: the MCAP header must not vary between runs
 ROSBAG2_VERSION = 9
+# /tf_static and other latched topics: what tf2's StaticTransformBroadcaster offers, so that
+# `ros2 bag play` re-publishes them to late subscribers.
+LATCHED_QOS = Qos(QosHistory.KEEP_LAST, 1, QosReliability.RELIABLE, QosDurability.TRANSIENT_LOCAL,
+                  QosTime(0, 0), QosTime(0, 0), QosLiveliness.AUTOMATIC, QosTime(0, 0), False)
 MCAP_CHUNK_SIZE = 1024 * 1024  # the mcap library default; small chunks bound reader memory
 
 
@@ -249,6 +263,15 @@ def _organized_intensity(where: str, scan: SonarScan, grid: np.ndarray) -> np.nd
 
 
 # -- container backends ----------------------------------------------------------------------
+def _is_latched(topic: str) -> bool:
+    return topic.endswith("_static")
+
+
+def _offered_qos(topic: str) -> list[Qos]:
+    """QoS recorded with a ROS 2 topic: latched for ``*_static``, the default otherwise."""
+    return [LATCHED_QOS] if _is_latched(topic) else []
+
+
 def _open_storage(target: Path, fmt: str, embed_definitions: bool, store: Typestore) -> _Storage:
     if fmt == "mcap":
         return _McapStorage(target, store)
@@ -277,7 +300,8 @@ class _McapStorage:
             text, _ = self._store.generate_msgdef(msgtype, ros_version=2)
             schema_id = self._writer.register_schema(msgtype, "ros2msg", text.encode())
             self._schemas[msgtype] = schema_id
-        channel_id = self._writer.register_channel(topic, "cdr", schema_id)
+        metadata = {"offered_qos_profiles": dump_qos_v8(_offered_qos(topic))}
+        channel_id = self._writer.register_channel(topic, "cdr", schema_id, metadata)
         self._sequence[channel_id] = 0
         return channel_id
 
@@ -305,7 +329,8 @@ class _Rosbag2Storage:
         self._writer.open()
 
     def add_topic(self, topic: str, msgtype: str) -> Any:
-        return self._writer.add_connection(topic, msgtype, typestore=self._store)
+        return self._writer.add_connection(topic, msgtype, typestore=self._store,
+                                           offered_qos_profiles=_offered_qos(topic))
 
     def write(self, channel: Any, log_time_ns: int, data: bytes | memoryview) -> None:
         self._writer.write(channel, log_time_ns, data)
@@ -327,7 +352,7 @@ class _Bag1Storage:
         self._writer.open()
 
     def add_topic(self, topic: str, msgtype: str) -> Any:
-        latching = 1 if topic.endswith("_static") else None  # /tf_static is latched in ROS 1
+        latching = 1 if _is_latched(topic) else None
         return self._writer.add_connection(topic, msgtype, typestore=self._store,
                                            latching=latching)
 
@@ -372,8 +397,8 @@ class _LegacyDb3Storage:
         self._topics.append((topic, msgtype))
         self._counts.append(0)
         topic_id = len(self._topics)
-        self._conn.execute("INSERT INTO topics VALUES (?, ?, ?, 'cdr', '')",
-                           (topic_id, topic, msgtype))
+        self._conn.execute("INSERT INTO topics VALUES (?, ?, ?, 'cdr', ?)",
+                           (topic_id, topic, msgtype, dump_qos_v8(_offered_qos(topic))))
         return topic_id
 
     def write(self, channel: int, log_time_ns: int, data: bytes | memoryview) -> None:
@@ -398,7 +423,9 @@ class _LegacyDb3Storage:
         duration = max(0, self._time_range[1] - self._time_range[0]) if count else 0
         topics = "".join(
             f"    - topic_metadata:\n        name: {name}\n        type: {msgtype}\n"
-            f"        serialization_format: cdr\n        offered_qos_profiles: ''\n"
+            f"        serialization_format: cdr\n"
+            # a JSON string is a valid YAML double-quoted scalar
+            f"        offered_qos_profiles: {json.dumps(dump_qos_v8(_offered_qos(name)))}\n"
             f"      message_count: {n}\n"
             for (name, msgtype), n in zip(self._topics, self._counts, strict=True))
         topics = topics or "    []\n"
