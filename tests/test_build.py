@@ -264,3 +264,37 @@ def test_reader_refuses_a_session_being_rebuilt(built: tuple[Path, Path], tmp_pa
     (copy / store.SUCCESS_NAME).unlink()
     with pytest.raises(FormatError, match="incomplete session"):
         store.TargetsReader(copy)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("kill_when", ["first_part", "store_shards"])
+def test_sigkill_then_rerun_equals_an_uninterrupted_build(built: tuple[Path, Path], tmp_path: Path,
+                                                         kill_when: str) -> None:
+    """A build killed with SIGKILL (after a scene part, or once the store being merged has
+    shards) resumes to the same arrays as the uninterrupted ``built`` session, and is never
+    visible as complete before."""
+    import subprocess
+    import sys
+    import time
+
+    root, reference = built
+    out = tmp_path / "out"
+    session_dir = out / "session_04"
+    command = [sys.executable, "-m", "uscenes_tools.cli", "build-targets", "--session", "4",
+               "--raw-root", str(root / "raw"), "--out", str(out), "--workers", "1"]
+    command += [arg for item in OVERRIDES for arg in ("--set", item)]
+    watch = {"first_part": lambda: any((session_dir / ".parts").glob("*.json")),
+             "store_shards": lambda: (session_dir / ".targets.zarr.tmp" / "grid" / "c").exists()}[kill_when]
+    process = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.monotonic() + 120
+    while not watch() and process.poll() is None and time.monotonic() < deadline:
+        time.sleep(0.002)
+    process.kill()
+    assert process.wait() == -9, "the build finished before it could be killed"
+    assert not (session_dir / store.SUCCESS_NAME).exists()
+    with pytest.raises(FormatError):
+        store.TargetsReader(session_dir)
+    summary = build_session(4, root / "raw", out, CFG, workers=1)
+    assert summary.scenes_reused >= 1
+    assert_same_arrays(reference, session_dir)
+    assert validate_session(session_dir).ok

@@ -67,13 +67,11 @@ def write_session(session_dir: Path, sizes: list[int], fps: int = 8,
     attrs = store.make_attrs(session=4, scenes=["scene_000"], num_frames=n, cfg=CFG,
                              provenance={"inputs": [], "code_version": "test", "command": "test"},
                              extra=attrs_extra)
-    writer = store.TargetsWriter(session_dir / store.ZARR_NAME, num_frames=n,
-                                 rgb_total_bytes=sum(map(len, images)), grid=CFG.grid,
-                                 sector=np.ones((X, Y), bool), attrs=attrs,
-                                 store_cfg=StoreConfig(frames_per_shard=fps))
+    writer = store.TargetsWriter(session_dir / store.ZARR_NAME, grid=CFG.grid,
+                                 sector=np.ones((X, Y), bool), store_cfg=StoreConfig(frames_per_shard=fps))
     for block in blocks:
         writer.append(block)
-    writer.close()
+    writer.close(attrs)
     store.write_index(session_dir / store.INDEX_NAME, _rows(n))
     (session_dir / store.SUCCESS_NAME).write_text(json.dumps({"num_frames": n}))
     return images
@@ -179,17 +177,29 @@ def test_index_schema_problems_name_columns(tmp_path: Path) -> None:
 
 
 def test_writer_refuses_wrong_counts(tmp_path: Path) -> None:
-    block, images = _block(0, 3, seed=1)
+    block, _ = _block(0, 3, seed=1)
     attrs = store.make_attrs(session=4, scenes=["a"], num_frames=4, cfg=CFG,
                              provenance={"inputs": [], "code_version": "t", "command": "t"})
-    writer = store.TargetsWriter(tmp_path / "t.zarr", num_frames=4, rgb_total_bytes=sum(map(len, images)),
-                                 grid=CFG.grid, sector=np.ones((X, Y), bool), attrs=attrs,
+    writer = store.TargetsWriter(tmp_path / "t.zarr", grid=CFG.grid, sector=np.ones((X, Y), bool),
                                  store_cfg=StoreConfig(frames_per_shard=2))
     writer.append(block)
     with pytest.raises(FormatError, match="block starts at row 0, expected 3"):
         writer.append(block)
-    with pytest.raises(FormatError, match="wrote 3 frames"):
-        writer.close()
+    with pytest.raises(FormatError, match="3 frames appended, attributes say 4"):
+        writer.close(attrs)
+
+
+def test_empty_store_round_trips(tmp_path: Path) -> None:
+    attrs = store.make_attrs(session=4, scenes=["a"], num_frames=0, cfg=CFG,
+                             provenance={"inputs": [], "code_version": "t", "command": "t"})
+    writer = store.TargetsWriter(tmp_path / store.ZARR_NAME, grid=CFG.grid, sector=np.ones((X, Y), bool),
+                                 store_cfg=StoreConfig())
+    writer.close(attrs)
+    store.write_index(tmp_path / store.INDEX_NAME, [])
+    (tmp_path / store.SUCCESS_NAME).write_text("{}")
+    reader = store.TargetsReader(tmp_path)
+    assert len(reader) == 0 and list(reader.shard_ranges()) == []
+    assert reader.read_block(0, 0).grid.shape == (0, X, Y)
 
 
 def test_decode_image_raw_and_bad() -> None:

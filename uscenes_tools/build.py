@@ -450,13 +450,17 @@ def build_session(session: int, raw_root: Path = DEFAULT_RAW_ROOT, out_root: Pat
         return done
     parts_dir = _prepare(out_dir)
     jobs = [SceneJob(session, s, cfg, parts_dir) for s in scenes]
-    outcomes = []
-    for outcome in _run_jobs(jobs, workers):
-        outcomes.append(outcome)
-        if progress is not None:
-            progress(outcome.scene, len(outcome.meta["rows"]))
-    summary = _merge(out_dir, session, scenes, outcomes, cfg, command, build_key)
-    return _finish(out_dir, summary, start, sum(o.reused for o in outcomes))
+    merger = _Merger(out_dir, cfg)
+    try:
+        for job, outcome in zip(jobs, _run_jobs(jobs, workers), strict=True):
+            merger.add(job.scene, outcome)  # in scene order, while later scenes still run
+            if progress is not None:
+                progress(outcome.scene, len(outcome.meta["rows"]))
+        summary = merger.finish(session, scenes, command, build_key)
+    except BaseException:
+        merger.abort()
+        raise
+    return _finish(out_dir, summary, start, sum(o.reused for o in merger.outcomes))
 
 
 def _build_key(scenes: Sequence[SceneInput], cfg: PipelineConfig) -> dict[str, Any]:
@@ -498,34 +502,47 @@ def _remove(path: Path) -> None:
         path.unlink(missing_ok=True)
 
 
-def _merge(out_dir: Path, session: int, scenes: Sequence[SceneInput], outcomes: Sequence[SceneOutcome],
-           cfg: PipelineConfig, command: str, build_key: dict[str, Any]) -> BuildSummary:
-    """Stream the parts, in scene order, into fresh store files and rename them into place."""
-    metas = [o.meta for o in outcomes]
-    num_frames = sum(m["num_written"] for m in metas)
-    rows = _global_rows(metas)
-    provenance = {"inputs": [{"path": str(s.path), "size": m["key"]["size"], "sha256": m["sha256"]}
-                             for s, m in zip(scenes, metas, strict=True)],
-                  "code_version": __version__, "command": command}
-    summary = _summary(session, out_dir, scenes, rows, metas)
-    attrs = make_attrs(session=session, scenes=[s.name for s in scenes], num_frames=num_frames,
-                       cfg=cfg, provenance=provenance,
-                       extra={"drops": summary.dropped, "clocks": [c for m in metas for c in m["clocks"]]})
-    zarr_tmp, index_tmp = out_dir / f".{ZARR_NAME}.tmp", out_dir / f".{INDEX_NAME}.tmp"
-    writer = TargetsWriter(zarr_tmp, num_frames=num_frames, rgb_total_bytes=sum(m["rgb_bytes"] for m in metas),
-                           grid=cfg.grid, sector=sector_mask(cfg.grid, cfg.polar), attrs=attrs,
-                           store_cfg=cfg.store)
-    base = 0
-    for scene, meta in zip(scenes, metas, strict=True):
-        writer.append(_part_block(out_dir / PARTS_DIR, scene, base))
-        base += meta["num_written"]
-    writer.close()
-    write_index(index_tmp, rows)
-    _swap_in(zarr_tmp, out_dir / ZARR_NAME)
-    os.replace(index_tmp, out_dir / INDEX_NAME)
-    _write_json_atomic(out_dir / SUCCESS_NAME, {"key": build_key, "num_frames": num_frames,
-                                                "summary": summary.to_dict()})
-    return summary
+class _Merger:
+    """Streams finished scene parts, in scene order, into fresh store files; ``finish``
+    renames them into place and writes ``_SUCCESS`` last."""
+
+    def __init__(self, out_dir: Path, cfg: PipelineConfig) -> None:
+        self.out_dir = out_dir
+        self.cfg = cfg
+        self.zarr_tmp = out_dir / f".{ZARR_NAME}.tmp"
+        self.index_tmp = out_dir / f".{INDEX_NAME}.tmp"
+        self.writer = TargetsWriter(self.zarr_tmp, grid=cfg.grid, sector=sector_mask(cfg.grid, cfg.polar),
+                                    store_cfg=cfg.store)
+        self.outcomes: list[SceneOutcome] = []
+
+    def add(self, scene: SceneInput, outcome: SceneOutcome) -> None:
+        self.writer.append(_part_block(self.out_dir / PARTS_DIR, scene, self.writer.num_frames))
+        self.outcomes.append(outcome)
+
+    def finish(self, session: int, scenes: Sequence[SceneInput], command: str,
+               build_key: dict[str, Any]) -> BuildSummary:
+        metas = [o.meta for o in self.outcomes]
+        rows = _global_rows(metas)
+        summary = _summary(session, self.out_dir, scenes, rows, metas)
+        provenance = {"inputs": [{"path": str(s.path), "size": m["key"]["size"], "sha256": m["sha256"]}
+                                 for s, m in zip(scenes, metas, strict=True)],
+                      "code_version": __version__, "command": command}
+        attrs = make_attrs(session=session, scenes=[s.name for s in scenes],
+                           num_frames=self.writer.num_frames, cfg=self.cfg, provenance=provenance,
+                           extra={"drops": summary.dropped, "clocks": [c for m in metas for c in m["clocks"]]})
+        self.writer.close(attrs)
+        write_index(self.index_tmp, rows)
+        _swap_in(self.zarr_tmp, self.out_dir / ZARR_NAME)
+        os.replace(self.index_tmp, self.out_dir / INDEX_NAME)
+        _write_json_atomic(self.out_dir / SUCCESS_NAME, {"key": build_key, "num_frames": summary.frames_written,
+                                                         "summary": summary.to_dict()})
+        return summary
+
+    def abort(self) -> None:
+        """Remove the temporary store files of a build that failed (parts are kept)."""
+        for path in (self.zarr_tmp, self.index_tmp):
+            if path.exists():
+                _remove(path)
 
 
 def _part_block(parts_dir: Path, scene: SceneInput, base: int) -> TargetsBlock:

@@ -263,7 +263,8 @@ def make_attrs(*, session: int, scenes: Sequence[str], num_frames: int, cfg: Pip
 class _ShardAlignedAppender:
     """Appends rows to a zarr array in writes that cover whole shards (no read-modify-write).
 
-    Holds at most one shard of pending rows plus the block being appended.
+    The array grows with the rows (``resize`` only rewrites its metadata). Holds at most one
+    shard of pending rows plus the block being appended.
     """
 
     def __init__(self, array: zarr.Array, shard_len: int) -> None:
@@ -273,6 +274,11 @@ class _ShardAlignedAppender:
         self._pending: list[np.ndarray] = []
         self._pending_len = 0
 
+    @property
+    def rows(self) -> int:
+        """Rows appended so far, written or pending."""
+        return self.written + self._pending_len
+
     def append(self, values: np.ndarray) -> None:
         if len(values) == 0:
             return
@@ -281,58 +287,58 @@ class _ShardAlignedAppender:
         if self._pending_len >= self.shard_len:
             self._write_whole_shards()
 
+    def _write(self, data: np.ndarray) -> None:
+        stop = self.written + len(data)
+        self.array.resize((stop, *self.array.shape[1:]))
+        self.array[self.written:stop] = data
+        self.written = stop
+
     def _write_whole_shards(self) -> None:
         data = np.concatenate(self._pending) if len(self._pending) > 1 else self._pending[0]
         whole = (len(data) // self.shard_len) * self.shard_len
-        self.array[self.written:self.written + whole] = data[:whole]
-        self.written += whole
+        self._write(data[:whole])
         rest = data[whole:]
         self._pending = [rest] if len(rest) else []
         self._pending_len = len(rest)
 
     def close(self) -> None:
         if self._pending_len:
-            data = np.concatenate(self._pending)
-            self.array[self.written:self.written + len(data)] = data
-            self.written += len(data)
+            self._write(np.concatenate(self._pending))
         self._pending, self._pending_len = [], 0
 
 
 class TargetsWriter:
     """Streams frames into a new ``targets.zarr`` at ``path``, in row order.
 
-    The frame count and the total image bytes must be known up front (the build knows them
-    from the per-scene parts), so every array is created at its final size and written in
-    shard-aligned blocks. ``close()`` checks that exactly that many were appended.
+    Arrays start empty and grow by whole shards as blocks are appended, so frames can be
+    written while later scenes are still being processed and memory stays at about one shard
+    per array. ``close(attrs)`` flushes the last partial shards and writes the group
+    attributes (``make_attrs``), whose ``num_frames`` must equal the frames appended.
     """
 
-    def __init__(self, path: Path, *, num_frames: int, rgb_total_bytes: int, grid: GridConfig,
-                 sector: np.ndarray, attrs: dict[str, Any], store_cfg: StoreConfig) -> None:
+    def __init__(self, path: Path, *, grid: GridConfig, sector: np.ndarray, store_cfg: StoreConfig) -> None:
         self.path = Path(path)
-        self.num_frames = num_frames
-        self.rgb_total_bytes = rgb_total_bytes
         self._rgb_written = 0
-        self._root = zarr.open_group(self.path, mode="w-", zarr_format=3, attributes=attrs)
+        self._root = zarr.open_group(self.path, mode="w-", zarr_format=3)
         self._appenders = self._create_arrays(grid, sector, store_cfg)
         self._appenders["rgb_offsets"].append(np.zeros(1, np.int64))
 
     def _create_arrays(self, grid: GridConfig, sector: np.ndarray, cfg: StoreConfig
                        ) -> dict[str, _ShardAlignedAppender]:
         X, Y = grid.shape
-        n, fps = self.num_frames, cfg.frames_per_shard
+        fps = cfg.frames_per_shard
         small = fps * _SMALL_SHARDS_PER_BIG
         codecs = (ZstdCodec(level=cfg.compression_level), Crc32cCodec())
         specs: dict[str, tuple[tuple[int, ...], tuple[int, ...], tuple[int, ...], str]] = {
-            "grid": ((n, X, Y), (1, X, Y), (fps, X, Y), "uint8"),
-            "observed": ((n, X, Y), (1, X, Y), (fps, X, Y), "bool"),
-            "visible": ((n, X, Y), (1, X, Y), (fps, X, Y), "bool"),
-            "stamp_ns": ((n,), (fps,), (small,), "int64"),
-            "T_world_ref": ((n, 4, 4), (fps, 4, 4), (small, 4, 4), "float64"),
-            "scene_index": ((n,), (fps,), (small,), "int32"),
-            "frame_index": ((n,), (fps,), (small,), "int32"),
-            "rgb_offsets": ((n + 1,), (fps,), (small,), "int64"),
-            "rgb_bytes": ((self.rgb_total_bytes,), (_RGB_CHUNK_BYTES,),
-                          (_RGB_CHUNK_BYTES * _RGB_CHUNKS_PER_SHARD,), "uint8"),
+            "grid": ((0, X, Y), (1, X, Y), (fps, X, Y), "uint8"),
+            "observed": ((0, X, Y), (1, X, Y), (fps, X, Y), "bool"),
+            "visible": ((0, X, Y), (1, X, Y), (fps, X, Y), "bool"),
+            "stamp_ns": ((0,), (fps,), (small,), "int64"),
+            "T_world_ref": ((0, 4, 4), (fps, 4, 4), (small, 4, 4), "float64"),
+            "scene_index": ((0,), (fps,), (small,), "int32"),
+            "frame_index": ((0,), (fps,), (small,), "int32"),
+            "rgb_offsets": ((0,), (fps,), (small,), "int64"),
+            "rgb_bytes": ((0,), (_RGB_CHUNK_BYTES,), (_RGB_CHUNK_BYTES * _RGB_CHUNKS_PER_SHARD,), "uint8"),
         }
         appenders = {}
         for name, (shape, chunks, shards, dtype) in specs.items():
@@ -344,25 +350,28 @@ class TargetsWriter:
         sector_array[...] = np.asarray(sector, dtype=bool)
         return appenders
 
+    @property
+    def num_frames(self) -> int:
+        """Frames appended so far."""
+        return self._appenders["grid"].rows
+
     def append(self, block: TargetsBlock) -> None:
-        """Append the next frames (``block.start`` must equal the frames written so far)."""
-        written = self._appenders["grid"].written + self._appenders["grid"]._pending_len
-        if block.start != written:
-            raise FormatError(f"{self.path}: block starts at row {block.start}, expected {written}")
+        """Append the next frames (``block.start`` must equal the frames appended so far)."""
+        if block.start != self.num_frames:
+            raise FormatError(f"{self.path}: block starts at row {block.start}, expected {self.num_frames}")
         for name in (*_GRID_ARRAYS, *_SMALL_ARRAYS, "rgb_bytes"):
             self._appenders[name].append(np.asarray(getattr(block, name)))
         self._appenders["rgb_offsets"].append(block.rgb_offsets[1:] + self._rgb_written)
         self._rgb_written += int(block.rgb_offsets[-1])
 
-    def close(self) -> None:
-        """Flush the last partial shards and check the declared sizes were met."""
+    def close(self, attrs: dict[str, Any]) -> None:
+        """Flush the last partial shards, then write the group attributes."""
+        if attrs.get("num_frames") != self.num_frames:
+            raise FormatError(f"{self.path}: {self.num_frames} frames appended, attributes say "
+                              f"{attrs.get('num_frames')}")
         for appender in self._appenders.values():
             appender.close()
-        frames = self._appenders["grid"].written
-        if frames != self.num_frames or self._rgb_written != self.rgb_total_bytes:
-            raise FormatError(
-                f"{self.path}: wrote {frames} frames / {self._rgb_written} image bytes, declared "
-                f"{self.num_frames} / {self.rgb_total_bytes}")
+        self._root.attrs.put(attrs)
 
 
 # ---------------------------------------------------------------------------------------------
