@@ -229,3 +229,15 @@ def test_pipeline_schema_matches_config_dataclasses() -> None:
     statics = schema["properties"]["static_transforms"]["items"]["properties"]
     assert set(statics) == {f.name for f in dataclasses.fields(StaticTransformConfig)}
     jsonschema.validate(load_pipeline("uscenes").to_dict(), schema)
+
+
+def test_writer_checks_declared_sizes(tmp_path: Path) -> None:
+    block, images = _block(0, 3, seed=1)
+    attrs = store.make_attrs(session=4, scenes=["a"], num_frames=3, cfg=CFG,
+                             provenance={"inputs": [], "code_version": "t", "command": "t"})
+    writer = store.TargetsWriter(tmp_path / "t.zarr", grid=CFG.grid, sector=np.ones((X, Y), bool),
+                                 store_cfg=StoreConfig(), attrs=attrs, num_frames=3,
+                                 rgb_total_bytes=sum(map(len, images)) + 1)
+    writer.append(block)
+    with pytest.raises(FormatError, match="declared 3 / "):
+        writer.close()

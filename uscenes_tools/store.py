@@ -312,12 +312,17 @@ class TargetsWriter:
 
     Arrays start empty and grow by whole shards as blocks are appended, so frames can be
     written while later scenes are still being processed and memory stays at about one shard
-    per array. ``close(attrs)`` flushes the last partial shards and writes the group
-    attributes (``make_attrs``), whose ``num_frames`` must equal the frames appended.
+    per array. ``close`` flushes the last partial shards and writes the group attributes
+    (``make_attrs``; given here or to ``close``), whose ``num_frames`` must equal the frames
+    appended. ``num_frames`` / ``rgb_total_bytes``, when declared here, are checked too.
     """
 
-    def __init__(self, path: Path, *, grid: GridConfig, sector: np.ndarray, store_cfg: StoreConfig) -> None:
+    def __init__(self, path: Path, *, grid: GridConfig, sector: np.ndarray, store_cfg: StoreConfig,
+                 attrs: dict[str, Any] | None = None, num_frames: int | None = None,
+                 rgb_total_bytes: int | None = None) -> None:
         self.path = Path(path)
+        self._attrs = attrs
+        self._declared = (num_frames, rgb_total_bytes)
         self._rgb_written = 0
         self._root = zarr.open_group(self.path, mode="w-", zarr_format=3)
         self._appenders = self._create_arrays(grid, sector, store_cfg)
@@ -364,11 +369,18 @@ class TargetsWriter:
         self._appenders["rgb_offsets"].append(block.rgb_offsets[1:] + self._rgb_written)
         self._rgb_written += int(block.rgb_offsets[-1])
 
-    def close(self, attrs: dict[str, Any]) -> None:
+    def close(self, attrs: dict[str, Any] | None = None) -> None:
         """Flush the last partial shards, then write the group attributes."""
+        attrs = attrs if attrs is not None else self._attrs
+        if attrs is None:
+            raise FormatError(f"{self.path}: no attributes given to TargetsWriter or close()")
         if attrs.get("num_frames") != self.num_frames:
             raise FormatError(f"{self.path}: {self.num_frames} frames appended, attributes say "
                               f"{attrs.get('num_frames')}")
+        frames, rgb = self._declared
+        if (frames is not None and frames != self.num_frames) or (rgb is not None and rgb != self._rgb_written):
+            raise FormatError(f"{self.path}: wrote {self.num_frames} frames / {self._rgb_written} image "
+                              f"bytes, declared {frames} / {rgb}")
         for appender in self._appenders.values():
             appender.close()
         self._root.attrs.put(attrs)
