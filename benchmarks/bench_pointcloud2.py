@@ -4,7 +4,8 @@ Run: ``python benchmarks/bench_pointcloud2.py [--messages 2000] [--frames 300]``
 
 Measures, for clouds of ~10,500 points (the Sonar 3D-15's valid beams per ping):
 
-1. ``decode_pointcloud2`` on messages already deserialised (the point buffer decode alone);
+1. ``decode_pointcloud2`` on messages already deserialised (the point buffer decode alone):
+   one message again and again (cache-hot), and n distinct messages (memory-bound, as in a log);
 2. CDR deserialisation (rosbags typestore) + decode, from in-memory serialised messages;
 3. ``read_streams`` end to end on a synthetic MCAP of RGB (jpeg bytes) + sonar + odometry
    frames: frames per second, including file reading, zstd, CRCs and deserialisation.
@@ -64,13 +65,20 @@ def _rate(n: int, fn: Callable[[], None], repeats: int = 3) -> float:
 def bench_decode(n: int) -> None:
     store = MessageBuilder(2).store
     rng = np.random.default_rng(0)
-    print(f"{'layout':<10} {'points':>7} {'decode only':>16} {'CDR + decode':>16}  (msgs/s)")
+    print(f"{'layout':<10} {'points':>7} {'decode, hot':>12} {'decode':>10} {'CDR+decode':>11}"
+          "  (msgs/s; 'hot' = one message decoded again and again, in cache)")
     for name, (points, intensity) in _layouts(rng).items():
         raw = _serialized(points, intensity, n)
         msgs = [store.deserialize_cdr(r, "sensor_msgs/msg/PointCloud2") for r in raw]
 
         def decode(msgs=msgs) -> None:
             for m in msgs:
+                decode_pointcloud2(m.fields, m.data, height=m.height, width=m.width,
+                                   point_step=m.point_step, row_step=m.row_step,
+                                   is_bigendian=m.is_bigendian)
+
+        def decode_hot(m=msgs[0]) -> None:
+            for _ in range(n):
                 decode_pointcloud2(m.fields, m.data, height=m.height, width=m.width,
                                    point_step=m.point_step, row_step=m.row_step,
                                    is_bigendian=m.is_bigendian)
@@ -85,8 +93,8 @@ def bench_decode(n: int) -> None:
         got, _ = decode_pointcloud2(msgs[0].fields, msgs[0].data, height=msgs[0].height,
                                     width=msgs[0].width, point_step=msgs[0].point_step,
                                     row_step=msgs[0].row_step, is_bigendian=False)
-        print(f"{name:<10} {len(got):>7} {_rate(n, decode):>16,.0f} "
-              f"{_rate(n, cdr_and_decode):>16,.0f}")
+        print(f"{name:<10} {len(got):>7} {_rate(n, decode_hot):>12,.0f} "
+              f"{_rate(n, decode):>10,.0f} {_rate(n, cdr_and_decode):>11,.0f}")
 
 
 def bench_read_streams(frames: int, fmt: str) -> None:

@@ -90,16 +90,16 @@ def decode_pointcloud2(
     (``height > 1``) are flattened row by row. Raises ``PointCloud2Error`` (a ``LogReadError``)
     for a missing field, an unknown datatype or a buffer whose size is not ``height * row_step``.
     """
-    layout = _field_layout(msg_fields)
-    _check_geometry(layout, fields, height, width, point_step, row_step, len_bytes(data))
+    layout = _checked_layout(_fields_key(msg_fields), point_step, fields, is_bigendian)
+    _check_geometry(height, width, point_step, row_step, len_bytes(data))
     buffer = data if isinstance(data, np.ndarray) else np.frombuffer(data, dtype=np.uint8)
-    cloud = _Cloud(layout, buffer, height, width, point_step, row_step, is_bigendian)
+    cloud = _Cloud(layout, buffer, height, width, point_step, row_step)
     points = cloud.xyz(fields)
     keep = _finite_rows(points)
     if keep is not None:
         points = points.take(keep, axis=0)
     intensity = None
-    if intensity_field is not None and intensity_field in layout:
+    if intensity_field is not None and intensity_field in layout.fields:
         column = cloud.column(intensity_field).reshape(-1)
         intensity = (column.astype(np.float32) if keep is None
                      else column.take(keep).astype(np.float32, copy=False))
@@ -124,19 +124,30 @@ def len_bytes(data: bytes | bytearray | memoryview | np.ndarray) -> int:
     return int(data.nbytes) if isinstance(data, np.ndarray | memoryview) else len(data)
 
 
-def _field_layout(msg_fields: Sequence[PointFieldLike]) -> dict[str, tuple[int, int]]:
-    """``{name: (offset, datatype)}`` from the message's PointFields (first element of a count)."""
-    return {f.name: (int(f.offset), int(f.datatype)) for f in msg_fields}
+def _fields_key(msg_fields: Sequence[PointFieldLike]) -> tuple[tuple[str, int, int], ...]:
+    """Hashable (name, offset, datatype) of each PointField (first element of a count)."""
+    return tuple((f.name, int(f.offset), int(f.datatype)) for f in msg_fields)
 
 
-def _check_geometry(layout: dict[str, tuple[int, int]], fields: tuple[str, ...], height: int,
-                    width: int, point_step: int, row_step: int, nbytes: int) -> None:
-    """Raise ``PointCloud2Error`` unless fields, steps and buffer size are consistent."""
-    missing = [name for name in fields if name not in layout]
+@dataclass(frozen=True, slots=True)
+class _Layout:
+    """A checked point layout: ``{name: (offset, numpy dtype)}`` and whether x, y, z are packed
+    native float32 at offsets 0, 4, 8 of a 12-byte point (then the buffer is the array)."""
+
+    fields: dict[str, tuple[int, np.dtype]]
+    packed_xyz: bool
+
+
+@functools.lru_cache(maxsize=64)
+def _checked_layout(key: tuple[tuple[str, int, int], ...], point_step: int,
+                    coordinates: tuple[str, ...], is_bigendian: bool) -> _Layout:
+    """Validate a layout once: a log has one or two, its messages thousands (cached)."""
+    fields = {name: (offset, datatype) for name, offset, datatype in key}
+    missing = [name for name in coordinates if name not in fields]
     if missing:
-        available = ", ".join(layout) or "none"
+        available = ", ".join(fields) or "none"
         raise PointCloud2Error(f"PointCloud2: field {missing[0]!r} missing; available: {available}")
-    for name, (offset, datatype) in layout.items():
+    for name, (offset, datatype) in fields.items():
         if datatype not in POINTFIELD_DTYPES:
             raise PointCloud2Error(
                 f"PointCloud2: field {name!r} has unknown datatype {datatype}; expected 1..8")
@@ -144,6 +155,16 @@ def _check_geometry(layout: dict[str, tuple[int, int]], fields: tuple[str, ...],
             raise PointCloud2Error(
                 f"PointCloud2: field {name!r} at offset {offset} does not fit in point_step "
                 f"{point_step}")
+    dtypes = {name: (offset, _scalar_dtype(datatype, is_bigendian))
+              for name, (offset, datatype) in fields.items()}
+    packed = (point_step == 12 and [fields[n] for n in coordinates] == [(0, 7), (4, 7), (8, 7)]
+              and dtypes[coordinates[0]][1].isnative)
+    return _Layout(dtypes, packed)
+
+
+def _check_geometry(height: int, width: int, point_step: int, row_step: int,
+                    nbytes: int) -> None:
+    """Raise ``PointCloud2Error`` unless steps and buffer size are consistent."""
     if height < 0 or width < 0 or row_step < width * point_step:
         raise PointCloud2Error(
             f"PointCloud2: row_step {row_step} < width {width} * point_step {point_step} "
@@ -157,23 +178,18 @@ def _check_geometry(layout: dict[str, tuple[int, int]], fields: tuple[str, ...],
 class _Cloud:
     """Strided numpy views onto a PointCloud2 buffer whose layout was checked."""
 
-    def __init__(self, layout: dict[str, tuple[int, int]], buffer: np.ndarray, height: int,
-                 width: int, point_step: int, row_step: int, is_bigendian: bool) -> None:
+    def __init__(self, layout: _Layout, buffer: np.ndarray, height: int, width: int,
+                 point_step: int, row_step: int) -> None:
         self.layout = layout
         self.buffer = buffer
         self.shape = (height, width)
         self.strides = (row_step, point_step)
-        self.is_bigendian = is_bigendian
 
     def xyz(self, fields: tuple[str, ...]) -> np.ndarray:
         """(N, 3) float32, C-contiguous: a view of the buffer for packed native x, y, z float32
-        (point_step 12, no row padding), else gathered field by field (one copy)."""
+        without row padding, else gathered field by field (one copy)."""
         height, width = self.shape
-        offsets = [self.layout[name][0] for name in fields]
-        packed = (offsets == [0, 4, 8] and self.strides == (12 * width, 12)
-                  and all(self.layout[name][1] == FLOAT32 for name in fields)
-                  and _scalar_dtype(FLOAT32, self.is_bigendian).isnative)
-        if packed and height * width > 0:
+        if self.layout.packed_xyz and self.strides[0] == 12 * width and height * width > 0:
             return np.ndarray((height * width, 3), dtype=np.float32, buffer=self.buffer)
         out = np.empty((height, width, 3), dtype=np.float32)
         for axis, name in enumerate(fields):
@@ -183,8 +199,7 @@ class _Cloud:
 
     def column(self, name: str) -> np.ndarray:
         """(height, width) strided view of one field, in the cloud's datatype and byte order."""
-        offset, datatype = self.layout[name]
-        dtype = _scalar_dtype(datatype, self.is_bigendian)
+        offset, dtype = self.layout.fields[name]
         if self.shape[0] * self.shape[1] == 0:
             return np.empty(self.shape, dtype=dtype)
         return np.ndarray(self.shape, dtype=dtype, buffer=self.buffer, offset=offset,
