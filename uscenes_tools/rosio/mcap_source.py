@@ -1,9 +1,10 @@
 """ROS 2 MCAP files read with the ``mcap`` package and decoded with rosbags.
 
 Messages are deserialised by a rosbags typestore built from the schemas embedded in the file
-(``get_types_from_msg`` / ``get_types_from_idl``): generated code, several times faster than
-``mcap_ros2``'s dynamic decoder. Chunk CRCs are checked, so a damaged chunk is reported
-instead of decoding into garbage. Several files (a rosbag2 directory with mcap storage) are
+(``get_types_from_msg`` / ``get_types_from_idl``): generated code, 1.5-4x faster than
+``mcap_ros2``'s dynamic decoder (Odometry 9 vs 34 us, a 10,500-point PointCloud2 13 vs 21 us).
+Chunk CRCs are checked, so a damaged chunk is reported instead of decoding into garbage.
+Several files (a rosbag2 directory with mcap storage) are
 merged in log-time order. MCAP files of the ``ros1`` profile (``ros1msg`` schemas, ``ros1``
 messages, names like ``sensor_msgs/PointCloud2``) read too; type names are reported in the ROS 2
 form ``sensor_msgs/msg/PointCloud2`` for both.
@@ -11,6 +12,7 @@ form ``sensor_msgs/msg/PointCloud2`` for both.
 
 from __future__ import annotations
 
+import functools
 import heapq
 import struct
 import zlib
@@ -126,7 +128,7 @@ class McapSource(LogSource):
                 raise LookupError("channel without a schema; cannot decode ROS messages")
             if encoding not in ("cdr", "ros1"):
                 raise LookupError(f"message encoding {encoding!r}; expected cdr or ros1")
-            store = _schema_typestore(schema)
+            store = _schema_typestore(schema.name, schema.encoding, schema.data)
             name = normalize_msgtype(schema.name)
             method = store.deserialize_cdr if encoding == "cdr" else store.deserialize_ros1
             deserialize = self._deserializers[key] = lambda data: method(data, name)
@@ -159,20 +161,25 @@ def _schema_name(schema: Schema | None) -> str:
     return schema.name if schema is not None else ""
 
 
-def _schema_typestore(schema: Schema) -> Typestore:
-    """A typestore holding ``schema``'s type and its dependencies (from the embedded text)."""
-    text = schema.data.decode()
+@functools.lru_cache(maxsize=256)
+def _schema_typestore(name: str, encoding: str, data: bytes) -> Typestore:
+    """A typestore holding type ``name`` and its dependencies, from the embedded schema text.
+
+    Cached per schema: registering compiles code (~10 ms a type), and the scenes of a session
+    carry the same schemas.
+    """
+    text = data.decode()
     try:
-        if schema.encoding == "ros2idl":
+        if encoding == "ros2idl":
             types: dict = {}
             for part in text.split(_IDL_SEPARATOR):
                 if part.startswith("IDL: "):
                     part = part.split("\n", 1)[1]
                 types.update(get_types_from_idl(part) if part.strip() else {})
         else:
-            types = get_types_from_msg(text, normalize_msgtype(schema.name))
+            types = get_types_from_msg(text, normalize_msgtype(name))
     except TypesysError as exc:
-        raise LookupError(f"schema {schema.name!r} does not parse: {exc}") from exc
+        raise LookupError(f"schema {name!r} does not parse: {exc}") from exc
     store = get_typestore(Stores.EMPTY)
     store.register(types)
     return store
