@@ -8,6 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from mcap.writer import Writer as McapWriter
+from rosbags.rosbag2 import CompressionFormat, CompressionMode
 from rosbags.rosbag2 import Writer as Bag2Writer
 from rosbags.typesys import Stores, get_typestore
 
@@ -240,3 +241,27 @@ def test_ros1_profile_mcap_reads(tmp_path: Path) -> None:
     streams = read_streams(path, CFG)
     np.testing.assert_array_equal(streams.scans[1].points, rig.scans[1].points)
     assert [i.data for i in streams.images] == [i.data for i in rig.images]
+
+
+def test_message_compressed_rosbag2_reads(tmp_path: Path) -> None:
+    """zstd per-message compression (``ros2 bag record --compression-mode message``)."""
+    store = get_typestore(Stores.ROS2_HUMBLE)
+    builder = MessageBuilder(2)
+    rig = make_rig_log(2)
+    bag = Bag2Writer(tmp_path / "zstd", version=9)
+    bag.set_compression(CompressionMode.MESSAGE, CompressionFormat.ZSTD)
+    with bag:
+        connections = {}
+        for image, scan in zip(rig.images, rig.scans, strict=True):
+            cloud = encode_pointcloud2(scan.points, scan.intensity)
+            for topic, (msgtype, msg) in [
+                    (CFG.topics.image, builder.image(CFG.topics.image, image)),
+                    (CFG.topics.sonar, builder.pointcloud2(CFG.topics.sonar, scan.stamp_ns,
+                                                           scan.frame_id, cloud))]:
+                if topic not in connections:
+                    connections[topic] = bag.add_connection(topic, msgtype, typestore=store)
+                bag.write(connections[topic], scan.log_time_ns,
+                          store.serialize_cdr(msg, msgtype))
+    streams = read_streams(tmp_path / "zstd", CFG)
+    np.testing.assert_array_equal(streams.scans[0].points, rig.scans[0].points)
+    assert len(streams.images) == 2

@@ -4,10 +4,10 @@ Messages are deserialised by a rosbags typestore built from the schemas embedded
 (``get_types_from_msg`` / ``get_types_from_idl``): generated code, 1.5-4x faster than
 ``mcap_ros2``'s dynamic decoder (Odometry 9 vs 34 us, a 10,500-point PointCloud2 13 vs 21 us).
 Chunk CRCs are checked, so a damaged chunk is reported instead of decoding into garbage.
-Several files (a rosbag2 directory with mcap storage) are
-merged in log-time order. MCAP files of the ``ros1`` profile (``ros1msg`` schemas, ``ros1``
-messages, names like ``sensor_msgs/PointCloud2``) read too; type names are reported in the ROS 2
-form ``sensor_msgs/msg/PointCloud2`` for both.
+Several files (a rosbag2 directory with mcap storage) are merged in log-time order. MCAP files
+of the ``ros1`` profile (``ros1msg`` schemas, ``ros1`` messages, names like
+``sensor_msgs/PointCloud2``) read too; type names are reported in the ROS 2 form
+``sensor_msgs/msg/PointCloud2`` for both.
 """
 
 from __future__ import annotations
