@@ -22,6 +22,7 @@ shard of pending rows per array.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import hashlib
 import json
@@ -49,7 +50,7 @@ from .errors import ConfigError, LogReadError
 from .masks import camera_visible_mask, sector_mask
 from .raycast import raycast_bev_indexed
 from .records import CameraInfo
-from .rosio.reader import read_streams
+from .rosio.reader import LogStreams, read_streams
 from .sessions import DEFAULT_RAW_ROOT, DEFAULT_TARGETS_ROOT, parse_sessions, session_dirname
 from .store import (
     FORMAT_VERSION,
@@ -225,18 +226,10 @@ class _FrameMaker:
         return flags
 
 
-def _camera_info(streams: Any) -> CameraInfo | None:
-    """The scene's camera intrinsics (the first message; they are static on this rig)."""
-    info = streams.camera_info
-    if isinstance(info, CameraInfo) or info is None:
-        return info
-    return info[0] if len(info) else None
-
-
-def targets_from_streams(streams: Any, cfg: PipelineConfig, session: int, scene: str,
+def targets_from_streams(streams: LogStreams, cfg: PipelineConfig, session: int, scene: str,
                          scene_index: int) -> SceneTargets:
     """A scene's ``LogStreams`` -> its targets (every RGB frame gets a row)."""
-    camera_info = _camera_info(streams)
+    camera_info = streams.camera_info
     alignment = align_scene(streams.images, streams.scans, streams.poses, streams.static_transforms,
                             camera_info, cfg)
     maker = _FrameMaker(cfg, alignment, camera_info, session, scene, scene_index)
@@ -248,7 +241,7 @@ def targets_from_streams(streams: Any, cfg: PipelineConfig, session: int, scene:
         grid, row = maker.targets(frame)
         collected.add(frame, grid, maker.visible, row)
     return collected.finish([c.to_dict() for c in alignment.clocks],
-                            [*getattr(streams, "problems", []), *alignment.problems])
+                            [*streams.problems, *alignment.problems])
 
 
 class _Collector:
@@ -372,7 +365,7 @@ def build_scene(job: SceneJob) -> SceneOutcome:
     return SceneOutcome(job.scene.name, meta, False, time.perf_counter() - start)
 
 
-def _read(path: Path, cfg: PipelineConfig) -> Any:
+def _read(path: Path, cfg: PipelineConfig) -> LogStreams:
     """``read_streams``, with any failure of a container library reported as a LogReadError.
 
     Readers translate the errors they know; a decompressor or parser error they did not
@@ -387,15 +380,26 @@ def _read(path: Path, cfg: PipelineConfig) -> Any:
         raise LogReadError(f"{path}: cannot be read ({type(exc).__name__}: {exc})") from exc
 
 
-def _run_jobs(jobs: Sequence[SceneJob], workers: int) -> Iterator[SceneOutcome]:
-    """Outcomes in job order whatever the scheduling (``workers`` <= 1: in this process)."""
+@contextlib.contextmanager
+def _scene_results(jobs: Sequence[SceneJob], workers: int) -> Iterator[Iterator[SceneOutcome]]:
+    """Outcomes in job order whatever the scheduling (``workers`` <= 1: in this process).
+
+    Every job is submitted on entry, so the workers fork before the caller opens the store:
+    forked children then hold no copy of zarr's event-loop thread. Fork (where the platform
+    has it) instead of spawn saves each worker ~2 s of imports; workers use no zarr, tqdm or
+    threads of the parent.
+    """
     if workers <= 1 or len(jobs) <= 1:
-        yield from map(build_scene, jobs)
+        yield map(build_scene, jobs)
         return
-    # spawn: workers must not inherit the parent's threads (zarr's event loop, tqdm).
-    context = multiprocessing.get_context("spawn")
+    method = "fork" if "fork" in multiprocessing.get_all_start_methods() else "spawn"
+    context = multiprocessing.get_context(method)
     with ProcessPoolExecutor(max_workers=min(workers, len(jobs)), mp_context=context) as pool:
-        yield from pool.map(build_scene, jobs)
+        try:
+            yield pool.map(build_scene, jobs)
+        except BaseException:
+            pool.shutdown(wait=True, cancel_futures=True)  # scenes not started are not built
+            raise
 
 
 # ---------------------------------------------------------------------------------------------
@@ -450,16 +454,17 @@ def build_session(session: int, raw_root: Path = DEFAULT_RAW_ROOT, out_root: Pat
         return done
     parts_dir = _prepare(out_dir)
     jobs = [SceneJob(session, s, cfg, parts_dir) for s in scenes]
-    merger = _Merger(out_dir, cfg)
-    try:
-        for job, outcome in zip(jobs, _run_jobs(jobs, workers), strict=True):
-            merger.add(job.scene, outcome)  # in scene order, while later scenes still run
-            if progress is not None:
-                progress(outcome.scene, len(outcome.meta["rows"]))
-        summary = merger.finish(session, scenes, command, build_key)
-    except BaseException:
-        merger.abort()
-        raise
+    with _scene_results(jobs, workers) as results:
+        merger = _Merger(out_dir, cfg)
+        try:
+            for job, outcome in zip(jobs, results, strict=True):
+                merger.add(job.scene, outcome)  # in scene order, while later scenes still run
+                if progress is not None:
+                    progress(outcome.scene, len(outcome.meta["rows"]))
+            summary = merger.finish(session, scenes, command, build_key)
+        except BaseException:
+            merger.abort()
+            raise
     return _finish(out_dir, summary, start, sum(o.reused for o in merger.outcomes))
 
 
