@@ -104,6 +104,7 @@ def test_records_serialise_to_plain_json():
     flag = Flag("pose_gap", "warn", "scene_000", "m", "t", (FrameRef("scene_000", 3, T0),))
     text = json.dumps(flag.to_dict())
     assert json.loads(text)["frames"][0] == {"scene": "scene_000", "frame": 3, "stamp_ns": T0}
-    assert worst(["pass", "info", "warn"]) == "warn" and worst([]) == "pass"
+    assert worst(["pass", "info", "warn"]) == "warn" and worst(["pass", "info"]) == "pass"
+    assert worst([]) == "pass"
     assert fault_check("s", "dropped_messages", "/c", 5, 6, 1).found_ok
     assert not fault_check("s", "dropped_messages", "/c", 5, 7, 1).found_ok

@@ -17,7 +17,7 @@ import numpy as np
 
 from ..errors import format_stamp
 
-VERDICTS = ("pass", "info", "warn", "fail")  # in increasing severity
+VERDICTS = ("info", "pass", "warn", "fail")  # in increasing severity (info: not applicable)
 
 # Grid cell states of the targets (contract of the "uscenes-targets" format).
 UNKNOWN, FREE, OCCUPIED = 0, 1, 2
