@@ -81,6 +81,14 @@ def frame_anchor(scene: str, frame: int) -> str:
 
 
 @dataclass(frozen=True)
+class GalleryPick(Record):
+    """A frame shown in the report's gallery, and why it was chosen."""
+
+    frame: FrameRef
+    reason: str  # e.g. "fewest points ray cast", "evenly spread over the session"
+
+
+@dataclass(frozen=True)
 class Flag(Record):
     """A condition a dataset engineer should look at, with the frames concerned."""
 
@@ -441,10 +449,13 @@ class FrameColumns:
     def written(self) -> np.ndarray:
         return self.row >= 0
 
+    def ref(self, k: int) -> FrameRef:
+        """FrameRef of the k-th row."""
+        return FrameRef(str(self.scene[k]), int(self.frame_index[k]), int(self.stamp_ns[k]))
+
     def refs(self, mask: np.ndarray) -> tuple[FrameRef, ...]:
         """FrameRefs of the frames where ``mask`` (F,) bool holds, in index order."""
-        return tuple(FrameRef(str(self.scene[k]), int(self.frame_index[k]), int(self.stamp_ns[k]))
-                     for k in np.flatnonzero(mask))
+        return tuple(self.ref(k) for k in np.flatnonzero(mask))
 
     def scenes(self) -> tuple[str, ...]:
         """Scene names in order of first appearance."""
@@ -602,7 +613,7 @@ class QAReport(Record):
     targets: TargetFindings
     invariants: InvariantFindings
     simulation: SimulationFindings | None
-    gallery: tuple[FrameRef, ...]
+    gallery: tuple[GalleryPick, ...]
 
 
 def describe_frame(ref: FrameRef) -> str:

@@ -14,6 +14,7 @@ by shard for the heatmaps and fractions.
 
 from __future__ import annotations
 
+import html
 import json
 import logging
 import os
@@ -35,7 +36,7 @@ from .findings import (
     CellFractions,
     FileInputs,
     FrameColumns,
-    FrameRef,
+    GalleryPick,
     InvariantFindings,
     QAReport,
     SimulationFindings,
@@ -185,28 +186,34 @@ def target_findings(cols: FrameColumns, sums: GridSums, cfg: PipelineConfig) -> 
 # Gallery selection (from the index alone)
 
 
-def choose_gallery(cols: FrameColumns, count: int) -> tuple[FrameRef, ...]:
-    """Up to ``count`` written frames: the extremes a dataset engineer wants to see first
-    (fewest points, most unknown, largest pose gap, largest residual), then frames evenly
-    spread over the session. Deterministic; in index order.
+GALLERY_EXTREMES = (
+    ("fewest points ray cast", lambda c: c.points_after.astype(np.float64)),
+    ("most unknown cells", lambda c: -c.frac_unknown),
+    ("largest pose interpolation gap", lambda c: -np.nan_to_num(c.pose_gap_ns)),
+    ("largest sonar residual", lambda c: -np.abs(np.nan_to_num(c.sonar_residual_ns))),
+)
+
+
+def choose_gallery(cols: FrameColumns, count: int) -> tuple[GalleryPick, ...]:
+    """Up to ``count`` written frames: first the extremes a dataset engineer wants to see
+    (fewest points, most unknown, largest pose gap, largest residual; at most half of the
+    gallery, and only where the frame stands out from the median), then frames spread evenly
+    over the session. Deterministic; in index order.
     """
     written = np.flatnonzero(cols.written)
     if count <= 0 or written.size == 0:
         return ()
-    chosen: list[int] = []
-    for key in (cols.points_after, -cols.frac_unknown, -np.nan_to_num(cols.pose_gap_ns),
-                -np.abs(np.nan_to_num(cols.sonar_residual_ns))):
-        k = int(written[np.argmin(key[written])])
-        if k not in chosen and len(chosen) < count // 2:
-            chosen.append(k)
-    for k in written[np.linspace(0, written.size - 1, num=min(count, written.size)).round().astype(int)]:
-        if len(chosen) >= count:
-            break
-        if int(k) not in chosen:
-            chosen.append(int(k))
-    mask = np.zeros(len(cols), bool)
-    mask[chosen] = True
-    return cols.refs(mask)
+    reasons: dict[int, str] = {}
+    for reason, key_of in GALLERY_EXTREMES:
+        key = key_of(cols)[written]
+        k = int(written[np.argmin(key)])
+        if key.min() < np.median(key) and k not in reasons and len(reasons) < count // 2:
+            reasons[k] = reason
+    spread = written[np.linspace(0, written.size - 1, num=min(count, written.size)).round().astype(int)]
+    for k in spread:
+        if len(reasons) < count:
+            reasons.setdefault(int(k), "evenly spread over the session")
+    return tuple(GalleryPick(cols.ref(k), reasons[k]) for k in sorted(reasons))
 
 
 # --------------------------------------------------------------------------------------------
@@ -284,14 +291,14 @@ def run_qa(session_dir: Path, raw_session_dir: Path | None = None, overrides: Se
     cols = FrameColumns.from_table(reader.index_all)
     logs = scene_logs(reader.attrs, raw_session_dir)
     evidence = [read_scene(s, cfg) for s in logs]
-    gallery_refs = choose_gallery(cols, cfg.qa.gallery_frames)
+    picks = choose_gallery(cols, cfg.qa.gallery_frames)
     sums = grid_sums(reader)
     validation = validate_session(reader.path)
     invariants = InvariantFindings(validation.ok, tuple(validation.checks), tuple(validation.problems))
     simulation = simulation_findings(reader, cols, evidence, logs, cfg)
-    report = assemble(reader, cols, evidence, sums, invariants, simulation, gallery_refs, cfg,
+    report = assemble(reader, cols, evidence, sums, invariants, simulation, picks, cfg,
                       raw_session_dir)
-    gallery = gallery_entries(reader, logs, gallery_refs, cfg)
+    gallery = gallery_entries(reader, logs, picks, cfg)
     html = report_page(report, cols, report_figures(cols, evidence, sums, reader.sector, report, cfg), gallery)
     return write_outputs(report, html, out_dir or reader.path / QA_DIR)
 
@@ -310,7 +317,7 @@ def simulation_findings(reader: TargetsReader, cols: FrameColumns, evidence: Seq
 
 def assemble(reader: TargetsReader, cols: FrameColumns, evidence: Sequence[SceneEvidence],
              sums: GridSums, invariants: InvariantFindings, simulation: SimulationFindings | None,
-             gallery: tuple[FrameRef, ...], cfg: PipelineConfig, raw_session_dir: Path | None) -> QAReport:
+             gallery: tuple[GalleryPick, ...], cfg: PipelineConfig, raw_session_dir: Path | None) -> QAReport:
     """Findings -> flags -> checks -> the ``QAReport`` record."""
     inputs = tuple(e.inputs for e in evidence)
     clocks = tuple(c for e in evidence for c in e.clocks)
@@ -332,22 +339,21 @@ def assemble(reader: TargetsReader, cols: FrameColumns, evidence: Sequence[Scene
         accumulation, targets, invariants, simulation, gallery)
 
 
-def gallery_entries(reader: TargetsReader, logs: Sequence[SceneLog], refs: Sequence[FrameRef],
+def gallery_entries(reader: TargetsReader, logs: Sequence[SceneLog], picks: Sequence[GalleryPick],
                     cfg: PipelineConfig) -> list[GalleryEntry]:
     """The gallery pictures, re-accumulating the points of each scene's chosen frames."""
-    if not refs:
+    if not picks:
         return []
     from .render import render_scene_frames
 
     entries = []
-    by_scene: dict[str, list[FrameRef]] = {}
-    for ref in refs:
-        by_scene.setdefault(ref.scene, []).append(ref)
     for scene_log in logs:
-        wanted = by_scene.get(scene_log.scene)
-        if wanted:
-            for ref, png, caption in render_scene_frames(reader, scene_log, [r.frame for r in wanted], cfg):
-                entries.append(GalleryEntry(ref, png, caption))
+        wanted = [p for p in picks if p.frame.scene == scene_log.scene]
+        if not wanted:
+            continue
+        pictures = render_scene_frames(reader, scene_log, [p.frame.frame for p in wanted], cfg)
+        for pick, (ref, png, caption) in zip(wanted, pictures, strict=True):
+            entries.append(GalleryEntry(ref, png, f"<b>{html.escape(pick.reason)}</b> · {caption}"))
     return entries
 
 
