@@ -69,6 +69,10 @@ _SMALL_SHARDS_PER_BIG = 16
 _RGB_CHUNK_BYTES = 128 * 1024
 _RGB_CHUNKS_PER_SHARD = 128
 _GRID_ARRAYS = ("grid", "observed", "visible")
+# zarr's default codec pipeline encodes and decodes one chunk per task (batch_size 1) on a
+# thread pool; our shards hold 64 one-frame chunks, so batching a whole shard into one call and
+# staying on the calling thread is ~2-3x faster for both writes and reads (bench_build.py --read).
+_ZARR_IO = {"codec_pipeline.batch_size": 256, "threading.max_workers": 1}
 _SMALL_ARRAYS = ("stamp_ns", "T_world_ref", "scene_index", "frame_index")
 
 
@@ -289,8 +293,9 @@ class _ShardAlignedAppender:
 
     def _write(self, data: np.ndarray) -> None:
         stop = self.written + len(data)
-        self.array.resize((stop, *self.array.shape[1:]))
-        self.array[self.written:stop] = data
+        with zarr.config.set(_ZARR_IO):
+            self.array.resize((stop, *self.array.shape[1:]))
+            self.array[self.written:stop] = data
         self.written = stop
 
     def _write_whole_shards(self) -> None:
@@ -552,7 +557,8 @@ class TargetsReader:
         if block is not None:
             return block.rgb(i - block.start), self.rgb_encoding[i]
         lo, hi = int(self.rgb_offsets[i]), int(self.rgb_offsets[i + 1])
-        return self._arrays["rgb_bytes"][lo:hi].tobytes(), self.rgb_encoding[i]
+        with zarr.config.set(_ZARR_IO):
+            return self._arrays["rgb_bytes"][lo:hi].tobytes(), self.rgb_encoding[i]
 
     def image(self, i: int) -> np.ndarray:
         """Frame ``i`` decoded to (H, W, 3) uint8 RGB (mono images are repeated to 3 channels)."""
@@ -566,16 +572,19 @@ class TargetsReader:
         if block is not None:
             k = i - block.start
             return block.grid[k], block.observed[k], block.visible[k]
-        return tuple(self._arrays[name][i] for name in _GRID_ARRAYS)  # type: ignore[return-value]
+        with zarr.config.set(_ZARR_IO):
+            return tuple(self._arrays[name][i] for name in _GRID_ARRAYS)  # type: ignore[return-value]
 
     def read_block(self, start: int, stop: int) -> TargetsBlock:
         """Frames ``[start, stop)`` in one read per array (fastest when shard-aligned)."""
         if not 0 <= start <= stop <= len(self):
             raise IndexError(f"{self.path}: block [{start}, {stop}) out of range [0, {len(self)}]")
         lo, hi = int(self.rgb_offsets[start]), int(self.rgb_offsets[stop])
-        arrays = {name: self._arrays[name][start:stop] for name in _GRID_ARRAYS}
+        with zarr.config.set(_ZARR_IO):
+            arrays = {name: self._arrays[name][start:stop] for name in _GRID_ARRAYS}
+            rgb_bytes = self._arrays["rgb_bytes"][lo:hi]
         return TargetsBlock(
-            start=start, **arrays, rgb_bytes=self._arrays["rgb_bytes"][lo:hi],
+            start=start, **arrays, rgb_bytes=rgb_bytes,
             rgb_offsets=self.rgb_offsets[start:stop + 1] - lo, stamp_ns=self.stamp_ns[start:stop],
             T_world_ref=self.T_world_ref[start:stop], scene_index=self.scene_index[start:stop],
             frame_index=self.frame_index[start:stop], rgb_encoding=self.rgb_encoding[start:stop],
