@@ -200,8 +200,8 @@ class _FrameMaker:
         scans = [self.alignment.scans[k] for k in frame.scan_indices]
         seed = frame_seed(self.session, self.scene, frame.frame_index, frame.stamp_ns)
         cloud = accumulate(scans, list(frame.T_ref_sonar), frame.stamp_ns, self.cfg.accumulate, seed)
-        counts = dict(scans_used=len(np.unique(cloud.scan_index)) if len(cloud.scan_index) else 0,
-                      points_before=int(cloud.points_before), points_after=int(cloud.points_after))
+        counts = dict(scans_used=cloud.num_scans, points_before=int(cloud.points_before),
+                      points_after=int(cloud.points_after))
         if cloud.points.shape[0] < self.cfg.accumulate.min_points:
             return None, self.row(frame, drop_reason=DropReason.TOO_FEW_POINTS.value, **counts)
         bev = raycast_bev_indexed(cloud.points[:, :2], cloud.origins[:, :2], cloud.scan_index,
