@@ -305,13 +305,10 @@ def run_qa(session_dir: Path, raw_session_dir: Path | None = None, overrides: Se
 
 def simulation_findings(reader: TargetsReader, cols: FrameColumns, evidence: Sequence[SceneEvidence],
                         logs: Sequence[SceneLog], cfg: PipelineConfig) -> SimulationFindings | None:
-    """Agreement with the simulator's truth, when the raw logs come with a manifest."""
-    from . import simcheck
+    """Agreement with the simulator's truth, when the raw logs come with truth files."""
+    from .simcheck import simulation_check
 
-    manifest = simcheck.find_manifest(logs)
-    if manifest is None:
-        return None
-    return simcheck.simulation_check(manifest, reader, cols, [e.inputs for e in evidence],
+    return simulation_check(reader, cols, [e.inputs for e in evidence],
                             [c for e in evidence for c in e.clocks], logs, cfg)
 
 
