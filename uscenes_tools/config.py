@@ -189,6 +189,7 @@ class QAConfig:
     max_drop_fraction_warn: float = 0.05  # scenes dropping more RGB frames are flagged
     max_drop_fraction_fail: float = 0.5
     min_oracle_iou: float = 0.5  # simulated sessions: occupied-cell IoU with the oracle
+    oracle_frames: int = 12  # simulated sessions: frames per scene compared with the oracle
     bands_m: tuple[float, ...] = (0.5, 3.0, 6.0, 10.0)  # near / mid / far edges along x
     gallery_frames: int = 8  # sample frames in the report's gallery
 
