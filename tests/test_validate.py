@@ -94,6 +94,7 @@ def test_index_mismatches_are_found(session: Path) -> None:
     assert any("frame 2: index frac_free" in p for p in problems)
     assert any("index row 4: row 4 with drop_reason 'because'" in p for p in problems)
     assert any("written rows are not 0..39 once each (39 rows" in p for p in problems)
+    assert any("attrs.drops {} but the index drops {'because': 1}" in p for p in problems)
 
 
 def test_bad_image_and_offsets_are_found(session: Path) -> None:

@@ -201,6 +201,12 @@ class _Checker:
                                 f"({written.size} rows >= 0, {np.unique(written).size} distinct)")
         if marker is not None and marker.get("num_frames") != self.num_frames:
             self.p.add("index", f"{SUCCESS_NAME} says {marker.get('num_frames')} frames, attrs {self.num_frames}")
+        counted: dict[str, int] = {}
+        for reason in reasons:
+            if reason is not None:
+                counted[reason] = counted.get(reason, 0) + 1
+        if "drops" in self.attrs and self.attrs["drops"] != counted:
+            self.p.add("index", f"attrs.drops {self.attrs['drops']} but the index drops {counted}")
         known = {r.value for r in DropReason}
         for k, (row, reason) in enumerate(zip(rows, reasons, strict=True)):
             if (row >= 0) == (reason is not None):
