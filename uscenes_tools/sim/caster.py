@@ -1,0 +1,59 @@
+"""Exact ray casting against a scene mesh with open3d's ``RaycastingScene`` (BVH, all cores).
+
+Both sensors and the oracle go through ``MeshCaster.cast``: rays are (origin, unit direction)
+so the hit distance ``t`` is the range in metres.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .._open3d import o3d
+
+INVALID_ID = np.uint32(0xFFFFFFFF)  # open3d's primitive id of a ray that hit nothing
+
+
+@dataclass(frozen=True)
+class Hits:
+    """First intersections of N rays; misses have ``t = inf`` and ``triangle = -1``."""
+
+    t: np.ndarray  # (N,) float32 metres
+    triangle: np.ndarray  # (N,) int64
+    uv: np.ndarray  # (N, 2) float32 barycentric (u, v): p = (1-u-v) v0 + u v1 + v v2
+    normal: np.ndarray  # (N, 3) float32 unit face normal (winding order)
+
+    @property
+    def hit(self) -> np.ndarray:
+        return np.isfinite(self.t)
+
+
+class MeshCaster:
+    """A ``RaycastingScene`` holding one triangle mesh."""
+
+    def __init__(self, vertices: np.ndarray, triangles: np.ndarray) -> None:
+        """``vertices`` (V, 3) float32, ``triangles`` (T, 3) int."""
+        self._scene = o3d.t.geometry.RaycastingScene()
+        self._scene.add_triangles(
+            o3d.core.Tensor(np.ascontiguousarray(vertices, dtype=np.float32)),
+            o3d.core.Tensor(np.ascontiguousarray(triangles, dtype=np.uint32)))
+
+    def cast(self, origins: np.ndarray, directions: np.ndarray) -> Hits:
+        """(N, 3) or (3,) origins, (N, 3) unit directions (world frame) -> ``Hits``."""
+        dirs = np.asarray(directions, dtype=np.float32)
+        rays = np.empty((dirs.shape[0], 6), dtype=np.float32)
+        rays[:, :3] = origins
+        rays[:, 3:] = dirs
+        out = self._scene.cast_rays(o3d.core.Tensor(rays))
+        ids = out["primitive_ids"].numpy()
+        triangle = np.where(ids == INVALID_ID, -1, ids.astype(np.int64))
+        return Hits(out["t_hit"].numpy(), triangle, out["primitive_uvs"].numpy(),
+                    out["primitive_normals"].numpy())
+
+    def highest_surface(self, xy: np.ndarray, z_from: float = 1000.0) -> np.ndarray:
+        """(N, 2) -> (N,) float64 height of the first surface hit looking straight down."""
+        origins = np.column_stack([xy, np.full(xy.shape[0], z_from)]).astype(np.float32)
+        down = np.tile(np.array([0.0, 0.0, -1.0], dtype=np.float32), (xy.shape[0], 1))
+        hits = self.cast(origins, down)
+        return np.where(hits.hit, z_from - hits.t.astype(np.float64), -np.inf)

@@ -1,0 +1,362 @@
+"""Underwater image formation for the simulated camera.
+
+Per pixel, with ``t`` the distance along the camera ray to the first surface and ``c`` the
+per-channel attenuation of the session (a simplified Jaffe-McGlamery / Akkaynak-Treibitz
+model):
+
+    L = albedo(x) * (E_sun(n) + sum_lamps E_lamp(x, n)) * exp(-c t)     direct signal
+      + B_inf * (1 - exp(-c t)) * up(d)                                 veiling light
+      + sum_lamps  integral_0^t  beta * E_lamp(s) exp(-c s) ds          lamp backscatter
+
+``E_lamp`` falls off with the inverse square, the lamp's cosine-power cone, the incidence
+cosine and ``exp(-c d)`` over the lamp-to-surface path; ``E_sun`` is downwelling light
+weighted by the upward-facing part of the normal. Surfaces carry procedural textures
+(sediment patches and ripples, quay blocks, fouled pilings, rusty plating, rock, reef) from a
+3-D noise lattice in world coordinates, so texture stays put on the geometry as the vehicle
+moves. Marine snow is a world-fixed particle field lit by the lamps; sensor noise (read +
+shot) is added after a soft-shoulder exposure curve and sRGB-like gamma. Everything heavy is
+in numba kernels; open3d does the ray casting.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from dataclasses import dataclass
+
+import cv2
+import numba
+import numpy as np
+
+from ..geometry import invert_transform, transform_points
+from .camera import PinholeCamera
+from .caster import MeshCaster
+from .noise import fbm3, noise3
+from .water import SessionConditions
+from .world import BLOCKS, FOULED, REEF, RIPPLE_WAVELENGTH, ROCK, RUST, SEDIMENT, WorldMesh
+
+# numba tries TBB first: the TBB of this environment is too old (it warns and falls back), and
+# both TBB and a spinning OpenMP pool fight open3d's ray casting threads for the cores. Use
+# OpenMP with passive waiting unless the user chose otherwise.
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+if "NUMBA_THREADING_LAYER" not in os.environ:
+    numba.config.THREADING_LAYER_PRIORITY = ["omp", "workqueue", "tbb"]
+
+# Lamps on the vehicle (base_link, metres), aimed forward and down like the camera.
+LAMP_POSITIONS = ((0.38, 0.32, 0.14), (0.38, -0.32, 0.14))
+# The lamps' cone falls off as cos^3 off axis (half power at ~37 deg; hard-coded in numba).
+# They are tilted further down than the camera so that their hot spot lies on the seabed a
+# few metres ahead, as on work-class ROVs.
+LAMP_TILT_DEG = 15.0
+SNOW_TILE = 8.0  # m, side of the periodic marine snow tile
+SNOW_DRIFT = (0.03, -0.02, -0.01)  # m/s, the current carrying the particles
+SNOW_DIAMETER = 0.003  # m, a typical marine snow flake
+SNOW_ALBEDO = 0.5
+# Distances (m) and widths (m) of the samples of the lamp backscatter integral.
+SCATTER_SAMPLES = np.array([[0.2, 0.25], [0.45, 0.3], [0.8, 0.4], [1.25, 0.55], [1.9, 0.75],
+                            [2.8, 1.05], [4.0, 1.6], [6.0, 2.4]], dtype=np.float32)
+SCATTER_GAIN = 0.0015  # scattering coefficient x phase function towards the camera, 1/m/sr
+NOISE_TABLE_BITS = 22  # 4 M normal draws per scene, read at a per-frame offset
+
+
+@dataclass(frozen=True)
+class Lamps:
+    positions: np.ndarray  # (L, 3) float32
+    axes: np.ndarray  # (L, 3) float32, unit
+    radiance: np.ndarray  # (3,) float32 lamp power x colour
+
+
+class Renderer:
+    """Renders one scene's camera frames: ray cast, shade, marine snow, noise, JPEG."""
+
+    def __init__(self, world: WorldMesh, caster: MeshCaster, camera: PinholeCamera,
+                 conditions: SessionConditions, T_base_optical: np.ndarray,
+                 rng: np.random.Generator, jpeg_quality: int) -> None:
+        self.world, self.caster, self.camera = world, caster, camera
+        self.conditions = conditions
+        self.T_base_optical = T_base_optical
+        self.jpeg_quality = jpeg_quality
+        self.rays_optical = camera.pixel_rays()
+        self.water = np.array([*conditions.attenuation, *conditions.backscatter,
+                               *conditions.ambient, conditions.turbidity], dtype=np.float32)
+        self.lamp_radiance = (conditions.lamp_power *
+                              np.asarray(conditions.lamp_colour)).astype(np.float32)
+        count = round(conditions.marine_snow * SNOW_TILE**3)
+        self.snow = rng.uniform(0.0, SNOW_TILE, (count, 3))
+        self.snow_size = rng.uniform(0.5, 1.5, count)  # relative particle size
+        self.gauss = rng.standard_normal(1 << NOISE_TABLE_BITS, dtype=np.float32)
+        self.gamma_lut = np.round(255.0 * np.linspace(0, 1, 4096) ** (1 / 2.2)).astype(np.uint8)
+        self.scatter = self._scatter_table()
+
+    def render(self, T_world_base: np.ndarray, time_s: float, frame_index: int) -> np.ndarray:
+        """(H, W, 3) uint8 BGR image seen from ``T_world_base`` (4, 4) at ``time_s``."""
+        T_world_optical = T_world_base @ self.T_base_optical
+        origin = T_world_optical[:3, 3].astype(np.float32)
+        # A C-contiguous rotation: numpy's matmul of a read-only (N, 3) array with a
+        # transposed view takes a slow non-BLAS path (~20x slower).
+        dirs = self.rays_optical @ np.ascontiguousarray(T_world_optical[:3, :3].T, np.float32)
+        hits = self.caster.cast(origin, dirs)
+        lamps = self._lamps(T_world_optical)
+        w = self.world
+        radiance = np.empty((dirs.shape[0], 3), dtype=np.float32)
+        _shade(origin, dirs, hits.t, hits.triangle, hits.uv, w.triangles, w.vertex_normals,
+               w.triangle_structure, w.materials, w.lattice, lamps.positions, lamps.axes,
+               lamps.radiance, self.water, self.scatter, SCATTER_SAMPLES, radiance)
+        image = radiance.reshape(self.camera.height, self.camera.width, 3)
+        self._marine_snow(image, hits.t, T_world_optical, lamps, time_s)
+        out = np.empty(image.shape, dtype=np.uint8)
+        offset = (frame_index * 7_919_117) % self.gauss.shape[0]
+        _expose(image, np.float32(self.conditions.exposure), np.float32(self.conditions.noise),
+                self.gauss, offset, self.gamma_lut, out)
+        return out
+
+    def encode(self, image_bgr: np.ndarray) -> bytes:
+        """JPEG bytes of a BGR image (OpenCV's libjpeg: same input, same bytes)."""
+        ok, buffer = cv2.imencode(".jpg", image_bgr, [cv2.IMWRITE_JPEG_QUALITY, self.jpeg_quality])
+        if not ok:  # pragma: no cover - OpenCV fails only on invalid arrays
+            raise RuntimeError("JPEG encoding failed")
+        return buffer.tobytes()
+
+    def _lamps(self, T_world_optical: np.ndarray) -> Lamps:
+        """The lamps in the world, aimed along the optical axis tilted down by LAMP_TILT_DEG."""
+        T_world_base = T_world_optical @ invert_transform(self.T_base_optical)
+        positions = transform_points(T_world_base, np.asarray(LAMP_POSITIONS))
+        tilt = np.deg2rad(LAMP_TILT_DEG)
+        axis_optical = np.array([0.0, np.sin(tilt), np.cos(tilt)])  # optical y points down
+        axes = np.tile(T_world_optical[:3, :3] @ axis_optical, (len(LAMP_POSITIONS), 1))
+        return Lamps(positions.astype(np.float32), axes.astype(np.float32), self.lamp_radiance)
+
+    def _scatter_table(self) -> np.ndarray:
+        """(H * W, S, 3) float32 cumulative lamp backscatter per pixel (camera frame)."""
+        lamps = self._lamps(np.eye(4))
+        table = np.empty((self.rays_optical.shape[0], SCATTER_SAMPLES.shape[0], 3),
+                         dtype=np.float32)
+        _scatter_table(self.rays_optical, lamps.positions, lamps.axes, self.water,
+                       SCATTER_SAMPLES, table)
+        return table * self.lamp_radiance
+
+    def _marine_snow(self, image: np.ndarray, t_hit: np.ndarray, T_world_optical: np.ndarray,
+                     lamps: Lamps, time_s: float) -> None:
+        """Splat the lamp-lit particles within 4 m in front of the camera into ``image``."""
+        origin = T_world_optical[:3, 3]
+        drifted = self.snow + np.asarray(SNOW_DRIFT) * time_s
+        # The nearest copy of each particle of the periodic tile, around the camera.
+        rel = np.mod(drifted - origin + 0.5 * SNOW_TILE, SNOW_TILE) - 0.5 * SNOW_TILE
+        local = rel @ T_world_optical[:3, :3]
+        front = (local[:, 2] > 0.25) & (local[:, 2] < 0.5 * SNOW_TILE)
+        local, size, world = local[front], self.snow_size[front], rel[front] + origin
+        pixels = self.camera.project(local)
+        inside = ((pixels[:, 0] > -4) & (pixels[:, 0] < self.camera.width + 4) &
+                  (pixels[:, 1] > -4) & (pixels[:, 1] < self.camera.height + 4))
+        if not inside.any():
+            return
+        _splat_snow(image, t_hit.reshape(image.shape[:2]), pixels[inside].astype(np.float32),
+                    local[inside].astype(np.float32), world[inside].astype(np.float32),
+                    size[inside].astype(np.float32), np.float32(self.camera.K[0, 0]),
+                    lamps.positions, lamps.axes, lamps.radiance, self.water)
+
+
+@numba.njit(cache=True, fastmath=True, inline="always")
+def _smoothstep(a: float, b: float, x: float) -> float:
+    s = min(max((x - a) / (b - a), 0.0), 1.0)
+    return s * s * (3.0 - 2.0 * s)
+
+
+@numba.njit(cache=True, fastmath=True, inline="always")
+def _mix(a: float, b: float, w: float) -> float:
+    return a * (1.0 - w) + b * w
+
+
+@numba.njit(cache=True, fastmath=True)
+def _albedo(m: np.ndarray, s: int, lattice: np.ndarray, x: float, y: float, z: float,
+            nz: float) -> tuple[float, float, float]:
+    """Surface colour (r, g, b) of the material row ``m[s]`` at world point (x, y, z)."""
+    pattern = int(m[s, 0])
+    scale, contrast, ax, ay = m[s, 10], m[s, 11], m[s, 12], m[s, 13]
+    f = fbm3(lattice, x, y, z, scale)
+    grain = 0.86 + 0.28 * noise3(lattice, x * 19.0, y * 19.0, z * 19.0)
+    wa, wb, wc, gain = 1.0, 0.0, 0.0, grain  # weights of colours A, B, C and a brightness
+    if pattern == SEDIMENT:
+        wb = _smoothstep(0.38, 0.66, f)
+        warp = 5.0 * noise3(lattice, x * 0.7 + 31.0, y * 0.7, z * 0.7)
+        ripple = 0.5 + 0.5 * math.sin(6.2831853 * (x * ax + y * ay) / RIPPLE_WAVELENGTH + warp)
+        wc = _smoothstep(0.80, 0.86, noise3(lattice, x * 9.0, y * 9.0, z * 9.0 + 50.0))
+        gain = (0.80 + 0.40 * ripple * contrast) * grain
+    elif pattern == BLOCKS:
+        along, course = (x * ax + y * ay) / 1.2, z / 0.6
+        row = math.floor(course)
+        if int(row) % 2 == 1:
+            along += 0.5
+        col = math.floor(along)
+        gain = grain * (0.75 + 0.5 * noise3(lattice, col * 1.7, row * 2.3, 7.0))
+        wb = _smoothstep(0.45, 0.7, f) * min(max(1.0 - z / 3.5, 0.0), 1.0)
+        if along - col < 0.035 or course - row < 0.06:
+            wc = 1.0  # mortar joint
+    elif pattern == FOULED:
+        gain = grain * (0.7 + 0.6 * noise3(lattice, x * 7.0, y * 7.0, z * 0.8))  # streaks
+        wb = _smoothstep(0.42, 0.62, f) * min(max(1.3 - z / 4.0, 0.3), 1.0)
+        wc = _smoothstep(0.76, 0.82, noise3(lattice, x * 14.0, y * 14.0, z * 14.0))
+    elif pattern == RUST:
+        drip = noise3(lattice, x * 5.0, y * 5.0, z * 0.6)
+        wb = _smoothstep(0.48, 0.7, 0.7 * f + 0.3 * drip)
+        wc = _smoothstep(0.5, 0.9, nz) * _smoothstep(0.35, 0.6, f)  # growth on the upper side
+        if z / 0.9 - math.floor(z / 0.9) < 0.04:
+            gain *= 0.55  # plate seam
+    elif pattern == ROCK:
+        wb = _smoothstep(0.35, 0.65, f) * contrast
+        wc = _smoothstep(0.68, 0.78, noise3(lattice, x * 3.0 + 11.0, y * 3.0, z * 3.0))
+    else:  # REEF: bands of three colours
+        wa = 1.0 - _smoothstep(0.35, 0.48, f)
+        wc = _smoothstep(0.55, 0.68, f)
+        wb = 1.0 - wa - wc
+        gain = 0.7 + 0.6 * grain - 0.6
+    out = [0.0, 0.0, 0.0]
+    for c in range(3):
+        if pattern == REEF:
+            value = m[s, 1 + c] * wa + m[s, 4 + c] * wb + m[s, 7 + c] * wc
+        else:
+            value = _mix(_mix(m[s, 1 + c], m[s, 4 + c], wb), m[s, 7 + c], wc)
+        out[c] = value * gain
+    return out[0], out[1], out[2]
+
+
+@numba.njit(cache=True, fastmath=True, inline="always")
+def _lamp_geometry(px: float, py: float, pz: float, lamp_pos: np.ndarray, axis: np.ndarray,
+                   k: int, nx: float, ny: float, nz: float) -> tuple[float, float]:
+    """(geometric irradiance factor, distance) of lamp ``k`` at a point with normal n.
+
+    The factor is incidence cosine x cos^3 cone / d^2; pass n = 0 for a particle in the
+    water (no incidence term). Attenuation over the distance is applied per channel.
+    """
+    lx, ly, lz = lamp_pos[k, 0] - px, lamp_pos[k, 1] - py, lamp_pos[k, 2] - pz
+    d2 = lx * lx + ly * ly + lz * lz + 1e-6
+    d = math.sqrt(d2)
+    on_axis = -(lx * axis[k, 0] + ly * axis[k, 1] + lz * axis[k, 2]) / d
+    if on_axis <= 0.0:
+        return 0.0, d
+    incidence = 1.0
+    if nx != 0.0 or ny != 0.0 or nz != 0.0:
+        incidence = (nx * lx + ny * ly + nz * lz) / d
+        if incidence <= 0.0:
+            return 0.0, d
+    return incidence * on_axis * on_axis * on_axis / max(d2, 0.05), d
+
+
+@numba.njit(parallel=True, cache=True, fastmath=True)
+def _scatter_table(rays, lamp_pos, lamp_axis, water, samples, out):
+    """Cumulative lamp backscatter (N, S, 3) along each camera ray up to each sample distance.
+
+    In the optical frame the lamps are fixed to the camera, so this integral depends on the
+    pixel and the distance to the first surface only: it is tabulated once per scene.
+    """
+    for i in numba.prange(rays.shape[0]):
+        acc = np.zeros(3)
+        for s in range(samples.shape[0]):
+            dist, width = samples[s, 0], samples[s, 1]
+            qx, qy, qz = dist * rays[i, 0], dist * rays[i, 1], dist * rays[i, 2]
+            for k in range(lamp_pos.shape[0]):
+                geo, d = _lamp_geometry(qx, qy, qz, lamp_pos, lamp_axis, k, 0.0, 0.0, 0.0)
+                for c in range(3):
+                    acc[c] += width * geo * math.exp(-water[c] * (d + dist))
+            for c in range(3):
+                out[i, s, c] = acc[c] * SCATTER_GAIN * water[9]
+
+
+@numba.njit(cache=True, fastmath=True, inline="always")
+def _scatter_until(table, samples, i, t, c):
+    """Lamp backscatter of ray ``i`` in front of a surface at distance ``t`` (channel c)."""
+    last = samples.shape[0] - 1
+    if t >= samples[last, 0]:
+        return table[i, last, c]
+    s = 0
+    while samples[s, 0] <= t:
+        s += 1
+    before = table[i, s - 1, c] if s > 0 else 0.0
+    start = samples[s - 1, 0] if s > 0 else 0.0
+    w = (t - start) / (samples[s, 0] - start)
+    return before + w * (table[i, s, c] - before)
+
+
+@numba.njit(parallel=True, cache=True, fastmath=True)
+def _shade(origin, dirs, t_hit, triangle, uv, triangles, vnormals, tri_struct, materials,
+           lattice, lamp_pos, lamp_axis, lamp_rgb, water, scatter, samples, out):
+    """Linear radiance (N, 3) of each camera ray; see the module docstring for the model."""
+    for i in numba.prange(dirs.shape[0]):
+        dx, dy, dz = dirs[i, 0], dirs[i, 1], dirs[i, 2]
+        up = 0.75 + 0.5 * max(dz, 0.0)  # the veiling light is brighter towards the surface
+        tri = triangle[i]
+        if tri < 0:
+            for c in range(3):
+                out[i, c] = water[3 + c] * up + scatter[i, samples.shape[0] - 1, c]
+            continue
+        t = t_hit[i]
+        u, v = uv[i, 0], uv[i, 1]
+        a, b, e = triangles[tri, 0], triangles[tri, 1], triangles[tri, 2]
+        nx = (1 - u - v) * vnormals[a, 0] + u * vnormals[b, 0] + v * vnormals[e, 0]
+        ny = (1 - u - v) * vnormals[a, 1] + u * vnormals[b, 1] + v * vnormals[e, 1]
+        nz = (1 - u - v) * vnormals[a, 2] + u * vnormals[b, 2] + v * vnormals[e, 2]
+        norm = math.sqrt(nx * nx + ny * ny + nz * nz) + 1e-9
+        if nx * dx + ny * dy + nz * dz > 0.0:
+            norm = -norm  # seen from behind: shade the visible side
+        nx, ny, nz = nx / norm, ny / norm, nz / norm
+        px, py, pz = origin[0] + t * dx, origin[1] + t * dy, origin[2] + t * dz
+        albedo = _albedo(materials, tri_struct[tri], lattice, px, py, pz, nz)
+        g0, d0 = _lamp_geometry(px, py, pz, lamp_pos, lamp_axis, 0, nx, ny, nz)
+        g1, d1 = _lamp_geometry(px, py, pz, lamp_pos, lamp_axis, 1, nx, ny, nz)
+        sky = 0.25 + 0.75 * max(nz, 0.0)
+        for c in range(3):
+            atten = water[c]
+            lamp = (g0 * math.exp(-atten * d0) + g1 * math.exp(-atten * d1)) * lamp_rgb[c]
+            transmission = math.exp(-atten * t)
+            value = albedo[c] * (water[6 + c] * sky + lamp) * transmission
+            value += water[3 + c] * up * (1.0 - transmission)
+            out[i, c] = value + _scatter_until(scatter, samples, i, t, c)
+
+
+@numba.njit(cache=True, fastmath=True)
+def _splat_snow(image, t_hit, pixels, local, world, size, focal, lamp_pos, lamp_axis, lamp_rgb,
+                water):
+    """Add Gaussian blobs of lamp-lit particles not hidden behind a surface."""
+    height, width = image.shape[0], image.shape[1]
+    for p in range(pixels.shape[0]):
+        depth = local[p, 2]
+        dist = math.sqrt(local[p, 0] ** 2 + local[p, 1] ** 2 + depth**2)
+        u, v = pixels[p, 0], pixels[p, 1]
+        iu, iv = round(u), round(v)
+        if 0 <= iu < width and 0 <= iv < height and t_hit[iv, iu] < dist:
+            continue  # behind the seabed or a structure
+        sigma = max(0.5, focal * SNOW_DIAMETER * size[p] / depth)
+        radius = math.ceil(2.5 * sigma)
+        g0, d0 = _lamp_geometry(world[p, 0], world[p, 1], world[p, 2], lamp_pos, lamp_axis, 0,
+                                0.0, 0.0, 0.0)
+        g1, d1 = _lamp_geometry(world[p, 0], world[p, 1], world[p, 2], lamp_pos, lamp_axis, 1,
+                                0.0, 0.0, 0.0)
+        # A particle smaller than a pixel spreads its light over the blob.
+        spread = SNOW_ALBEDO * min(1.0, 0.7 / (sigma * sigma))
+        for c in range(3):
+            light = g0 * math.exp(-water[c] * d0) + g1 * math.exp(-water[c] * d1)
+            peak = spread * light * lamp_rgb[c] * math.exp(-water[c] * dist)
+            for yy in range(max(0, iv - radius), min(height, iv + radius + 1)):
+                for xx in range(max(0, iu - radius), min(width, iu + radius + 1)):
+                    r2 = (xx - u) ** 2 + (yy - v) ** 2
+                    image[yy, xx, c] += peak * math.exp(-0.5 * r2 / (sigma * sigma))
+
+
+@numba.njit(parallel=True, cache=True, fastmath=True)
+def _expose(image, exposure, noise, gauss, offset, gamma_lut, out):
+    """Exposure, shoulder, read + shot noise and gamma -> uint8 BGR ``out`` (H, W, 3).
+
+    ``gauss`` is a table of standard normal draws (power-of-two length) read from ``offset``:
+    the noise of a frame is fixed by the frame, whatever the number of threads.
+    """
+    height, width = image.shape[0], image.shape[1]
+    mask = gauss.shape[0] - 1
+    top = gamma_lut.shape[0] - 1
+    for y in numba.prange(height):
+        for x in range(width):
+            for ch in range(3):
+                level = 1.0 - math.exp(-exposure * max(image[y, x, ch], 0.0))
+                g = gauss[(offset + (y * width + x) * 3 + ch) & mask]
+                level += g * noise * (1.0 + 0.6 * math.sqrt(level))
+                level = min(max(level, 0.0), 1.0)
+                out[y, x, 2 - ch] = gamma_lut[int(level * top + 0.5)]

@@ -1,0 +1,106 @@
+"""Per-session water, light and seabed conditions.
+
+Each USCenes session is one dive: the water (per-channel attenuation, backscatter colour,
+turbidity), the light (depth, sun, the ROV's lamps), marine snow and the sediment stay the
+same for all its scenes. Sessions 2, 3, 5-8 are clear-to-moderate coastal dives of one site
+family; session 4 is the held-out dive: a turbid, green-brown harbour at dusk, lit mostly by
+the lamps, with more marine snow and dark mud. The values are fixed presets (not drawn from
+the seed) so that a session means the same water in every synthesised dataset.
+
+Colours and coefficients are (R, G, B). Attenuation ``c`` is the beam attenuation in 1/m
+(Jerlov coastal types are ~0.2-0.6 in red, ~0.1-0.3 in green/blue); ``backscatter`` is the
+veiling light B_inf of an infinitely long path; ``turbidity`` scales the scattering of the
+lamps' light back into the camera.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+from typing import Any
+
+from ..errors import ConfigError
+from ..sessions import ALL_SESSIONS
+
+RGB = tuple[float, float, float]
+
+
+@dataclass(frozen=True)
+class SessionConditions:
+    """Water, light and seabed of one session (see the module docstring for units)."""
+
+    session: int
+    description: str
+    attenuation: RGB  # c, 1/m
+    backscatter: RGB  # B_inf, linear radiance of the veiling light
+    turbidity: float  # scale of lamp light scattered back into the camera
+    ambient: RGB  # downwelling (sun) irradiance reaching the scene, linear
+    lamp_power: float  # irradiance of each lamp at 1 m on axis, linear
+    lamp_colour: RGB
+    marine_snow: float  # particles per m^3
+    sediment_albedo: RGB
+    sediment_albedo_2: RGB  # second sediment colour (patches, ripple troughs)
+    seabed_reflectivity: float  # acoustic: relative echo strength of the sediment
+    exposure: float  # camera gain applied before the tone curve
+    noise: float  # read noise, fraction of full scale
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+
+_CLEAR = dict(turbidity=1.0, lamp_colour=(1.0, 0.97, 0.92), marine_snow=0.5,
+              seabed_reflectivity=0.55, noise=0.008)
+
+PRESETS: dict[int, SessionConditions] = {
+    2: SessionConditions(
+        2, "clear coastal, bright overcast, sand", attenuation=(0.42, 0.12, 0.14),
+        backscatter=(0.004, 0.045, 0.065), ambient=(0.20, 0.33, 0.36), lamp_power=4.0,
+        sediment_albedo=(0.62, 0.58, 0.48), sediment_albedo_2=(0.52, 0.49, 0.40),
+        exposure=1.5, **_CLEAR),
+    3: SessionConditions(
+        3, "coastal, sunny, shell sand", attenuation=(0.45, 0.13, 0.16),
+        backscatter=(0.005, 0.05, 0.06), ambient=(0.24, 0.40, 0.40), lamp_power=3.5,
+        sediment_albedo=(0.70, 0.66, 0.55), sediment_albedo_2=(0.58, 0.55, 0.46),
+        exposure=1.35, **_CLEAR),
+    5: SessionConditions(
+        5, "coastal, overcast, grey sand", attenuation=(0.48, 0.15, 0.17),
+        backscatter=(0.005, 0.045, 0.055), ambient=(0.16, 0.28, 0.32), lamp_power=4.5,
+        sediment_albedo=(0.55, 0.54, 0.48), sediment_albedo_2=(0.45, 0.45, 0.40),
+        exposure=1.65, **_CLEAR),
+    6: SessionConditions(
+        6, "clear, sunny, white sand", attenuation=(0.40, 0.11, 0.12),
+        backscatter=(0.004, 0.04, 0.07), ambient=(0.24, 0.38, 0.44), lamp_power=3.5,
+        sediment_albedo=(0.74, 0.70, 0.60), sediment_albedo_2=(0.62, 0.59, 0.50),
+        exposure=1.3, **_CLEAR),
+    7: SessionConditions(
+        7, "coastal, moderate, muddy sand", attenuation=(0.50, 0.17, 0.20),
+        backscatter=(0.006, 0.05, 0.05), ambient=(0.14, 0.25, 0.25), lamp_power=5.0,
+        sediment_albedo=(0.50, 0.47, 0.38), sediment_albedo_2=(0.41, 0.39, 0.32),
+        exposure=1.8, **_CLEAR),
+    8: SessionConditions(
+        8, "coastal, late afternoon, sand and gravel", attenuation=(0.46, 0.14, 0.17),
+        backscatter=(0.005, 0.04, 0.055), ambient=(0.13, 0.22, 0.27), lamp_power=5.0,
+        sediment_albedo=(0.58, 0.55, 0.47), sediment_albedo_2=(0.46, 0.45, 0.40),
+        exposure=1.9, **_CLEAR),
+    # Held-out dive: turbid green-brown harbour water at dusk. Dissolved organic matter
+    # absorbs blue, so blue is attenuated most and green least; the veiling light is olive,
+    # the sun contributes little, the lamps dominate and light up haze and marine snow.
+    # Visibility stays at ~5-7 m so that the BEV range is still learnable.
+    4: SessionConditions(
+        4, "held-out: turbid green-brown harbour at dusk, lamps, dark mud",
+        attenuation=(0.40, 0.26, 0.50), backscatter=(0.03, 0.045, 0.012), turbidity=2.2,
+        ambient=(0.035, 0.05, 0.02), lamp_power=11.0, lamp_colour=(1.0, 0.92, 0.80),
+        marine_snow=1.6, sediment_albedo=(0.42, 0.36, 0.28),
+        sediment_albedo_2=(0.33, 0.29, 0.22), seabed_reflectivity=0.42, exposure=2.4,
+        noise=0.014),
+}
+
+
+def conditions_for(session: int) -> SessionConditions:
+    """The preset of ``session`` (2..8)."""
+    try:
+        return PRESETS[session]
+    except KeyError:
+        raise ConfigError(
+            f"unknown session {session}; sessions are {', '.join(map(str, ALL_SESSIONS))}"
+        ) from None
