@@ -638,9 +638,10 @@ def build_targets_command(session_spec: str, raw_root: Path, out_root: Path, pip
 
     cfg = load_pipeline(pipeline, list(overrides))
     command = " ".join(["uscenes-tools", *sys.argv[1:]])
-    for session in parse_sessions(session_spec):
-        scenes = discover_scenes(raw_root, session)
-        with tqdm(total=len(scenes), unit="scene", desc=session_dirname(session)) as bar:
+    sessions = parse_sessions(session_spec)
+    scene_counts = {s: len(discover_scenes(raw_root, s)) for s in sessions}  # fail before building
+    for session in sessions:
+        with tqdm(total=scene_counts[session], unit="scene", desc=session_dirname(session)) as bar:
             frames = 0
 
             def progress(scene: str, n: int, bar: tqdm = bar) -> None:
