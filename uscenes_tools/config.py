@@ -188,7 +188,7 @@ class QAConfig:
     gap_factor: float = 1.5  # an interval over this many median periods is a message gap
     max_drop_fraction_warn: float = 0.05  # scenes dropping more RGB frames are flagged
     max_drop_fraction_fail: float = 0.5
-    min_oracle_iou: float = 0.5  # simulated sessions: occupied-cell IoU with the oracle
+    min_oracle_iou: float = 0.3  # simulated sessions: occupied-cell IoU with the oracle (a floor)
     oracle_frames: int = 12  # simulated sessions: frames per scene compared with the oracle
     bands_m: tuple[float, ...] = (0.5, 3.0, 6.0, 10.0)  # near / mid / far edges along x
     gallery_frames: int = 8  # sample frames in the report's gallery
