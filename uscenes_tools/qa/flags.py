@@ -26,6 +26,7 @@ from .findings import (
     SimulationFindings,
     TargetFindings,
     TopicClock,
+    TopicTiming,
     worst,
 )
 
@@ -91,27 +92,40 @@ def clock_flags(clocks: Sequence[TopicClock], cols: FrameColumns, cfg: PipelineC
 
 
 def input_flags(inputs: Sequence[FileInputs], cols: FrameColumns, cfg: PipelineConfig) -> list[Flag]:
-    """Gaps (frames inside or bracketing them) and duplicated messages, per topic."""
+    """Gaps (frames inside or bracketing them) and duplicated messages, per topic.
+
+    A few lost or re-sent messages are normal on a field rig (the pipeline repairs them):
+    such flags are ``info``; a topic missing more than ``qa.max_drop_fraction_warn`` of its
+    messages is ``warn``.
+    """
     flags = []
     for f in inputs:
         scene = cols.scene == f.scene
         for t in f.topics:
             if t.gaps:
-                inside = np.zeros(len(cols), dtype=bool)
-                for g in t.gaps:
-                    inside |= scene & (cols.stamp_ns >= g.start_ns) & (cols.stamp_ns <= g.stop_ns)
-                flags.append(Flag(
-                    "message_gap", "warn", f.scene,
-                    f"{t.topic}: {len(t.gaps)} gap(s), about {t.missing} message(s) missing",
-                    f"interval > qa.gap_factor = {cfg.qa.gap_factor} x median period", cols.refs(inside)))
+                flags.append(_gap_flag(f.scene, t, scene, cols, cfg))
             if t.duplicates:
                 dup = scene & (cols.drop_reason == "duplicate_frame")
                 if t.topic != cfg.topics.image:  # only images have rows in the index
                     dup = np.zeros(len(cols), dtype=bool)
-                flags.append(Flag("duplicate_messages", "warn", f.scene,
+                flags.append(Flag("duplicate_messages", "info", f.scene,
                                   f"{t.topic}: {t.duplicates} message(s) repeat an earlier header stamp",
                                   "same header stamp twice", cols.refs(dup)))
     return flags
+
+
+def _gap_flag(scene: str, t: TopicTiming, in_scene: np.ndarray, cols: FrameColumns,
+              cfg: PipelineConfig) -> Flag:
+    inside = np.zeros(len(cols), dtype=bool)
+    for g in t.gaps:
+        inside |= in_scene & (cols.stamp_ns >= g.start_ns) & (cols.stamp_ns <= g.stop_ns)
+    missing_fraction = t.missing / (t.count + t.missing)
+    severity = "warn" if missing_fraction > cfg.qa.max_drop_fraction_warn else "info"
+    return Flag("message_gap", severity, scene,
+                f"{t.topic}: {len(t.gaps)} gap(s), about {t.missing} message(s) missing "
+                f"({100 * missing_fraction:.1f} %)",
+                f"interval > qa.gap_factor = {cfg.qa.gap_factor} x median period; warn above "
+                f"qa.max_drop_fraction_warn = {cfg.qa.max_drop_fraction_warn}", cols.refs(inside))
 
 
 def drop_flags(drops: DropFindings, cols: FrameColumns, cfg: PipelineConfig) -> list[Flag]:

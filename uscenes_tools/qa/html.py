@@ -47,6 +47,7 @@ figcaption { color: var(--muted); font-size: 12.5px; max-width: 720px; margin-to
 .gallery figure { max-width: 1460px; }
 .flag { margin: 6px 0; padding: 6px 10px; border-left: 4px solid var(--warn); background: #fff8f0; }
 .flag.fail { border-color: var(--fail); background: #fff3f3; }
+.flag.info { border-color: var(--info); background: #f5f7f8; }
 .flag .frames { font-size: 12.5px; color: var(--muted); }
 .muted { color: var(--muted); }
 code { background: var(--bg); padding: 0 3px; border-radius: 3px; font-size: 12.5px; }

@@ -33,6 +33,7 @@ from ..store import TargetsReader
 from . import figures as fig
 from . import flags as rules
 from .findings import (
+    VERDICTS,
     CellFractions,
     FileInputs,
     FrameColumns,
@@ -326,6 +327,7 @@ def assemble(reader: TargetsReader, cols: FrameColumns, evidence: Sequence[Scene
              + rules.pose_gap_flags(cols, cfg) + rules.drop_flags(drops, cols, cfg)
              + rules.point_flags(cols, cfg) + rules.unknown_flags(targets, cols, cfg)
              + rules.invariant_flags(invariants) + rules.simulation_flags(simulation, cfg))
+    flags = sorted(flags, key=lambda f: -VERDICTS.index(f.severity))  # stable: fail, warn, info
     checks = rules.checks(flags, inputs, alignment, drops, accumulation, targets, invariants, simulation, cfg)
     raw_dir = str(raw_session_dir) if raw_session_dir else str(Path(inputs[0].path).parent) if inputs else ""
     return QAReport(
