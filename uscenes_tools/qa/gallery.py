@@ -113,7 +113,7 @@ def _draw_camera(ax: Axes, image_rgb: np.ndarray, projection: Projection | None,
     order = np.argsort(-projection.depth_m)  # far first, so near points are drawn on top
     dots = ax.scatter(projection.pixels[order, 0], projection.pixels[order, 1],
                       c=projection.range_m[order], cmap="turbo", vmin=0.0, vmax=max_range_m,
-                      s=2.0, linewidths=0, alpha=0.9)
+                      s=1.2, linewidths=0, alpha=0.6)
     fig.colorbar(dots, ax=ax, shrink=0.7, label="range from sonar (m)")
     ax.set_title(
         f"RGB + accumulated sonar points: {projection.num_in_image} of "
