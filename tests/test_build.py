@@ -298,3 +298,75 @@ def test_sigkill_then_rerun_equals_an_uninterrupted_build(built: tuple[Path, Pat
     assert summary.scenes_reused >= 1
     assert_same_arrays(reference, session_dir)
     assert validate_session(session_dir).ok
+
+
+@pytest.fixture(scope="module")
+def simulated(tmp_path_factory: pytest.TempPathFactory):
+    """One simulated scene (8 s, small images, default faults) built with the default pipeline."""
+    from uscenes_tools.sim.params import SynthParams
+    from uscenes_tools.sim.recording import write_recording
+    from uscenes_tools.sim.scene import SceneSpec, simulate_scene
+
+    root = tmp_path_factory.mktemp("sim")
+    cfg = load_pipeline("uscenes")
+    params = SynthParams(sessions=(4,), scenes_per_session=1, seconds=8.0, width=160, height=90)
+    scene = simulate_scene(SceneSpec(4, 0), params, cfg)
+    raw = root / "raw" / "session_04"
+    raw.mkdir(parents=True)
+    write_recording(scene.recording, raw / "scene_000.mcap", "mcap")
+    build_session(4, root / "raw", root / "out", cfg, workers=1)
+    return store.TargetsReader(root / "out" / "session_04"), scene.truth, cfg
+
+
+def _structure_cells(oracle, truth, stamp_ns: int, cfg) -> np.ndarray:
+    """(X, Y) bool: cells holding an exact return (true pose, every beam) on a structure."""
+    from uscenes_tools.geometry import invert_transform, transform_points
+    from uscenes_tools.raycast import cell_coordinates
+    from uscenes_tools.sim.sonar import beam_directions, first_returns
+
+    X, Y = cfg.grid.shape
+    cells = np.zeros((X, Y), bool)
+    T_ref_world = invert_transform(oracle.T_world_ref(stamp_ns))
+    for T_world_sonar in truth.T_world_sonar_at(oracle.window_scans(stamp_ns, cfg)):
+        t, triangle, _ = first_returns(oracle.caster, T_world_sonar, oracle.range_max)
+        hit = np.isfinite(t) & (truth.triangle_structure[np.maximum(triangle, 0)] > 0)
+        points = transform_points(T_ref_world @ T_world_sonar, beam_directions()[hit] * t[hit, None])
+        ij = np.floor(cell_coordinates(points[:, :2], cfg.grid)).astype(int)
+        inside = (ij[:, 0] >= 0) & (ij[:, 0] < X) & (ij[:, 1] >= 0) & (ij[:, 1] < Y)
+        cells[ij[inside, 0], ij[inside, 1]] = True
+    return cells
+
+
+def test_targets_agree_with_the_oracle(simulated) -> None:
+    """Targets of a simulated scene against the simulator's oracle for the same scans.
+
+    The oracle is the builder's definition with everything imperfect removed (true poses, all
+    16,384 beams of each scan, no noise or dropouts, no subsampling); it is given the scans the
+    builder used (``max_scans`` = ``scans_used``). Measured on this scene: occupied IoU
+    0.58-0.64, 98 % of occupied cells within one cell of an oracle-occupied one, 5-7 % of free
+    cells holding a true structure return. The thresholds leave room for the differences that
+    are the data's, not the builder's: subsampling keeps about half of two scans' returns (a
+    sparsely hit seabed ring at long range becomes free), range noise and DVL drift move returns
+    by up to a cell.
+    """
+    from scipy.ndimage import binary_dilation
+
+    from uscenes_tools.sim.oracle import Oracle
+
+    reader, truth, cfg = simulated
+    oracle = Oracle(truth)
+    assert len(reader) >= 80  # 8 s at 12 Hz, minus the injected drops
+    scans_used = reader.index.column("scans_used").to_numpy()
+    for i in range(0, len(reader), 12):
+        grid, _, _ = reader.targets(i)
+        stamp = int(reader.stamp_ns[i])
+        matched = dataclasses.replace(cfg, accumulate=dataclasses.replace(cfg.accumulate,
+                                                                         max_scans=int(scans_used[i])))
+        truth_bev = oracle.bev(stamp, matched)
+        occupied, free = grid == 2, grid == 1
+        iou = (occupied & truth_bev.occupied).sum() / (occupied | truth_bev.occupied).sum()
+        near_truth = (occupied & binary_dilation(truth_bev.occupied)).sum() / occupied.sum()
+        structure = _structure_cells(oracle, truth, stamp, matched)
+        assert iou > 0.45, f"frame {i}: occupied IoU {iou:.3f}"
+        assert near_truth > 0.95, f"frame {i}: {near_truth:.3f} of occupied cells near the truth"
+        assert (free & structure).sum() / free.sum() < 0.10, f"frame {i}: free cells on structures"
