@@ -39,5 +39,5 @@ def test_page_renders_in_chromium_without_broken_images(tmp_path, chromium):
     assert seen.screenshot_png.startswith(b"\x89PNG")
 
     broken = tmp_path / "broken.html"
-    broken.write_text(_page(png).replace(html.png_data_uri(png), "data:image/png;base64,AAAA"))
+    broken.write_text(_page(png).replace(html.data_uri(png), "data:image/png;base64,AAAA"))
     assert check_page(broken, chromium=chromium).broken_images == ("heatmap & more",)

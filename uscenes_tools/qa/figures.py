@@ -34,6 +34,13 @@ def to_png(fig: Figure) -> bytes:
     return buffer.getvalue()
 
 
+def to_jpeg(fig: Figure, quality: int = 88) -> bytes:
+    """For figures that are mostly photograph: ~5x smaller than PNG and faster to encode."""
+    buffer = io.BytesIO()
+    fig.savefig(buffer, format="jpeg", dpi=DPI, pil_kwargs={"quality": quality})
+    return buffer.getvalue()
+
+
 def bev_extent(grid: GridConfig) -> tuple[float, float, float, float]:
     """``imshow`` extent for an (X, Y) array shown with x up and y to the left."""
     return (grid.y_max, grid.y_min, grid.x_min, grid.x_max)

@@ -83,8 +83,8 @@ def band_edges(bands_m: Sequence[float]) -> list[tuple[str, float, float]]:
 
 def render_frame(image_rgb: np.ndarray, projection: Projection | None, target: np.ndarray | None,
                  visible: np.ndarray, sector: np.ndarray, grid: GridConfig,
-                 bands_m: Sequence[float], title: str, max_range_m: float) -> bytes:
-    """The gallery PNG of one frame.
+                 bands_m: Sequence[float], title: str, max_range_m: float, fmt: str = "png") -> bytes:
+    """The gallery picture of one frame, PNG or (``fmt="jpeg"``) JPEG bytes.
 
     ``image_rgb`` (H, W, 3) uint8; ``target`` (X, Y) uint8 three-state, None for a dropped
     frame (drawn all unknown); ``visible`` and ``sector`` (X, Y) bool; ``projection`` None
@@ -100,7 +100,7 @@ def render_frame(image_rgb: np.ndarray, projection: Projection | None, target: n
     if target is None:
         right.set_title("no target (frame dropped)", fontsize=10)
     fig.suptitle(title, fontsize=11)
-    return figures.to_png(fig)
+    return figures.to_jpeg(fig) if fmt == "jpeg" else figures.to_png(fig)
 
 
 def _draw_camera(ax: Axes, image_rgb: np.ndarray, projection: Projection | None,

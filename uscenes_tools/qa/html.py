@@ -50,6 +50,7 @@ figcaption { color: var(--muted); font-size: 12.5px; max-width: 720px; margin-to
 .flag.info { border-color: var(--info); background: #f5f7f8; }
 .flag .frames { font-size: 12.5px; color: var(--muted); }
 .muted { color: var(--muted); }
+details { margin: 8px 0; } details > summary { cursor: pointer; color: var(--muted); }
 code { background: var(--bg); padding: 0 3px; border-radius: 3px; font-size: 12.5px; }
 """
 
@@ -62,14 +63,16 @@ def badge(verdict: str) -> str:
     return f'<span class="badge {esc(verdict)}">{VERDICT_LABELS.get(verdict, esc(verdict))}</span>'
 
 
-def png_data_uri(png: bytes) -> str:
-    return "data:image/png;base64," + base64.b64encode(png).decode("ascii")
+def data_uri(image: bytes) -> str:
+    """A ``data:`` URI of PNG or JPEG bytes (the type read from the signature)."""
+    mime = "image/jpeg" if image.startswith(b"\xff\xd8") else "image/png"
+    return f"data:{mime};base64," + base64.b64encode(image).decode("ascii")
 
 
-def figure(png: bytes, caption: str, alt: str, anchor: str = "") -> str:
-    """An embedded PNG with its caption (``caption`` may hold HTML; ``alt`` is escaped)."""
+def figure(image: bytes, caption: str, alt: str, anchor: str = "") -> str:
+    """An embedded PNG or JPEG with its caption (``caption`` may hold HTML; ``alt`` is escaped)."""
     ident = f' id="{esc(anchor)}"' if anchor else ""
-    return (f'<figure{ident}><img alt="{esc(alt)}" src="{png_data_uri(png)}">'
+    return (f'<figure{ident}><img alt="{esc(alt)}" src="{data_uri(image)}">'
             f"<figcaption>{caption}</figcaption></figure>")
 
 

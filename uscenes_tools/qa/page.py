@@ -72,11 +72,23 @@ def _summary(report: QAReport) -> tuple[str, str]:
     verdict = (f'<div class="verdict">Overall: {h.badge(report.verdict)} '
                f'<span class="muted">— the worst of the checks below; '
                f"{len(report.flags)} flag(s)</span></div>")
-    flags = "".join(_flag(f) for f in report.flags) or '<p class="muted">No flags.</p>'
+    flags = _flag_list(report.flags)
     lead = ("Each check is PASS, WARN or FAIL against the thresholds of the pipeline definition "
             "(INFO: not applicable). Flags below name the rule that fired and link to the frames "
             "concerned.")
     return lead, verdict + h.table(["check", "verdict", "finding"], rows, raw_html=True) + "<h3>Flags</h3>" + flags
+
+
+def _flag_list(flags: Sequence[Flag]) -> str:
+    """Warnings and failures in full; informational flags folded (``<details>``, no script)."""
+    if not flags:
+        return '<p class="muted">No flags.</p>'
+    shown = "".join(_flag(f) for f in flags if f.severity != "info")
+    info = [f for f in flags if f.severity == "info"]
+    if info:
+        shown += (f"<details><summary>{len(info)} informational flag(s): lost or re-sent messages "
+                  f"the pipeline repaired</summary>{''.join(_flag(f) for f in info)}</details>")
+    return shown
 
 
 def _flag(flag: Flag) -> str:

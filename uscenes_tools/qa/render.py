@@ -92,8 +92,8 @@ def frame_row(reader: TargetsReader, scene: str, frame_index: int) -> FrameRow:
 
 
 def frame_picture(reader: TargetsReader, replay: SceneReplay, row: FrameRow,
-                  cfg: PipelineConfig) -> tuple[bytes, str]:
-    """The gallery PNG of one index row, and its HTML caption."""
+                  cfg: PipelineConfig, fmt: str = "png") -> tuple[bytes, str]:
+    """The gallery picture (PNG, or JPEG) of one index row, and its HTML caption."""
     aligned = replay.frame(row.frame_index, row.stamp_ns)
     written = row.row >= 0
     if written:
@@ -106,7 +106,7 @@ def frame_picture(reader: TargetsReader, replay: SceneReplay, row: FrameRow,
     title = (f"{replay.scene} #{row.frame_index}  t={format_stamp(row.stamp_ns)}"
              + ("" if written else f"  (dropped: {row.drop_reason})"))
     png = render_frame(image, projection, target, visible, reader.sector, cfg.grid, cfg.qa.bands_m,
-                       title, cfg.polar.range_max)
+                       title, cfg.polar.range_max, fmt)
     return png, _caption(replay.scene, row, projection)
 
 
@@ -135,13 +135,13 @@ def _caption(scene: str, row: FrameRow, projection: Projection | None) -> str:
 
 
 def render_scene_frames(reader: TargetsReader, scene_log: SceneLog, frame_indices: Sequence[int],
-                        cfg: PipelineConfig) -> list[tuple[FrameRef, bytes, str]]:
+                        cfg: PipelineConfig, fmt: str = "png") -> list[tuple[FrameRef, bytes, str]]:
     """Gallery pictures of some frames of one scene (the scene is read and aligned once)."""
     replay = replay_scene(scene_log, cfg, int(reader.session))
     out = []
     for frame_index in frame_indices:
         row = frame_row(reader, scene_log.scene, frame_index)
-        png, caption = frame_picture(reader, replay, row, cfg)
+        png, caption = frame_picture(reader, replay, row, cfg, fmt)
         out.append((FrameRef(scene_log.scene, frame_index, row.stamp_ns), png, caption))
     return out
 

@@ -350,7 +350,8 @@ def gallery_entries(reader: TargetsReader, logs: Sequence[SceneLog], picks: Sequ
         wanted = [p for p in picks if p.frame.scene == scene_log.scene]
         if not wanted:
             continue
-        pictures = render_scene_frames(reader, scene_log, [p.frame.frame for p in wanted], cfg)
+        # JPEG: the pictures are mostly photograph, and the report stays a few MB.
+        pictures = render_scene_frames(reader, scene_log, [p.frame.frame for p in wanted], cfg, "jpeg")
         for pick, (ref, png, caption) in zip(wanted, pictures, strict=True):
             entries.append(GalleryEntry(ref, png, f"<b>{html.escape(pick.reason)}</b> · {caption}"))
     return entries
