@@ -35,6 +35,8 @@ from uscenes_tools.store import (
 MS = 1_000_000
 T0 = 1_700_000_000 * 1_000_000_000
 SCENE = "scene_000"
+POSE_JUMP_NS = 400 * MS  # odometry latency step at POSE_JUMP_AT_NS
+POSE_JUMP_AT_NS = T0 + 90 * 50 * MS
 
 
 @dataclass(frozen=True)
@@ -91,9 +93,11 @@ def write_raw_log(path: Path, cfg: PipelineConfig) -> tuple[np.ndarray, int]:
             if 60 <= k < 68:  # 8 odometry messages lost
                 continue
             stamp = T0 + k * 50 * MS
-            pose = PoseSample(stamp, stamp + 10 * MS, cfg.frames.world, cfg.frames.base,
+            # From 4.5 s on the recorder receives odometry 400 ms later: a clock jump.
+            log_time = stamp + 10 * MS + (POSE_JUMP_NS if k >= 90 else 0)
+            pose = PoseSample(stamp, log_time, cfg.frames.world, cfg.frames.base,
                               np.array([0.02 * k, 0.0, -5.0]), np.array([0.0, 0.0, 0.0, 1.0]))
-            out.write_pose(t.pose, pose, stamp + 10 * MS)
+            out.write_pose(t.pose, pose, log_time)
         for k in range(30):
             true_stamp = T0 + k * 200 * MS
             points = np.random.default_rng(k).uniform([1, -2, -1], [8, 2, 1], (100, 3)).astype(np.float32)

@@ -57,7 +57,7 @@ def test_clock_jump_found_once_at_the_step_and_spikes_ignored():
     jumps = clock_jumps(stamps, latency, jump_ns=100 * MS)
     assert len(jumps) == 1
     assert jumps[0].step_ns == 500 * MS
-    assert abs(int(jumps[0].stamp_ns) - int(stamps[120])) <= 2 * 50 * MS
+    assert jumps[0].stamp_ns == stamps[120]
 
 
 def test_topic_clock_statistics():

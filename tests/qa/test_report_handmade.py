@@ -11,9 +11,10 @@ import pytest
 from mcap.reader import make_reader
 from mcap_ros2.decoder import DecoderFactory
 
+from uscenes_tools.qa.render import render_one
 from uscenes_tools.qa.report import run_qa
 
-from .handmade import MS, SCENE, make_handmade
+from .handmade import MS, POSE_JUMP_AT_NS, POSE_JUMP_NS, SCENE, make_handmade
 
 
 @pytest.fixture(scope="module")
@@ -67,6 +68,25 @@ def test_clock_offset_found_with_its_size(handmade):
     assert not camera["corrected"] and camera["jumps"] == []
     flags = [f for f in doc["flags"] if f["kind"] == "clock_offset"]
     assert [f["message"].split(":")[0] for f in flags] == [made.cfg.topics.sonar]
+
+
+def test_clock_jump_found_where_it_happened_with_the_frames_around_it(handmade):
+    made, _result, doc = handmade
+    pose = next(c for c in doc["clocks"] if c["topic"] == made.cfg.topics.pose)
+    assert not pose["corrected"]  # the median latency is still the normal one
+    (jump,) = pose["jumps"]
+    assert jump["stamp_ns"] == POSE_JUMP_AT_NS and jump["step_ns"] == POSE_JUMP_NS
+    (flag,) = [f for f in doc["flags"] if f["kind"] == "clock_jump"]
+    window = made.cfg.time.window_before_ms * MS, made.cfg.time.window_after_ms * MS
+    expected = [i for i, t in enumerate(made.image_stamps)
+                if t - window[0] <= POSE_JUMP_AT_NS < t + window[1]]
+    assert [f["frame"] for f in flag["frames"]] == expected
+
+
+def test_render_of_a_dropped_frame_shows_its_image_without_target(handmade):
+    made, _result, _doc = handmade
+    png = render_one(made.session_dir, SCENE, 5, made.raw_dir)  # row 5 was dropped in the index
+    assert png.startswith(b"\x89PNG") and len(png) > 10_000
 
 
 def test_drops_alignment_and_accumulation_match_the_index(handmade):

@@ -246,7 +246,7 @@ def clock_jumps(stamps_ns: np.ndarray, latency_ns: np.ndarray, jump_ns: int,
     Compares the median of ``window`` messages before each index with the median of
     ``window`` messages from it on: medians ignore single late messages, which are latency
     spikes rather than clock changes. One jump is reported per step (the largest change in a
-    run of indices above the threshold).
+    run of indices above the threshold), at the first message after the step.
     """
     order = np.argsort(stamps_ns, kind="stable")
     stamps = np.asarray(stamps_ns, dtype=np.int64)[order]
@@ -259,7 +259,11 @@ def clock_jumps(stamps_ns: np.ndarray, latency_ns: np.ndarray, jump_ns: int,
     above = np.abs(steps) > jump_ns
     jumps = []
     for run in _runs(above):
-        best = run[np.argmax(np.abs(steps[run]))]
+        # A clean step gives the same change at `window` indices either side of it: the middle
+        # of the indices with the largest change is the first message after the step.
+        size = np.abs(steps[run])
+        top = run[size >= size.max()]
+        best = top[top.size // 2]
         jumps.append(ClockJump(int(stamps[best + window]), round(float(steps[best]))))
     return tuple(jumps)
 
