@@ -8,6 +8,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numba
 import numpy as np
 
 from .._open3d import o3d
@@ -57,3 +58,22 @@ class MeshCaster:
         down = np.tile(np.array([0.0, 0.0, -1.0], dtype=np.float32), (xy.shape[0], 1))
         hits = self.cast(origins, down)
         return np.where(hits.hit, z_from - hits.t.astype(np.float64), -np.inf)
+
+
+def rotate(vectors: np.ndarray, R: np.ndarray) -> np.ndarray:
+    """(N, 3) vectors rotated by (3, 3) ``R`` -> (N, 3) float32 (``vectors @ R.T``).
+
+    A plain loop instead of numpy's matmul: (N, 3) x (3, 3) goes to BLAS, whose thread pool
+    then spins on the cores that open3d and the render kernels need.
+    """
+    out = np.empty((vectors.shape[0], 3), dtype=np.float32)
+    _rotate(np.ascontiguousarray(vectors, dtype=np.float32), np.asarray(R, dtype=np.float64), out)
+    return out
+
+
+@numba.njit(cache=True, fastmath=True)
+def _rotate(v: np.ndarray, R: np.ndarray, out: np.ndarray) -> None:
+    for i in range(v.shape[0]):
+        x, y, z = v[i, 0], v[i, 1], v[i, 2]
+        for k in range(3):
+            out[i, k] = R[k, 0] * x + R[k, 1] * y + R[k, 2] * z

@@ -30,7 +30,7 @@ import numpy as np
 
 from ..geometry import invert_transform, transform_points
 from .camera import PinholeCamera
-from .caster import MeshCaster
+from .caster import MeshCaster, rotate
 from .noise import fbm3, noise3
 from .water import SessionConditions
 from .world import BLOCKS, FOULED, REEF, RIPPLE_WAVELENGTH, ROCK, RUST, SEDIMENT, WorldMesh
@@ -92,9 +92,7 @@ class Renderer:
         """(H, W, 3) uint8 BGR image seen from ``T_world_base`` (4, 4) at ``time_s``."""
         T_world_optical = T_world_base @ self.T_base_optical
         origin = T_world_optical[:3, 3].astype(np.float32)
-        # A C-contiguous rotation: numpy's matmul of a read-only (N, 3) array with a
-        # transposed view takes a slow non-BLAS path (~20x slower).
-        dirs = self.rays_optical @ np.ascontiguousarray(T_world_optical[:3, :3].T, np.float32)
+        dirs = rotate(self.rays_optical, T_world_optical[:3, :3])
         hits = self.caster.cast(origin, dirs)
         lamps = self._lamps(T_world_optical)
         w = self.world
@@ -174,13 +172,13 @@ def _albedo(m: np.ndarray, s: int, lattice: np.ndarray, x: float, y: float, z: f
     pattern = int(m[s, 0])
     scale, contrast, ax, ay = m[s, 10], m[s, 11], m[s, 12], m[s, 13]
     f = fbm3(lattice, x, y, z, scale)
-    grain = 0.86 + 0.28 * noise3(lattice, x * 19.0, y * 19.0, z * 19.0)
+    fine = noise3(lattice, x * 19.0, y * 19.0, z * 19.0)  # 5 cm grain; its peaks are specks
+    grain = 0.86 + 0.28 * fine
     wa, wb, wc, gain = 1.0, 0.0, 0.0, grain  # weights of colours A, B, C and a brightness
     if pattern == SEDIMENT:
         wb = _smoothstep(0.38, 0.66, f)
-        warp = 5.0 * noise3(lattice, x * 0.7 + 31.0, y * 0.7, z * 0.7)
-        ripple = 0.5 + 0.5 * math.sin(6.2831853 * (x * ax + y * ay) / RIPPLE_WAVELENGTH + warp)
-        wc = _smoothstep(0.80, 0.86, noise3(lattice, x * 9.0, y * 9.0, z * 9.0 + 50.0))
+        ripple = 0.5 + 0.5 * math.sin(6.2831853 * (x * ax + y * ay) / RIPPLE_WAVELENGTH + 9.0 * f)
+        wc = _smoothstep(0.78, 0.84, fine)  # shell fragments
         gain = (0.80 + 0.40 * ripple * contrast) * grain
     elif pattern == BLOCKS:
         along, course = (x * ax + y * ay) / 1.2, z / 0.6
@@ -188,14 +186,15 @@ def _albedo(m: np.ndarray, s: int, lattice: np.ndarray, x: float, y: float, z: f
         if int(row) % 2 == 1:
             along += 0.5
         col = math.floor(along)
-        gain = grain * (0.75 + 0.5 * noise3(lattice, col * 1.7, row * 2.3, 7.0))
+        mask = lattice.shape[0] - 1
+        gain = grain * (0.75 + 0.5 * lattice[int(col) & mask, int(row) & mask, 7])  # per block
         wb = _smoothstep(0.45, 0.7, f) * min(max(1.0 - z / 3.5, 0.0), 1.0)
         if along - col < 0.035 or course - row < 0.06:
             wc = 1.0  # mortar joint
     elif pattern == FOULED:
         gain = grain * (0.7 + 0.6 * noise3(lattice, x * 7.0, y * 7.0, z * 0.8))  # streaks
         wb = _smoothstep(0.42, 0.62, f) * min(max(1.3 - z / 4.0, 0.3), 1.0)
-        wc = _smoothstep(0.76, 0.82, noise3(lattice, x * 14.0, y * 14.0, z * 14.0))
+        wc = _smoothstep(0.74, 0.80, fine)  # barnacles
     elif pattern == RUST:
         drip = noise3(lattice, x * 5.0, y * 5.0, z * 0.6)
         wb = _smoothstep(0.48, 0.7, 0.7 * f + 0.3 * drip)
@@ -209,15 +208,13 @@ def _albedo(m: np.ndarray, s: int, lattice: np.ndarray, x: float, y: float, z: f
         wa = 1.0 - _smoothstep(0.35, 0.48, f)
         wc = _smoothstep(0.55, 0.68, f)
         wb = 1.0 - wa - wc
-        gain = 0.7 + 0.6 * grain - 0.6
-    out = [0.0, 0.0, 0.0]
-    for c in range(3):
-        if pattern == REEF:
-            value = m[s, 1 + c] * wa + m[s, 4 + c] * wb + m[s, 7 + c] * wc
-        else:
-            value = _mix(_mix(m[s, 1 + c], m[s, 4 + c], wb), m[s, 7 + c], wc)
-        out[c] = value * gain
-    return out[0], out[1], out[2]
+    if pattern == REEF:
+        return (m[s, 1] * wa + m[s, 4] * wb + m[s, 7] * wc,
+                m[s, 2] * wa + m[s, 5] * wb + m[s, 8] * wc,
+                m[s, 3] * wa + m[s, 6] * wb + m[s, 9] * wc)
+    return (_mix(_mix(m[s, 1], m[s, 4], wb), m[s, 7], wc) * gain,
+            _mix(_mix(m[s, 2], m[s, 5], wb), m[s, 8], wc) * gain,
+            _mix(_mix(m[s, 3], m[s, 6], wb), m[s, 9], wc) * gain)
 
 
 @numba.njit(cache=True, fastmath=True, inline="always")
@@ -263,17 +260,26 @@ def _scatter_table(rays, lamp_pos, lamp_axis, water, samples, out):
 
 
 @numba.njit(cache=True, fastmath=True, inline="always")
-def _scatter_until(table, samples, i, t, c):
-    """Lamp backscatter of ray ``i`` in front of a surface at distance ``t`` (channel c)."""
+def _scatter_position(samples: np.ndarray, t: float) -> tuple[int, float]:
+    """Sample interval (s: between samples s-1 and s) and weight of a surface at ``t``.
+
+    s = 0 means before the first sample (interpolate from zero); a surface beyond the last
+    sample returns (last, 1.0), i.e. the whole tabulated integral.
+    """
     last = samples.shape[0] - 1
     if t >= samples[last, 0]:
-        return table[i, last, c]
+        return last, 1.0
     s = 0
     while samples[s, 0] <= t:
         s += 1
-    before = table[i, s - 1, c] if s > 0 else 0.0
     start = samples[s - 1, 0] if s > 0 else 0.0
-    w = (t - start) / (samples[s, 0] - start)
+    return s, (t - start) / (samples[s, 0] - start)
+
+
+@numba.njit(cache=True, fastmath=True, inline="always")
+def _scatter_at(table: np.ndarray, i: int, s: int, w: float, c: int) -> float:
+    """Lamp backscatter of ray ``i``, channel ``c``, at position (s, w) of the table."""
+    before = table[i, s - 1, c] if s > 0 else 0.0
     return before + w * (table[i, s, c] - before)
 
 
@@ -303,14 +309,17 @@ def _shade(origin, dirs, t_hit, triangle, uv, triangles, vnormals, tri_struct, m
         albedo = _albedo(materials, tri_struct[tri], lattice, px, py, pz, nz)
         g0, d0 = _lamp_geometry(px, py, pz, lamp_pos, lamp_axis, 0, nx, ny, nz)
         g1, d1 = _lamp_geometry(px, py, pz, lamp_pos, lamp_axis, 1, nx, ny, nz)
+        # The lamps are 0.64 m apart: attenuate both over their mean distance (3 exps saved).
+        lamp_path = 0.5 * (d0 + d1)
         sky = 0.25 + 0.75 * max(nz, 0.0)
+        s, w = _scatter_position(samples, t)
         for c in range(3):
             atten = water[c]
-            lamp = (g0 * math.exp(-atten * d0) + g1 * math.exp(-atten * d1)) * lamp_rgb[c]
+            lamp = (g0 + g1) * math.exp(-atten * lamp_path) * lamp_rgb[c]
             transmission = math.exp(-atten * t)
             value = albedo[c] * (water[6 + c] * sky + lamp) * transmission
             value += water[3 + c] * up * (1.0 - transmission)
-            out[i, c] = value + _scatter_until(scatter, samples, i, t, c)
+            out[i, c] = value + _scatter_at(scatter, i, s, w, c)
 
 
 @numba.njit(cache=True, fastmath=True)

@@ -23,7 +23,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.ndimage import gaussian_filter
 
-from .caster import MeshCaster
+from .caster import MeshCaster, rotate
 
 BEAMS_H, BEAMS_V = 256, 64
 FOV_H_DEG, FOV_V_DEG = 90.0, 40.0
@@ -69,6 +69,9 @@ def beam_directions() -> np.ndarray:
     return np.stack([np.cos(P) * np.cos(Y), np.cos(P) * np.sin(Y), -np.sin(P)], axis=-1)
 
 
+_BEAMS_F32 = beam_directions().reshape(-1, 3).astype(np.float32)
+
+
 def first_returns(caster: MeshCaster, T_world_sonar: np.ndarray,
                   range_max: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Exact first hits of all beams from pose ``T_world_sonar`` (4, 4).
@@ -76,14 +79,13 @@ def first_returns(caster: MeshCaster, T_world_sonar: np.ndarray,
     Returns ranges (64, 256) float32 (inf beyond ``range_max`` or below RANGE_MIN), triangle
     ids (64, 256) int64 (-1 for none) and the cosine of the incidence angle (64, 256).
     """
-    dirs_sonar = beam_directions().reshape(-1, 3)
-    dirs = dirs_sonar @ T_world_sonar[:3, :3].T
+    dirs = rotate(_BEAMS_F32, T_world_sonar[:3, :3])
     hits = caster.cast(T_world_sonar[:3, 3], dirs)
     t = hits.t.copy()
     usable = (t >= RANGE_MIN) & (t <= range_max)
     t[~usable] = np.inf
     triangle = np.where(usable, hits.triangle, -1)
-    cos_incidence = np.abs((hits.normal * dirs.astype(np.float32)).sum(axis=1))
+    cos_incidence = np.abs(np.einsum("ij,ij->i", hits.normal, dirs))
     shape = (BEAMS_V, BEAMS_H)
     return t.reshape(shape), triangle.reshape(shape), cos_incidence.reshape(shape)
 

@@ -48,7 +48,7 @@ class SessionConditions:
         return dataclasses.asdict(self)
 
 
-_CLEAR = dict(turbidity=1.0, lamp_colour=(1.0, 0.97, 0.92), marine_snow=0.5,
+_CLEAR = dict(turbidity=1.0, lamp_colour=(1.0, 0.97, 0.92), marine_snow=1.2,
               seabed_reflectivity=0.55, noise=0.008)
 
 PRESETS: dict[int, SessionConditions] = {
@@ -88,9 +88,9 @@ PRESETS: dict[int, SessionConditions] = {
     # Visibility stays at ~5-7 m so that the BEV range is still learnable.
     4: SessionConditions(
         4, "held-out: turbid green-brown harbour at dusk, lamps, dark mud",
-        attenuation=(0.40, 0.26, 0.50), backscatter=(0.03, 0.045, 0.012), turbidity=2.2,
+        attenuation=(0.36, 0.22, 0.45), backscatter=(0.03, 0.045, 0.012), turbidity=1.8,
         ambient=(0.035, 0.05, 0.02), lamp_power=11.0, lamp_colour=(1.0, 0.92, 0.80),
-        marine_snow=1.6, sediment_albedo=(0.42, 0.36, 0.28),
+        marine_snow=3.5, sediment_albedo=(0.42, 0.36, 0.28),
         sediment_albedo_2=(0.33, 0.29, 0.22), seabed_reflectivity=0.42, exposure=2.4,
         noise=0.014),
 }
