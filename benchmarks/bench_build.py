@@ -3,9 +3,8 @@
 Builds one session of raw logs (by default a synthetic one, simulated first with
 ``uscenes-tools synth`` into a temporary directory) and reports frames/s, wall time, the peak
 resident memory of the main process and of the workers, and the machine's load (the machine
-is shared: compare figures taken at similar load). ``--memory-scaling`` builds a session of
-``--scenes`` and one of twice as many scenes and compares peak memory (it must not grow with
-session length). ``--read`` measures ``TargetsReader`` on the built session: whole-shard
+is shared: compare figures taken at similar load). ``--memory-scaling`` also builds the first half of
+the session's scenes alone, to compare peak memory (it must not grow with session length). ``--read`` measures ``TargetsReader`` on the built session: whole-shard
 ``read_block``, sequential and random single-frame reads.
 
     .venv/bin/python benchmarks/bench_build.py [--raw-root DIR] [--session 4] [--workers 2]
@@ -39,8 +38,19 @@ def load() -> str:
 def synthesize(root: Path, session: int, scenes: int, seconds: float) -> Path:
     """Simulated raw logs of one session under ``root`` (the simulator's own CLI)."""
     command = [sys.executable, "-m", "uscenes_tools.cli", "synth", "--out", str(root),
-               "--sessions", str(session), "--scenes", str(scenes), "--seconds", str(seconds)]
+               "--sessions", str(session), "--scenes-per-session", str(scenes), "--seconds",
+               str(seconds), "--workers", "2", "--no-progress"]
     subprocess.run(command, check=True, stdout=subprocess.DEVNULL)
+    return root
+
+
+def half_session(raw_root: Path, session: int, root: Path) -> Path:
+    """A raw root whose session holds the first half of ``raw_root``'s scenes (symlinks)."""
+    scenes = discover_scenes(raw_root, session)
+    directory = root / session_dirname(session)
+    directory.mkdir(parents=True)
+    for scene in scenes[: max(1, len(scenes) // 2)]:
+        (directory / scene.path.name).symlink_to(scene.path.resolve())
     return root
 
 
@@ -105,16 +115,19 @@ def main() -> None:
     args = parser.parse_args()
     with tempfile.TemporaryDirectory(prefix="bench_build_") as tmp:
         tmp_path = Path(tmp)
+        t = time.perf_counter()
         raw = args.raw_root or synthesize(tmp_path / "raw", args.session, args.scenes, args.seconds)
+        if args.raw_root is None:
+            print(f"synthesized {args.scenes} x {args.seconds:g} s in {time.perf_counter() - t:.0f} s")
         scenes = discover_scenes(raw, args.session)
         print(f"{len(scenes)} scenes in {raw / session_dirname(args.session)}; workers {args.workers}; "
               f"pipeline {load_pipeline().name}; {os.cpu_count()} CPUs")
         out = tmp_path / "out"
         report_build("build-targets", run_build(raw, args.session, args.workers, out))
-        if args.memory_scaling and args.raw_root is None:
-            raw2 = synthesize(tmp_path / "raw2", args.session, 2 * args.scenes, args.seconds)
-            report_build(f"twice the scenes ({2 * args.scenes})",
-                         run_build(raw2, args.session, args.workers, tmp_path / "out2"))
+        if args.memory_scaling:
+            half = half_session(raw, args.session, tmp_path / "half")
+            report_build(f"first half of the scenes ({len(discover_scenes(half, args.session))})",
+                         run_build(half, args.session, args.workers, tmp_path / "out_half"))
         if args.read:
             bench_read(out / session_dirname(args.session))
 
