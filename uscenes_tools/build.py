@@ -138,7 +138,7 @@ def sha256_of(path: Path) -> str:
 # One scene: aligned frames -> targets
 
 
-@dataclass
+@dataclass(frozen=True)
 class SceneTargets:
     """The targets of one scene's written frames, stacked, and every frame's index row."""
 
