@@ -20,6 +20,7 @@ from uscenes_tools.qa.findings import (
     topic_clock,
     topic_timing,
     unknown_fraction_outliers,
+    used_window,
     worst,
 )
 
@@ -108,3 +109,15 @@ def test_records_serialise_to_plain_json():
     assert worst([]) == "pass"
     assert fault_check("s", "dropped_messages", "/c", 5, 6, 1).found_ok
     assert not fault_check("s", "dropped_messages", "/c", 5, 7, 1).found_ok
+
+
+def test_used_window_takes_the_nearest_scans():
+    scans = T0 + np.array([0, 200, 400, 600, 800], dtype=np.int64) * MS
+    frames = T0 + np.array([450, 450, 50], dtype=np.int64) * MS
+    used = np.array([2, 3, 1])
+    start, stop = frames - 1000 * MS, frames + 1000 * MS
+    span, reach = used_window(frames, used, start, stop, scans)
+    assert span.tolist() == [200 * MS, 400 * MS, 0.0]  # {400, 600}; {200, 400, 600}; {0}
+    assert reach.tolist() == [150 * MS, 250 * MS, 50 * MS]
+    span, _ = used_window(frames[:1], np.array([0]), start[:1], stop[:1], scans)
+    assert np.isnan(span[0])

@@ -98,6 +98,9 @@ def test_drops_alignment_and_accumulation_match_the_index(handmade):
     assert doc["alignment"]["sonar_residual_ns"]["quantiles"]["q50"] == pytest.approx(np.median(residual))
     assert doc["alignment"]["pose_gap_ns"]["quantiles"]["q100"] == 200 * MS
     assert doc["accumulation"]["frames_below_warn"] == 4
+    # 8 scans nearest to the frame, 5 Hz: 7 periods, fewer where the window runs off the log.
+    assert doc["accumulation"]["used_span_ns"]["quantiles"]["q50"] == 1400 * MS
+    assert doc["accumulation"]["used_span_ns"]["quantiles"]["q100"] == 1400 * MS
     few = next(f for f in doc["flags"] if f["kind"] == "too_few_points")
     assert [f["frame"] for f in few["frames"]] == [10, 11, 12, 13]
     gap = next(f for f in doc["flags"] if f["kind"] == "pose_gap")

@@ -526,7 +526,13 @@ def drop_findings(cols: FrameColumns) -> DropFindings:
 
 @dataclass(frozen=True)
 class AccumulationFindings(Record):
-    """How many scans and points went into each written target, and over which window."""
+    """How many scans and points went into each written target, and over which window.
+
+    ``window_ns`` is the configured window; ``used_span_ns`` / ``used_reach_ns`` are the time
+    the used scans actually cover and the farthest of them from the RGB stamp, reconstructed
+    from the log's sonar stamps: accumulation takes the window's scans nearest first, so the
+    used ones are the ``scans_used`` nearest to the frame.
+    """
 
     num_points: int  # accumulate.num_points: the target per frame
     min_points_warn: int  # qa.min_points_warn
@@ -534,15 +540,48 @@ class AccumulationFindings(Record):
     points_before: Distribution  # points of the used scans before subsampling
     points_after: Distribution  # points ray cast
     window_ns: Distribution  # stop - start of the accumulation window
+    used_span_ns: Distribution  # last - first stamp of the used scans
+    used_reach_ns: Distribution  # max |t_scan - t_rgb| of the used scans
     frames_below_warn: int
 
 
-def accumulation_findings(cols: FrameColumns, num_points: int, min_points_warn: int) -> AccumulationFindings:
+def used_window(frame_stamps_ns: np.ndarray, scans_used: np.ndarray, window_start_ns: np.ndarray,
+                window_stop_ns: np.ndarray, scan_stamps_ns: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Span and reach (F,) float64 ns of the ``scans_used`` scans nearest to each frame.
+
+    Scans are those of (S,) int64 ``scan_stamps_ns`` (sorted, corrected) inside each frame's
+    half-open window, nearest first with ties to the earlier one, as ``accumulate`` orders them.
+    NaN where a frame used no scan.
+    """
+    span = np.full(frame_stamps_ns.shape, np.nan)
+    reach = np.full(frame_stamps_ns.shape, np.nan)
+    lo = np.searchsorted(scan_stamps_ns, window_start_ns, side="left")
+    hi = np.searchsorted(scan_stamps_ns, window_stop_ns, side="left")
+    for k, (t, n) in enumerate(zip(frame_stamps_ns, scans_used, strict=True)):
+        inside = scan_stamps_ns[lo[k]:hi[k]]
+        if n <= 0 or inside.size == 0:
+            continue
+        used = inside[np.lexsort((inside, np.abs(inside - t)))][: int(n)]
+        span[k] = float(used.max() - used.min())
+        reach[k] = float(np.abs(used - t).max())
+    return span, reach
+
+
+def accumulation_findings(cols: FrameColumns, num_points: int, min_points_warn: int,
+                          scan_stamps_by_scene: dict[str, np.ndarray] | None = None) -> AccumulationFindings:
+    """``scan_stamps_by_scene``: each scene's sorted corrected sonar stamps (for the used window)."""
     w = cols.written
+    span = np.full(len(cols), np.nan)
+    reach = np.full(len(cols), np.nan)
+    for scene, stamps in (scan_stamps_by_scene or {}).items():
+        m = w & (cols.scene == scene)
+        span[m], reach[m] = used_window(cols.stamp_ns[m], cols.scans_used[m], cols.window_start_ns[m],
+                                        cols.window_stop_ns[m], stamps)
     return AccumulationFindings(
         num_points, min_points_warn, Distribution.of(cols.scans_used[w]),
         Distribution.of(cols.points_before[w]), Distribution.of(cols.points_after[w]),
         Distribution.of((cols.window_stop_ns - cols.window_start_ns)[w]),
+        Distribution.of(span[w]), Distribution.of(reach[w]),
         int(np.count_nonzero(w & (cols.points_after < min_points_warn))))
 
 

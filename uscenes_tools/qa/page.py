@@ -197,10 +197,14 @@ def _accumulation(report: QAReport, figures: Mapping[str, bytes]) -> tuple[str, 
         _dist_row("scans used", a.scans_used, h.fmt_num),
         _dist_row("points before subsampling", a.points_before, h.fmt_num),
         _dist_row("points ray cast", a.points_after, h.fmt_num),
-        _dist_row("window used", a.window_ns, h.fmt_ms)], numeric=_DIST_NUMERIC)
+        _dist_row("window (configured)", a.window_ns, h.fmt_ms),
+        _dist_row("time covered by the used scans", a.used_span_ns, h.fmt_ms),
+        _dist_row("farthest used scan from t_rgb", a.used_reach_ns, h.fmt_ms)], numeric=_DIST_NUMERIC)
     lead = (f"Per written target. Aim: {h.fmt_num(a.num_points)} points (<code>accumulate.num_points</code>); "
             f"{h.fmt_num(a.frames_below_warn)} frame(s) below <code>qa.min_points_warn</code> = "
-            f"{h.fmt_num(a.min_points_warn)}.")
+            f"{h.fmt_num(a.min_points_warn)}. Scans are taken nearest in time first until there are "
+            "enough points: the last two rows say how much of the window that actually used "
+            "(reconstructed from the log's sonar stamps).")
     return lead, table + _fig(figures, "accumulation", "Scans and points per target.")
 
 

@@ -135,6 +135,16 @@ def scene_clocks(scene: str, samples: dict[str, TopicSamples], cfg: PipelineConf
     return tuple(out)
 
 
+def corrected_scan_stamps(evidence: SceneEvidence, cfg: PipelineConfig) -> np.ndarray:
+    """(S,) int64 sorted unique sonar stamps as alignment uses them (clock correction applied)."""
+    samples = evidence.samples.get(cfg.topics.sonar)
+    if samples is None:
+        return np.zeros(0, np.int64)
+    offset = sum(c.offset_ns for c in evidence.clocks if c.topic == cfg.topics.sonar)
+    stamps = samples.log_times_ns if cfg.time.stamp_source == "log" else samples.stamps_ns + offset
+    return np.unique(stamps)
+
+
 # --------------------------------------------------------------------------------------------
 # Targets: streamed over shards
 
@@ -321,7 +331,8 @@ def assemble(reader: TargetsReader, cols: FrameColumns, evidence: Sequence[Scene
     clocks = tuple(c for e in evidence for c in e.clocks)
     alignment = alignment_findings(cols, cfg.time.sonar_tolerance_ms * MS, cfg.time.max_pose_gap_ms * MS)
     drops = drop_findings(cols)
-    accumulation = accumulation_findings(cols, cfg.accumulate.num_points, cfg.qa.min_points_warn)
+    accumulation = accumulation_findings(cols, cfg.accumulate.num_points, cfg.qa.min_points_warn,
+                                         {e.inputs.scene: corrected_scan_stamps(e, cfg) for e in evidence})
     targets = target_findings(cols, sums, cfg)
     flags = (rules.input_flags(inputs, cols, cfg) + rules.clock_flags(clocks, cols, cfg)
              + rules.pose_gap_flags(cols, cfg) + rules.drop_flags(drops, cols, cfg)
