@@ -384,10 +384,10 @@ def _read(path: Path, cfg: PipelineConfig) -> LogStreams:
 def _scene_results(jobs: Sequence[SceneJob], workers: int) -> Iterator[Iterator[SceneOutcome]]:
     """Outcomes in job order whatever the scheduling (``workers`` <= 1: in this process).
 
-    Every job is submitted on entry, so the workers fork before the caller opens the store:
-    forked children then hold no copy of zarr's event-loop thread. Fork (where the platform
-    has it) instead of spawn saves each worker ~2 s of imports; workers use no zarr, tqdm or
-    threads of the parent.
+    Fork (where the platform has it) instead of spawn saves each worker ~2 s of imports.
+    Every job is submitted on entry, so the workers fork before this build opens its store;
+    workers never use zarr, tqdm or any thread of the parent, so the state of threads an
+    earlier build in the same process left behind (zarr's event loop) does not matter to them.
     """
     if workers <= 1 or len(jobs) <= 1:
         yield map(build_scene, jobs)
