@@ -66,13 +66,12 @@ def find_chromium() -> str | None:
 
 
 class _Pipe:
-    """One DevTools session over the pipe: send commands, wait for replies and events."""
+    """One DevTools connection over the pipe: send a command, wait for its reply."""
 
     def __init__(self, write_fd: int, read_fd: int) -> None:
         self._write_fd, self._read_fd = write_fd, read_fd
         self._buffer = b""
         self._next_id = 0
-        self._events: list[dict[str, Any]] = []
 
     def call(self, method: str, session: str | None = None, timeout_s: float = 30.0,
              **params: Any) -> dict[str, Any]:
@@ -86,12 +85,6 @@ class _Pipe:
             raise BrowserError(f"chromium: {method} failed: {reply['error']}")
         return reply.get("result", {})
 
-    def wait_event(self, method: str, timeout_s: float = 30.0) -> dict[str, Any]:
-        for i, event in enumerate(self._events):
-            if event.get("method") == method:
-                return self._events.pop(i)
-        return self._wait(lambda m: m.get("method") == method, timeout_s, method)
-
     def _wait(self, match: Any, timeout_s: float, what: str) -> dict[str, Any]:
         deadline = time.monotonic() + timeout_s
         while time.monotonic() < deadline:
@@ -99,9 +92,7 @@ class _Pipe:
             if message is None:
                 break
             if match(message):
-                return message
-            if "method" in message:
-                self._events.append(message)
+                return message  # anything else (events) is not needed here
         raise BrowserError(f"chromium: no answer to {what} within {timeout_s:.0f} s")
 
     def _read_message(self, deadline: float) -> dict[str, Any] | None:
@@ -168,11 +159,11 @@ def _stop(proc: subprocess.Popen[bytes]) -> None:
 def _inspect(pipe: _Pipe, html_path: Path, width_px: int, timeout_s: float) -> PageCheck:
     target = pipe.call("Target.createTarget", url="about:blank", timeout_s=timeout_s)
     session = pipe.call("Target.attachToTarget", targetId=target["targetId"], flatten=True)["sessionId"]
-    pipe.call("Page.enable", session)
     pipe.call("Emulation.setDeviceMetricsOverride", session, width=width_px, height=900,
               deviceScaleFactor=1, mobile=False)
-    pipe.call("Page.navigate", session, url=html_path.resolve().as_uri())
-    pipe.wait_event("Page.loadEventFired", timeout_s)
+    url = html_path.resolve().as_uri()
+    pipe.call("Page.navigate", session, url=url)
+    _wait_loaded(pipe, session, url, timeout_s)
     title = _evaluate(pipe, session, "document.title")
     num_images = _evaluate(pipe, session, "document.images.length")
     broken = _evaluate(pipe, session, BROKEN_IMAGES_JS)
@@ -181,6 +172,20 @@ def _inspect(pipe: _Pipe, html_path: Path, width_px: int, timeout_s: float) -> P
                      timeout_s=timeout_s)
     return PageCheck(title=str(title), num_images=int(num_images), broken_images=tuple(broken),
                      height_px=int(height), screenshot_png=base64.b64decode(shot["data"]))
+
+
+def _wait_loaded(pipe: _Pipe, session: str, url: str, timeout_s: float) -> None:
+    """Poll until the document at ``url`` has loaded (images included).
+
+    Polling the document itself, rather than waiting for a load event, cannot be fooled by a
+    late event of the initial about:blank page.
+    """
+    loaded = f"location.href === {json.dumps(url)} && document.readyState === 'complete'"
+    deadline = time.monotonic() + timeout_s
+    while not _evaluate(pipe, session, loaded):
+        if time.monotonic() > deadline:
+            raise BrowserError(f"chromium: {url} did not finish loading within {timeout_s:.0f} s")
+        time.sleep(0.05)
 
 
 def _evaluate(pipe: _Pipe, session: str, expression: str) -> Any:
