@@ -120,7 +120,8 @@ def frame_rows(stamps: np.ndarray, cfg: PipelineConfig) -> list[FrameRow]:
     for i, stamp in enumerate(stamps):
         common = dict(session=4, scene=SCENE, scene_index=0, frame_index=i, stamp_ns=int(stamp),
                       log_time_ns=int(stamp) + 30 * MS, rgb_encoding="jpeg", rgb_width=64, rgb_height=36,
-                      window_start_ns=int(stamp) - 1000 * MS, window_stop_ns=int(stamp) + 1000 * MS)
+                      window_start_ns=int(stamp) - 1000 * MS, window_stop_ns=int(stamp) + 1000 * MS,
+                      flags=(f"clock_corrected:{cfg.topics.sonar}",))  # as the build marks a scene
         if i in (5, 6, 7):
             rows.append(FrameRow(**common, sonar_stamp_ns=int(stamp) + 150 * MS,
                                  sonar_residual_ns=150 * MS, drop_reason="no_sonar_in_tolerance"))

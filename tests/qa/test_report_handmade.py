@@ -7,6 +7,8 @@ import json
 import re
 
 import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
 import pytest
 from mcap.reader import make_reader
 from mcap_ros2.decoder import DecoderFactory
@@ -68,6 +70,20 @@ def test_clock_offset_found_with_its_size(handmade):
     assert not camera["corrected"] and camera["jumps"] == []
     flags = [f for f in doc["flags"] if f["kind"] == "clock_offset"]
     assert [f["message"].split(":")[0] for f in flags] == [made.cfg.topics.sonar]
+    assert not any(f["kind"] == "clock_correction_mismatch" for f in doc["flags"])
+
+
+def test_a_build_that_did_not_correct_the_clock_fails(tmp_path):
+    made = make_handmade(tmp_path)
+    index = made.session_dir / "frames.parquet"
+    table = pq.read_table(index)
+    table = table.set_column(table.schema.get_field_index("flags"), "flags",
+                             pa.array([[] for _ in range(table.num_rows)], pa.list_(pa.string())))
+    pq.write_table(table, index)
+    doc = json.loads(run_qa(made.session_dir, made.raw_dir, overrides=["qa.gallery_frames=0"]).json_path.read_text())
+    (flag,) = [f for f in doc["flags"] if f["kind"] == "clock_correction_mismatch"]
+    assert flag["severity"] == "fail" and made.cfg.topics.sonar in flag["message"]
+    assert doc["verdict"] == "fail"
 
 
 def test_clock_jump_found_where_it_happened_with_the_frames_around_it(handmade):

@@ -68,11 +68,29 @@ def pose_gap_flags(cols: FrameColumns, cfg: PipelineConfig) -> list[Flag]:
                          f"pose gap > time.max_pose_gap_ms = {cfg.time.max_pose_gap_ms} ms"))
 
 
+def build_corrections(cols: FrameColumns) -> set[tuple[str, str]]:
+    """(scene, topic) pairs whose stamps the build corrected (index flag ``clock_corrected:``)."""
+    prefix = "clock_corrected:"
+    return {(str(scene), flag[len(prefix):]) for scene, flags in zip(cols.scene, cols.flags, strict=True)
+            for flag in flags if flag.startswith(prefix)}
+
+
 def clock_flags(clocks: Sequence[TopicClock], cols: FrameColumns, cfg: PipelineConfig) -> list[Flag]:
-    """Clock offsets (corrected, but worth knowing) and jumps, with the frames around a jump."""
+    """Clock offsets (corrected, but worth knowing) and jumps, with the frames around a jump.
+
+    QA recomputes the corrections from the raw log; where the build's index says otherwise
+    (``clock_corrected:<topic>`` flags), the targets were built on other stamps than QA sees.
+    """
     flags = []
     before, after = cfg.time.window_before_ms * MS, cfg.time.window_after_ms * MS
+    built = build_corrections(cols)
     for c in clocks:
+        if c.corrected != ((c.scene, c.topic) in built) and np.any(cols.written & (cols.scene == c.scene)):
+            flags.append(Flag(
+                "clock_correction_mismatch", "fail", c.scene,
+                f"{c.topic}: QA {'finds' if c.corrected else 'does not find'} a clock offset, the "
+                f"build {'did not correct' if c.corrected else 'corrected'} one",
+                "clocks.clock_report on the raw log = index flags clock_corrected:<topic>"))
         if c.corrected:
             flags.append(Flag(
                 "clock_offset", "warn", c.scene,
@@ -228,7 +246,7 @@ def _inputs_check(flags: Sequence[Flag], inputs: Sequence[FileInputs], cfg: Pipe
 def _clocks_check(flags: Sequence[Flag]) -> Check:
     offsets = sum(f.kind == "clock_offset" for f in flags)
     jumps = sum(f.kind == "clock_jump" for f in flags)
-    return Check("clocks", _severity(flags, ["clock_offset", "clock_jump"]),
+    return Check("clocks", _severity(flags, ["clock_offset", "clock_jump", "clock_correction_mismatch"]),
                  f"{offsets} topic clock offset(s) corrected, {jumps} jump(s)", "clocks")
 
 
