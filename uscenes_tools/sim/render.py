@@ -311,7 +311,7 @@ def _shade(origin, dirs, t_hit, triangle, uv, triangles, vnormals, tri_struct, m
         g1, d1 = _lamp_geometry(px, py, pz, lamp_pos, lamp_axis, 1, nx, ny, nz)
         # The lamps are 0.64 m apart: attenuate both over their mean distance (3 exps saved).
         lamp_path = 0.5 * (d0 + d1)
-        sky = 0.25 + 0.75 * max(nz, 0.0)
+        sky = 0.45 + 0.55 * nz if nz > 0.0 else 0.45 + 0.25 * nz  # diffuse light field
         s, w = _scatter_position(samples, t)
         for c in range(3):
             atten = water[c]

@@ -54,32 +54,32 @@ _CLEAR = dict(turbidity=1.0, lamp_colour=(1.0, 0.97, 0.92), marine_snow=1.2,
 PRESETS: dict[int, SessionConditions] = {
     2: SessionConditions(
         2, "clear coastal, bright overcast, sand", attenuation=(0.42, 0.12, 0.14),
-        backscatter=(0.004, 0.045, 0.065), ambient=(0.20, 0.33, 0.36), lamp_power=4.0,
+        backscatter=(0.0028, 0.0315, 0.0455), ambient=(0.24, 0.396, 0.432), lamp_power=4.0,
         sediment_albedo=(0.62, 0.58, 0.48), sediment_albedo_2=(0.52, 0.49, 0.40),
         exposure=1.5, **_CLEAR),
     3: SessionConditions(
         3, "coastal, sunny, shell sand", attenuation=(0.45, 0.13, 0.16),
-        backscatter=(0.005, 0.05, 0.06), ambient=(0.24, 0.40, 0.40), lamp_power=3.5,
+        backscatter=(0.0035, 0.035, 0.042), ambient=(0.288, 0.48, 0.48), lamp_power=3.5,
         sediment_albedo=(0.70, 0.66, 0.55), sediment_albedo_2=(0.58, 0.55, 0.46),
         exposure=1.35, **_CLEAR),
     5: SessionConditions(
         5, "coastal, overcast, grey sand", attenuation=(0.48, 0.15, 0.17),
-        backscatter=(0.005, 0.045, 0.055), ambient=(0.16, 0.28, 0.32), lamp_power=4.5,
+        backscatter=(0.0035, 0.0315, 0.0385), ambient=(0.192, 0.336, 0.384), lamp_power=4.5,
         sediment_albedo=(0.55, 0.54, 0.48), sediment_albedo_2=(0.45, 0.45, 0.40),
         exposure=1.65, **_CLEAR),
     6: SessionConditions(
         6, "clear, sunny, white sand", attenuation=(0.40, 0.11, 0.12),
-        backscatter=(0.004, 0.04, 0.07), ambient=(0.24, 0.38, 0.44), lamp_power=3.5,
+        backscatter=(0.0028, 0.028, 0.049), ambient=(0.288, 0.456, 0.528), lamp_power=3.5,
         sediment_albedo=(0.74, 0.70, 0.60), sediment_albedo_2=(0.62, 0.59, 0.50),
         exposure=1.3, **_CLEAR),
     7: SessionConditions(
         7, "coastal, moderate, muddy sand", attenuation=(0.50, 0.17, 0.20),
-        backscatter=(0.006, 0.05, 0.05), ambient=(0.14, 0.25, 0.25), lamp_power=5.0,
+        backscatter=(0.0042, 0.035, 0.035), ambient=(0.168, 0.3, 0.3), lamp_power=5.0,
         sediment_albedo=(0.50, 0.47, 0.38), sediment_albedo_2=(0.41, 0.39, 0.32),
         exposure=1.8, **_CLEAR),
     8: SessionConditions(
         8, "coastal, late afternoon, sand and gravel", attenuation=(0.46, 0.14, 0.17),
-        backscatter=(0.005, 0.04, 0.055), ambient=(0.13, 0.22, 0.27), lamp_power=5.0,
+        backscatter=(0.0035, 0.028, 0.0385), ambient=(0.156, 0.264, 0.324), lamp_power=5.0,
         sediment_albedo=(0.58, 0.55, 0.47), sediment_albedo_2=(0.46, 0.45, 0.40),
         exposure=1.9, **_CLEAR),
     # Held-out dive: turbid green-brown harbour water at dusk. Dissolved organic matter
