@@ -287,7 +287,7 @@ def _frames(report: QAReport, cols: FrameColumns, gallery: Sequence[GalleryEntry
                     numeric=[False, True, False, False, True, True, True, True, True, False, False, False],
                     row_ids=[frame_anchor(*k) for k in chosen])
     lead = (f"The {len(chosen)} frame(s) that a flag names or the gallery shows (flagged first). "
-            "All frames are in <code>frames.parquet</code> and <code>qa.json</code>.")
+            "Every RGB frame is in <code>frames.parquet</code>; <code>qa.json</code> lists each flag's frames.")
     return lead, table
 
 
