@@ -35,13 +35,19 @@ def synthetic_frame(rng: np.random.Generator, num_points: int = 16384):
     return endpoints.astype(np.float32), origins.astype(np.float32), scan_index.astype(np.int16)
 
 
-def median_ms(fn, frames) -> float:
-    times = []
+def median_ms(fn, frames) -> tuple[float, float]:
+    """Median wall-clock and thread-CPU milliseconds per frame.
+
+    The CPU time is what this thread ran: on a machine shared with other work (load above the
+    number of cores) the wall clock also counts time the scheduler gave to others.
+    """
+    wall, cpu = [], []
     for frame in frames:
-        start = time.perf_counter()
+        w0, c0 = time.perf_counter_ns(), time.thread_time_ns()
         fn(*frame)
-        times.append(time.perf_counter() - start)
-    return 1e3 * float(np.median(times))
+        cpu.append(time.thread_time_ns() - c0)
+        wall.append(time.perf_counter_ns() - w0)
+    return 1e-6 * float(np.median(wall)), 1e-6 * float(np.median(cpu))
 
 
 def main() -> None:
@@ -64,10 +70,13 @@ def main() -> None:
     load = os.getloadavg()
     print(f"grid {grid.shape} res {grid.resolution} m, 16,384 rays/frame, CPUs {affinity}, "
           f"load avg {load[0]:.2f} {load[1]:.2f} {load[2]:.2f}")
-    print(f"raycast_bev_indexed  median {t_indexed:8.3f} ms/frame over {len(indexed)} frames")
-    print(f"raycast_bev (paired) median {t_paired:8.3f} ms/frame over {len(paired)} frames")
-    print(f"numpy sampler (res/4) median {t_sampler:7.1f} ms/frame over {args.sampler_frames} frames")
-    print(f"speed-up indexed vs sampler: {t_sampler / t_indexed:.0f}x")
+    rows = [("raycast_bev_indexed", t_indexed, len(indexed)), ("raycast_bev (paired)", t_paired,
+            len(paired)), ("numpy sampler, res/4", t_sampler, args.sampler_frames)]
+    for name, (wall, cpu), frames_run in rows:
+        print(f"{name:22s} median {wall:9.3f} ms wall {cpu:9.3f} ms CPU per frame "
+              f"({frames_run} frames)")
+    print(f"speed-up indexed vs sampler: {t_sampler[0] / t_indexed[0]:.0f}x wall, "
+          f"{t_sampler[1] / t_indexed[1]:.0f}x CPU")
 
 
 if __name__ == "__main__":

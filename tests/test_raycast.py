@@ -168,6 +168,37 @@ def test_odd_grid_matches_sampler() -> None:
     _check_against_sampler(endpoints, origins, grid, step=1 / 16)
 
 
+def _union_of_single_rays(endpoints, origins, grid) -> BevGrid:
+    """Each ray cast alone (the per-ray walk), then united: what the bundle sweep must give."""
+    traversed = np.zeros(grid.shape, dtype=bool)
+    occupied = np.zeros(grid.shape, dtype=bool)
+    for end, origin in zip(endpoints, origins, strict=True):
+        single = raycast_bev(end[None], origin[None], grid)
+        traversed |= single.observed
+        occupied |= single.occupied
+    return BevGrid(occupied=occupied, free=traversed & ~occupied)
+
+
+@pytest.mark.parametrize(
+    ("centre", "spread"),
+    [((0.0, 0.0), np.pi / 4),  # the sonar at the grid's back face, 90 deg fan
+     ((-1.5, 0.3), np.pi / 5),  # an earlier scan, behind the grid
+     ((5.0, 1.0), np.pi),  # inside, rays in every direction (all octants, backward too)
+     ((12.0, -9.0), np.pi)],  # beyond a corner
+)
+def test_bundle_sweep_equals_the_union_of_single_rays(centre, spread) -> None:
+    rng = np.random.default_rng(16)
+    grid = GridConfig()
+    origins = np.tile(np.asarray(centre), (600, 1))
+    azimuth = rng.uniform(-spread, spread, size=600) + (np.pi * 0.75 if centre[0] > 10 else 0.0)
+    reach = rng.uniform(0.1, 18.0, size=600)
+    endpoints = origins + reach[:, None] * np.stack([np.cos(azimuth), np.sin(azimuth)], axis=1)
+    bundled = raycast_bev_indexed(endpoints, origins[:1], np.zeros(600, np.int64), grid)
+    single = _union_of_single_rays(endpoints, origins, grid)
+    np.testing.assert_array_equal(bundled.occupied, single.occupied)
+    np.testing.assert_array_equal(bundled.free, single.free)
+
+
 def test_indexed_and_paired_agree() -> None:
     rng = np.random.default_rng(14)
     origins = rng.normal(0.0, 0.1, size=(3, 2)).astype(np.float32)

@@ -221,199 +221,368 @@ def _to_cells(value: float, low: float, resolution: float) -> float:
     return c
 
 
-@njit(cache=True, nogil=True, inline="always")
-def _clip_edge(p: float, q: float, t0: float, t1: float) -> tuple[float, float]:
-    """One Liang-Barsky half-plane ``p t <= q``; an empty interval comes back as t0 > t1."""
-    if p == 0.0:
-        if q < 0.0:
-            return 2.0, -1.0
-        return t0, t1
-    r = q / p
-    if p < 0.0:
-        return max(t0, r), t1
-    return t0, min(t1, r)
+# Kernels work in cell units on flat uint8 grids of (nx + 1) x (ny + 1) cells (row stride
+# ny + 1; the extra row and column are cut off at the end). Each ray is handled along its major
+# axis ``a`` (x when |du| >= |dv|, else y) with minor axis ``b``, on the line
+# ``b(a) = b_O + (a - a_O) * slope`` through its origin, |slope| <= 1: in column ``i`` (a in
+# [i, i+1)) the segment covers one or two minor cells. The two end columns of a ray are marked
+# ray by ray; its interior columns (crossed from face to face) are marked for many rays at once
+# by ``_sweep_bundle``, which yields exactly the union of the per-ray walk ``_walk_interior``.
+MIN_BUNDLE = 48  # rays of one (origin, axis, direction, slope sign) group worth a sweep
+MAX_BINS = 1 << 14  # a sweep needs ~4 slope bins per column of distance to the origin
+_DE_BRUIJN_32 = np.array([0, 1, 28, 2, 29, 14, 24, 3, 30, 22, 20, 15, 25, 17, 4, 8, 31, 27,
+                          13, 23, 21, 19, 16, 7, 26, 12, 18, 6, 11, 5, 10, 9], dtype=np.int64)
 
 
 @njit(cache=True, nogil=True, inline="always")
-def _clip_to_box(u0: float, v0: float, du: float, dv: float, nx: int, ny: int) -> tuple[float, float]:
-    """Parameter interval [t0, t1] of ``(u0, v0) + t (du, dv)``, t in [0, 1], in [0, nx] x [0, ny]."""
-    t0, t1 = _clip_edge(-du, u0, 0.0, 1.0)
-    t0, t1 = _clip_edge(du, nx - u0, t0, t1)
-    t0, t1 = _clip_edge(-dv, v0, t0, t1)
-    return _clip_edge(dv, ny - v0, t0, t1)
-
-
-# Grids inside the kernels are flat uint8 arrays of (nx + 1) x (ny + 1) cells, row stride
-# ny + 1: the extra row and column catch writes at index nx / ny (a segment ending exactly on
-# the grid's high face), so the inner loops need no bounds tests; they are cut off at the end.
-# Blocks of BLOCK x BLOCK cells that are already entirely free are skipped by later rays: the
-# union of free cells does not change, and most of the sector fills within the first rays.
-BLOCK_SHIFT = 3  # 8 x 8 cell blocks
-FIRST_REFRESH = 256  # rays cast before the first look at which blocks are full
-REFRESH_EVERY = 2048  # then every (doubling up to) this many rays
+def _line(b_origin, a_origin, slope, a):
+    """Minor coordinate of the ray's line at major coordinate ``a`` (one expression everywhere)."""
+    return b_origin + (a - a_origin) * slope
 
 
 @njit(cache=True, nogil=True, inline="always")
-def _block_is_free(full, a, lo, hi, block_stride_major, block_stride_minor):
-    """Are the blocks of major block ``a`` and minor cells ``lo..hi`` all entirely free?"""
-    for b in range(lo >> BLOCK_SHIFT, (hi >> BLOCK_SHIFT) + 1):
-        if not full[a * block_stride_major + b * block_stride_minor]:
-            return False
+def _span(b_closed, b_other, other_open):
+    """Minor cells (lo, hi) of a column's piece of a segment, from b at the piece's two ends.
+
+    ``b_closed`` is at an end that belongs to the column; ``b_other`` at the other end, which
+    is excluded when ``other_open`` (the exit face a = i + 1 belongs to the next column). An
+    excluded end at a larger b does not reach that integer's cell: ceil(b) - 1.
+    """
+    lo = math.floor(b_closed)
+    if other_open and b_other > b_closed:
+        return lo, max(math.ceil(b_other) - 1, lo)
+    other = math.floor(b_other)
+    return min(lo, other), max(lo, other)
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _mark_span(free, i, lo, hi, n_minor, stride_major, stride_minor):
+    """free[column i, minor cells lo..hi clipped to the grid] = 1 (i inside the grid)."""
+    base = i * stride_major
+    for j in range(max(lo, 0), min(hi, n_minor - 1) + 1):
+        free[base + j * stride_minor] = 1
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _mark_end_columns(free, a_o, b_o, a_e, b_e, slope, n_major, n_minor, stride_major,
+                      stride_minor):
+    """Mark the ray's first and last column; -> (first, last) interior column (may be empty).
+
+    Interior columns are crossed from face to face, in the ray's direction from first to last.
+    """
+    c_o, c_e = math.floor(a_o), math.floor(a_e)
+    if c_o == c_e:
+        if 0 <= c_o < n_major:
+            lo, hi = _span(b_o, b_e, False)
+            _mark_span(free, c_o, lo, hi, n_minor, stride_major, stride_minor)
+        return 0, 1, -1  # no interior column
+    step = 1 if a_e > a_o else -1
+    # Forward, the origin's column is left at its exit face (open) and the end's is entered at
+    # its face a = c_e (closed); backward it is the other way round.
+    if 0 <= c_o < n_major:
+        face = c_o + 1 if step > 0 else c_o
+        lo, hi = _span(b_o, _line(b_o, a_o, slope, face), step > 0)
+        _mark_span(free, c_o, lo, hi, n_minor, stride_major, stride_minor)
+    if 0 <= c_e < n_major:
+        face = c_e if step > 0 else c_e + 1
+        lo, hi = _span(b_e, _line(b_o, a_o, slope, face), step < 0)
+        _mark_span(free, c_e, lo, hi, n_minor, stride_major, stride_minor)
+    return c_o + step, step, c_e - step
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _interior_range(first, step, last, n_major):
+    """Interior columns ``first -> last`` clipped to the grid -> (start, steps - 1 or < 0)."""
+    if step > 0:
+        start = max(first, 0)
+        return start, min(last, n_major - 1) - start
+    start = min(first, n_major - 1)
+    return start, start - max(last, 0)
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _mark_interior_column(free, i, b_o, a_o, slope, n_minor, stride_major, stride_minor):
+    lo, hi = _span(_line(b_o, a_o, slope, i), _line(b_o, a_o, slope, i + 1), True)
+    _mark_span(free, i, lo, hi, n_minor, stride_major, stride_minor)
+
+
+@njit(cache=True, nogil=True)
+def _walk_interior(free, b_o, a_o, slope, start, step, last_step, n_minor, stride_major,
+                   stride_minor):
+    """The interior columns of one ray, one by one (the reference for ``_sweep_bundle``)."""
+    for d in range(last_step + 1):
+        _mark_interior_column(free, start + step * d, b_o, a_o, slope, n_minor, stride_major,
+                              stride_minor)
+
+
+# --- the bundle sweep ------------------------------------------------------------------------
+# Rays of one origin that share the major axis, the direction along it and the sign of their
+# slope are swept column by column together. In column i, ray p covers minor cells [lo, hi]
+# that are monotone in the slope, and two rays whose lines are less than one cell apart there,
+# |i - a_O| * |slope_q - slope_p| < 1, cover overlapping or adjacent cells. So the union over a
+# chain of such rays is the single interval from the first ray's cells to the last one's: only
+# the two end rays of each chain need computing. Slopes are binned (bin width <= 1/4 of the
+# closest tolerated spacing at the group's farthest column), rays leave when the sweep passes
+# their last interior column, and a bitset of non-empty bins gives the chains: runs of
+# non-empty bins, joined across empty bins when the exact slope gap is still small enough.
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _lowest_bit(word):
+    """Index of the lowest set bit of a non-zero 32-bit value held in an int64."""
+    return _DE_BRUIJN_32[(((word & -word) * 0x077CB531) & 0xFFFFFFFF) >> 27]
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _next_bin(words, position, nbins, alive):
+    """First bin >= position whose bit is ``alive`` (1) or not (0); nbins if there is none."""
+    w = position >> 5
+    if w >= words.size:
+        return nbins
+    bits = (words[w] if alive else ~words[w] & 0xFFFFFFFF) & (0xFFFFFFFF << (position & 31))
+    bits &= 0xFFFFFFFF
+    while bits == 0:
+        w += 1
+        if w == words.size:
+            return nbins
+        bits = words[w] if alive else ~words[w] & 0xFFFFFFFF
+    return min(w * 32 + _lowest_bit(bits), nbins)
+
+
+@njit(cache=True, nogil=True)
+def _bundle_order(bins, last_steps, nbins, max_step):
+    """Ray order by bin, and by last step descending within a bin; bin starts (nbins + 1)."""
+    m = bins.size
+    by_reach = np.empty(m, dtype=np.int64)
+    counts = np.zeros(max_step + 2, dtype=np.int64)
+    for r in range(m):
+        counts[max_step - last_steps[r] + 1] += 1
+    counts = np.cumsum(counts)
+    for r in range(m):
+        key = max_step - last_steps[r]
+        by_reach[counts[key]] = r
+        counts[key] += 1
+    starts = np.zeros(nbins + 1, dtype=np.int64)
+    for r in range(m):
+        starts[bins[r] + 1] += 1
+    starts = np.cumsum(starts)
+    order = np.empty(m, dtype=np.int64)
+    fill = starts[:-1].copy()
+    for r in by_reach:
+        order[fill[bins[r]]] = r
+        fill[bins[r]] += 1
+    return order, starts, by_reach
+
+
+@njit(cache=True, nogil=True)
+def _sweep_bundle(free, keys, last_steps, sign, b_o, a_o, start, step, n_minor, stride_major,
+                  stride_minor):
+    """Mark the interior columns of a bundle of rays; False if it needs too many bins.
+
+    keys: (m,) |slope| of each ray (slope = sign * key), last_steps: (m,) its last step d
+    (column start + step * d). Equivalent to ``_walk_interior`` for every ray.
+    """
+    max_step = last_steps.max()
+    reach = max(abs(start - a_o), abs(start + step * max_step - a_o)) + 2.0
+    nbins = (math.ceil(4.0 * reach) + 31) // 32 * 32
+    if nbins > MAX_BINS:
+        return False
+    bins = np.minimum((keys * nbins).astype(np.int64), nbins - 1)
+    order, starts, by_reach = _bundle_order(bins, last_steps, nbins, max_step)
+    low, high = _prefix_extremes(keys, order, starts)
+    active = starts[1:] - starts[:-1]
+    words = np.zeros(nbins // 32, dtype=np.int64)
+    for b in range(nbins):
+        if active[b]:
+            words[b >> 5] |= 1 << (b & 31)
+    leaving = by_reach.size - 1  # by_reach ends with the rays that stop first
+    for d in range(max_step + 1):
+        while leaving >= 0 and last_steps[by_reach[leaving]] < d:
+            b = bins[by_reach[leaving]]
+            active[b] -= 1
+            if active[b] == 0:
+                words[b >> 5] &= ~(1 << (b & 31))
+            leaving -= 1
+        i = start + step * d
+        tolerance = 0.5 / (abs(i - a_o) + 1.0)
+        _mark_chains(free, words, nbins, starts, active, low, high, tolerance, sign, b_o, a_o,
+                     i, n_minor, stride_major, stride_minor)
     return True
 
 
 @njit(cache=True, nogil=True, inline="always")
-def _mark_run(free, first, stop, a0, b0, slope, rising, stride_major, stride_minor):
-    """Columns ``first..stop`` (a in [i, i+1), exit at a = i+1 excluded) of a segment.
-
-    A column holds the points with b from b_enter (included) to b_exit (excluded). With
-    |slope| <= 1 that is at most two cells: floor(b_enter) and floor(b_exit), one less than the
-    latter when b rises onto an integer at the excluded exit. Both are written (maybe the same
-    cell): no data-dependent branch. b >= 0 inside the box, so int() is floor.
-    """
-    cell_enter = int(b0 + (first - a0) * slope) if first > a0 else int(b0)
-    for i in range(first, stop + 1):
-        b_exit = b0 + (i + 1 - a0) * slope
-        cell_exit = int(b_exit)
-        # (cell_exit > cell_enter guards a rising b that underflows onto the entry integer)
-        cell_last = cell_exit - rising * ((cell_exit == b_exit) & (cell_exit > cell_enter))
-        base = i * stride_major
-        free[np.uint64(base + cell_enter * stride_minor)] = 1
-        free[np.uint64(base + cell_last * stride_minor)] = 1
-        cell_enter = cell_exit
+def _prefix_extremes(keys, order, starts):
+    """Running min / max of the keys along each bin's order (the active rays are a prefix)."""
+    low = np.empty(order.size)
+    high = np.empty(order.size)
+    for b in range(starts.size - 1):
+        for p in range(starts[b], starts[b + 1]):
+            k = keys[order[p]]
+            low[p] = k if p == starts[b] else min(low[p - 1], k)
+            high[p] = k if p == starts[b] else max(high[p - 1], k)
+    return low, high
 
 
 @njit(cache=True, nogil=True, inline="always")
-def _mark_columns(free, full, a0, b0, a1, b1, n_major, stride_major, stride_minor,
-                  block_stride_major, block_stride_minor):
-    """Mark the cells of a segment whose major axis is ``a`` (|b1 - b0| <= |a1 - a0|).
-
-    Ends in cell units inside the closed box [0, n_major] x [0, n_minor]. Walks the columns a
-    block (8 columns) at a time and skips a block whose cells around the segment are all free.
-    """
-    if a1 < a0:  # the cell set does not depend on direction: walk with increasing a
-        a0, b0, a1, b1 = a1, b1, a0, b0
-    if a1 == a0:  # a single point (b1 == b0 too, as a is the major axis)
-        free[np.uint64(int(a0) * stride_major + int(b0) * stride_minor)] = 1
-        return
-    slope = (b1 - b0) / (a1 - a0)
-    rising = 1 if slope > 0.0 else 0
-    last = int(a1)
-    stop = min(last - 1, n_major - 1)  # columns whose exit is excluded
-    first = int(a0)
-    while first <= stop:
-        run_stop = min(stop, ((first >> BLOCK_SHIFT) + 1 << BLOCK_SHIFT) - 1)
-        b_first = b0 + (first - a0) * slope if first > a0 else b0
-        b_stop = b0 + (run_stop + 1 - a0) * slope
-        lo, hi = int(min(b_first, b_stop)), int(max(b_first, b_stop))
-        if not _block_is_free(full, first >> BLOCK_SHIFT, lo, hi,
-                              block_stride_major, block_stride_minor):
-            _mark_run(free, first, run_stop, a0, b0, slope, rising, stride_major, stride_minor)
-        first = run_stop + 1
-    if last < n_major:  # the column of the segment's end, whose exit is included
-        cell_enter = int(b0 + (last - a0) * slope) if last > a0 else int(b0)
-        base = last * stride_major
-        free[np.uint64(base + cell_enter * stride_minor)] = 1
-        free[np.uint64(base + int(b1) * stride_minor)] = 1
+def _mark_chains(free, words, nbins, starts, active, low, high, tolerance, sign, b_o, a_o, i,
+                 n_minor, stride_major, stride_minor):
+    """Column i: find the chains of close rays in the bitset and mark each one's interval."""
+    chain_low, chain_high = -1.0, -1.0
+    b = _next_bin(words, 0, nbins, 1)
+    while b < nbins:
+        end = _next_bin(words, b, nbins, 0) - 1
+        run_low = low[starts[b] + active[b] - 1]
+        run_high = high[starts[end] + active[end] - 1]
+        if chain_low >= 0.0 and run_low - chain_high >= tolerance:
+            _mark_chain(free, chain_low, chain_high, sign, b_o, a_o, i, n_minor, stride_major,
+                        stride_minor)
+            chain_low = -1.0
+        if chain_low < 0.0:
+            chain_low = run_low
+        chain_high = run_high
+        b = _next_bin(words, end + 1, nbins, 1)
+    if chain_low >= 0.0:
+        _mark_chain(free, chain_low, chain_high, sign, b_o, a_o, i, n_minor, stride_major,
+                    stride_minor)
 
 
 @njit(cache=True, nogil=True, inline="always")
-def _cast_one(free, occupied, full, ou, ov, eu, ev, nx, ny):
-    """One ray in cell units: endpoint cell occupied, the clipped segment's cells free."""
-    stride = ny + 1
-    if 0.0 <= eu < nx and 0.0 <= ev < ny:
-        occupied[int(eu) * stride + int(ev)] = 1
-    du = eu - ou
-    dv = ev - ov
-    if du == 0.0 and dv == 0.0:
-        return  # zero-length: its only cell is the endpoint's, which is occupied
-    t0, t1 = _clip_to_box(ou, ov, du, dv, nx, ny)
-    if t0 > t1:
-        return
-    # Clipped ends; exact inputs where unclipped, pulled back into the closed box otherwise.
-    au = ou if t0 == 0.0 else min(max(ou + t0 * du, 0.0), nx)
-    av = ov if t0 == 0.0 else min(max(ov + t0 * dv, 0.0), ny)
-    bu = eu if t1 == 1.0 else min(max(ou + t1 * du, 0.0), nx)
-    bv = ev if t1 == 1.0 else min(max(ov + t1 * dv, 0.0), ny)
-    block_stride = ((ny + 1) >> BLOCK_SHIFT) + 1
-    if abs(du) >= abs(dv):
-        _mark_columns(free, full, au, av, bu, bv, nx, stride, 1, block_stride, 1)
-    else:
-        _mark_columns(free, full, av, au, bv, bu, ny, 1, stride, 1, block_stride)
+def _mark_chain(free, key_low, key_high, sign, b_o, a_o, i, n_minor, stride_major,
+                stride_minor):
+    """Column i cells of a chain: from those of its lowest-slope ray to its highest's."""
+    s1, s2 = sign * key_low, sign * key_high
+    lo1, hi1 = _span(_line(b_o, a_o, s1, i), _line(b_o, a_o, s1, i + 1), True)
+    lo2, hi2 = _span(_line(b_o, a_o, s2, i), _line(b_o, a_o, s2, i + 1), True)
+    _mark_span(free, i, min(lo1, lo2), max(hi1, hi2), n_minor, stride_major, stride_minor)
 
 
-@njit(cache=True, nogil=True)
-def _refresh_full_blocks(free, full, nx, ny):
-    """full[block] = 1 where every in-grid cell of the block is free (padding is ignored)."""
-    stride = ny + 1
-    block_stride = ((ny + 1) >> BLOCK_SHIFT) + 1
-    size = 1 << BLOCK_SHIFT
-    for bi in range(full.size // block_stride):
-        for bj in range(block_stride):
-            all_free = 1
-            for i in range(bi * size, min((bi + 1) * size, nx)):
-                for j in range(bj * size, min((bj + 1) * size, ny)):
-                    all_free &= free[i * stride + j]
-            full[bi * block_stride + bj] = all_free
+# --- driver ----------------------------------------------------------------------------------
 
 
 @njit(cache=True, nogil=True, inline="always")
-def _new_canvas(nx, ny):
-    """Padded flat free / occupied grids and the block flags (see BLOCK_SHIFT)."""
-    free = np.zeros((nx + 1) * (ny + 1), dtype=np.uint8)
-    occupied = np.zeros((nx + 1) * (ny + 1), dtype=np.uint8)
-    blocks = (((nx + 1) >> BLOCK_SHIFT) + 1) * (((ny + 1) >> BLOCK_SHIFT) + 1)
-    return free, occupied, np.zeros(blocks, dtype=np.uint8)
-
-
-@njit(cache=True, nogil=True, inline="always")
-def _next_refresh(k):
-    return k + min(k, REFRESH_EVERY)
-
-
-@njit(cache=True, nogil=True, inline="always")
-def _finish(occupied, free, nx, ny):
-    """Occupied wins over free; cut off the padding -> (nx, ny) uint8 pair."""
-    for c in range(free.size):
-        if occupied[c]:
-            free[c] = 0
-    occ = occupied.reshape(nx + 1, ny + 1)[:nx, :ny].copy()
-    return occ, free.reshape(nx + 1, ny + 1)[:nx, :ny].copy()
+def _to_cells(value, low, resolution):
+    """Metres -> cell units, snapped onto a face within FACE_SNAP_CELLS (as ``cell_coordinates``)."""
+    c = (value - low) / resolution
+    nearest = math.floor(c + 0.5)
+    if abs(c - nearest) <= FACE_SNAP_CELLS:
+        return float(nearest)
+    return c
 
 
 @njit(cache=True, nogil=True)
 def _cast_indexed(endpoints, origins, scan_index, x_min, y_min, resolution, nx, ny):
     """(N, 2), (S, 2), (N,) -> occupied, free as (nx, ny) uint8 (0/1)."""
-    free, occupied, full = _new_canvas(nx, ny)
-    origin_u = np.empty(origins.shape[0])
-    origin_v = np.empty(origins.shape[0])
+    stride = ny + 1
+    free = np.zeros((nx + 1) * stride, dtype=np.uint8)
+    occupied = np.zeros((nx + 1) * stride, dtype=np.uint8)
+    origin_cells = np.empty((origins.shape[0], 2))
     for s in range(origins.shape[0]):
-        origin_u[s] = _to_cells(origins[s, 0], x_min, resolution)
-        origin_v[s] = _to_cells(origins[s, 1], y_min, resolution)
-    refresh = FIRST_REFRESH
-    for k in range(endpoints.shape[0]):
-        if k == refresh:
-            _refresh_full_blocks(free, full, nx, ny)
-            refresh = _next_refresh(k)
+        origin_cells[s, 0] = _to_cells(origins[s, 0], x_min, resolution)
+        origin_cells[s, 1] = _to_cells(origins[s, 1], y_min, resolution)
+    n = endpoints.shape[0]
+    group = np.full(n, -1, dtype=np.int64)
+    keys = np.empty(n)
+    last_steps = np.empty(n, dtype=np.int64)
+    starts = np.zeros(8 * origins.shape[0], dtype=np.int64)
+    for k in range(n):
         s = scan_index[k]
         eu = _to_cells(endpoints[k, 0], x_min, resolution)
         ev = _to_cells(endpoints[k, 1], y_min, resolution)
-        _cast_one(free, occupied, full, origin_u[s], origin_v[s], eu, ev, nx, ny)
-    return _finish(occupied, free, nx, ny)
+        if 0.0 <= eu < nx and 0.0 <= ev < ny:
+            occupied[int(eu) * stride + int(ev)] = 1
+        g, key, start, last_step = _prepare_ray(free, origin_cells[s, 0], origin_cells[s, 1],
+                                                eu, ev, nx, ny)
+        if last_step >= 0:
+            group[k] = 8 * s + g
+            keys[k] = key
+            last_steps[k] = last_step
+            starts[8 * s + g] = start
+    _cast_groups(free, group, keys, last_steps, starts, origin_cells, nx, ny)
+    for c in range(free.size):
+        if occupied[c]:
+            free[c] = 0
+    occ = occupied.reshape(nx + 1, stride)[:nx, :ny].copy()
+    return occ, free.reshape(nx + 1, stride)[:nx, :ny].copy()
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _axes(ou, ov, eu, ev, nx, ny):
+    """Major / minor axis of a ray -> (axis, a_o, b_o, a_e, b_e, n_major, n_minor, strides)."""
+    stride = ny + 1
+    if abs(eu - ou) >= abs(ev - ov):
+        return 0, ou, ov, eu, ev, nx, ny, stride, 1
+    return 1, ov, ou, ev, eu, ny, nx, 1, stride
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _prepare_ray(free, ou, ov, eu, ev, nx, ny):
+    """Mark a ray's end columns -> (group 0..7, |slope|, first interior column, last step).
+
+    Group = (axis, direction, rising) within its origin; last step < 0: no interior column.
+    """
+    if eu == ou and ev == ov:
+        return 0, 0.0, 0, -1  # zero-length: only its own cell, which is occupied
+    axis, a_o, b_o, a_e, b_e, n_major, n_minor, s_major, s_minor = _axes(ou, ov, eu, ev, nx, ny)
+    slope = (b_e - b_o) / (a_e - a_o)
+    first, step, last = _mark_end_columns(free, a_o, b_o, a_e, b_e, slope, n_major, n_minor,
+                                          s_major, s_minor)
+    if (last - first) * step < 0:
+        return 0, 0.0, 0, -1
+    start, last_step = _interior_range(first, step, last, n_major)
+    group = (axis * 2 + (1 if step > 0 else 0)) * 2 + (1 if slope > 0.0 else 0)
+    return group, abs(slope), start, last_step
+
+
+@njit(cache=True, nogil=True)
+def _cast_groups(free, group, keys, last_steps, starts, origin_cells, nx, ny):
+    """Interior columns of every group of rays: swept together, or walked when few."""
+    members, offsets = _group_members(group, starts.size)
+    for g in range(starts.size):
+        rays = members[offsets[g]:offsets[g + 1]]
+        if rays.size == 0:
+            continue
+        axis, forward, rising = (g % 8) // 4, (g % 4) // 2, g % 2
+        ou, ov = origin_cells[g // 8, 0], origin_cells[g // 8, 1]
+        a_o, b_o = (ou, ov) if axis == 0 else (ov, ou)
+        n_minor = ny if axis == 0 else nx
+        s_major, s_minor = (ny + 1, 1) if axis == 0 else (1, ny + 1)
+        step = 1 if forward else -1
+        sign = 1.0 if rising else -1.0
+        swept = rays.size >= MIN_BUNDLE and _sweep_bundle(
+            free, keys[rays], last_steps[rays], sign, b_o, a_o, starts[g], step, n_minor,
+            s_major, s_minor)
+        if not swept:
+            for k in rays:
+                _walk_interior(free, b_o, a_o, sign * keys[k], starts[g], step, last_steps[k],
+                               n_minor, s_major, s_minor)
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _group_members(group, num_groups):
+    """Counting sort of ray indices by group (-1: none) -> members, offsets (num_groups + 1)."""
+    offsets = np.zeros(num_groups + 1, dtype=np.int64)
+    for g in group:
+        if g >= 0:
+            offsets[g + 1] += 1
+    offsets = np.cumsum(offsets)
+    fill = offsets[:-1].copy()
+    members = np.empty(offsets[-1], dtype=np.int64)
+    for k in range(group.size):
+        if group[k] >= 0:
+            members[fill[group[k]]] = k
+            fill[group[k]] += 1
+    return members, offsets
 
 
 @njit(cache=True, nogil=True)
 def _cast_paired(endpoints, origins, x_min, y_min, resolution, nx, ny):
-    """(N, 2), (N, 2) -> occupied, free as (nx, ny) uint8 (0/1)."""
-    free, occupied, full = _new_canvas(nx, ny)
-    refresh = FIRST_REFRESH
-    for k in range(endpoints.shape[0]):
-        if k == refresh:
-            _refresh_full_blocks(free, full, nx, ny)
-            refresh = _next_refresh(k)
-        ou = _to_cells(origins[k, 0], x_min, resolution)
-        ov = _to_cells(origins[k, 1], y_min, resolution)
-        eu = _to_cells(endpoints[k, 0], x_min, resolution)
-        ev = _to_cells(endpoints[k, 1], y_min, resolution)
-        _cast_one(free, occupied, full, ou, ov, eu, ev, nx, ny)
-    return _finish(occupied, free, nx, ny)
+    """(N, 2), (N, 2): runs of equal consecutive origins become one scan -> ``_cast_indexed``."""
+    n = origins.shape[0]
+    scan_index = np.zeros(n, dtype=np.int64)
+    distinct = np.zeros(n, dtype=np.bool_)
+    for k in range(n):
+        same = k > 0 and origins[k, 0] == origins[k - 1, 0] and origins[k, 1] == origins[k - 1, 1]
+        distinct[k] = not same
+        scan_index[k] = scan_index[k - 1] + (0 if same else 1) if k > 0 else 0
+    return _cast_indexed(endpoints, origins[distinct], scan_index, x_min, y_min, resolution,
+                         nx, ny)
