@@ -83,8 +83,9 @@ def histograms(panels: Sequence[tuple[str, np.ndarray, str, Sequence[tuple[float
         values = np.asarray(values, dtype=np.float64)
         values = values[np.isfinite(values)]
         if values.size:
-            # A constant sample gets one bar of unit width instead of 40 bins of width zero.
-            bins = 40 if np.ptp(values) > 0 else np.array([values[0] - 0.5, values[0] + 0.5])
+            # A constant sample gets one visible bar instead of 40 bins of width zero.
+            half = max(0.5, 0.02 * abs(float(values[0])))
+            bins = 40 if np.ptp(values) > 0 else np.array([values[0] - half, values[0] + half])
             ax.hist(values, bins=bins, color="#1565c0", alpha=0.85)
             ax.ticklabel_format(axis="x", useOffset=False, style="plain")
         else:
