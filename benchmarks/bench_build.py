@@ -1,9 +1,10 @@
 """End-to-end ``build-targets`` speed, peak memory, and targets-store read speed.
 
 Builds one session of raw logs (by default a synthetic one, simulated first with
-``uscenes-tools synth`` into a temporary directory) and reports frames/s, wall time, the peak
-resident memory of the main process and of the workers, and the machine's load (the machine
-is shared: compare figures taken at similar load). ``--memory-scaling`` also builds the first half of
+``uscenes-tools synth`` into a temporary directory) and reports frames/s, wall time, CPU time per
+frame of the whole process tree (robust to other load: two idle cores give about
+2000 / (ms per frame) frames/s), the peak resident memory of the main process and of the
+workers, and the machine's load (the machine is shared: compare figures at similar load). ``--memory-scaling`` also builds the first half of
 the session's scenes alone, to compare peak memory (it must not grow with session length). ``--read`` measures ``TargetsReader`` on the built session: whole-shard
 ``read_block``, sequential and random single-frame reads.
 
@@ -63,10 +64,10 @@ def run_build(raw_root: Path, session: int, workers: int, out_root: Path) -> dic
         "t = time.perf_counter()\n"
         f"s = build_session({session}, Path({str(raw_root)!r}), Path({str(out_root)!r}), load_pipeline(), {workers})\n"
         "dt = time.perf_counter() - t\n"
-        "own = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024\n"
-        "kids = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024\n"
+        "me, kids = (resource.getrusage(w) for w in (resource.RUSAGE_SELF, resource.RUSAGE_CHILDREN))\n"
+        "cpu = me.ru_utime + me.ru_stime + kids.ru_utime + kids.ru_stime\n"
         "print(json.dumps({'frames': s.frames_total, 'written': s.frames_written, 'seconds': dt,"
-        " 'main_mib': own, 'worker_mib': kids}))\n"
+        " 'cpu_seconds': cpu, 'main_mib': me.ru_maxrss / 1024, 'worker_mib': kids.ru_maxrss / 1024}))\n"
     )
     shutil.rmtree(out_root, ignore_errors=True)
     result = subprocess.run([sys.executable, "-c", code], check=True, capture_output=True, text=True)
@@ -74,9 +75,10 @@ def run_build(raw_root: Path, session: int, workers: int, out_root: Path) -> dic
 
 
 def report_build(label: str, r: dict[str, float]) -> None:
+    cpu_ms = r["cpu_seconds"] / r["frames"] * 1e3  # whole process tree, imports included
     print(f"{label}: {r['frames']:.0f} frames ({r['written']:.0f} written) in {r['seconds']:.2f} s = "
-          f"{r['frames'] / r['seconds']:.0f} frames/s; peak RSS main {r['main_mib']:.0f} MiB, "
-          f"largest worker {r['worker_mib']:.0f} MiB  [{load()}]")
+          f"{r['frames'] / r['seconds']:.0f} frames/s; CPU {cpu_ms:.1f} ms/frame (all processes); "
+          f"peak RSS main {r['main_mib']:.0f} MiB, largest worker {r['worker_mib']:.0f} MiB  [{load()}]")
 
 
 def bench_read(session_dir: Path) -> None:
