@@ -69,13 +69,13 @@ def test_traversed_cells_do_not_depend_on_direction() -> None:
 # --- agreement with the brute-force supersampled reference ---------------------------------
 
 
-def _chords(start: np.ndarray, stop: np.ndarray, cell: tuple[int, int], grow: float = 0.0):
-    """(R,) length of each segment (cell units) inside the closed cell box grown by ``grow``."""
+def _chords(start: np.ndarray, stop: np.ndarray, cell: tuple[int, int]):
+    """(R,) length of each segment (cell units) inside the closed cell box, -1 if it misses."""
     i, j = cell
     delta = stop - start
     t0, t1 = np.zeros(len(start)), np.ones(len(start))
-    for p, q in ((-delta[:, 0], start[:, 0] - (i - grow)), (delta[:, 0], (i + 1 + grow) - start[:, 0]),
-                 (-delta[:, 1], start[:, 1] - (j - grow)), (delta[:, 1], (j + 1 + grow) - start[:, 1])):
+    for p, q in ((-delta[:, 0], start[:, 0] - i), (delta[:, 0], i + 1 - start[:, 0]),
+                 (-delta[:, 1], start[:, 1] - j), (delta[:, 1], j + 1 - start[:, 1])):
         with np.errstate(divide="ignore", invalid="ignore"):
             r = q / p
         t0 = np.where(p < 0, np.maximum(t0, r), t0)
@@ -88,7 +88,7 @@ def _check_against_sampler(endpoints, origins, grid, step: float) -> None:
     """Exact traversal vs. samples every ``step`` cells along each segment.
 
     Samples are points of the segments, so every sampled cell must be traversed (up to float
-    rounding: the segment then passes within 1e-9 cell of it). The sampler can miss a cell only
+    rounding: a sample can land in a cell the segment only grazes). The sampler can miss a cell only
     where every segment crosses it over a chord shorter than ``step`` (a cut corner): that is
     the tolerance, checked cell by cell, not a count.
     """
@@ -97,7 +97,7 @@ def _check_against_sampler(endpoints, origins, grid, step: float) -> None:
     start, stop = cell_coordinates(origins, grid), cell_coordinates(endpoints, grid)
     np.testing.assert_array_equal(exact.occupied, sampled.occupied)
     for cell in _cells(sampled.free & ~exact.free):
-        assert _chords(start, stop, cell, grow=1e-9).max() >= 0.0, f"sampler-only cell {cell}"
+        assert _chords(start, stop, cell).max() <= 1e-9, f"sampler-only cell {cell}"
     extra = _cells(exact.free & ~sampled.free)
     for cell in extra:
         chord = _chords(start, stop, cell).max()
@@ -252,6 +252,8 @@ def test_empty_input_gives_an_unknown_grid() -> None:
     [
         (lambda g: raycast_bev(np.zeros((3, 3)), np.zeros((3, 3)), g), r"endpoints_xy must be \(N, 2\)"),
         (lambda g: raycast_bev(np.array([[1.0, np.nan]]), np.zeros((1, 2)), g), "row 0 is not finite"),
+        (lambda g: raycast_bev(np.zeros((2, 2)), np.array([[0.0, 0.0], [3e6, 0.0]]), g),
+         "origins_xy row 1 is not finite or beyond"),
         (lambda g: raycast_bev(np.zeros((2, 2)), np.zeros((1, 2)), g), "one origin per return"),
         (lambda g: raycast_bev_indexed(np.zeros((2, 2)), np.zeros((1, 2)), np.array([0, 1]), g),
          r"scan_index spans \[0, 1\] but there are 1 origins"),

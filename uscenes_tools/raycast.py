@@ -52,6 +52,9 @@ UNKNOWN, FREE, OCCUPIED = 0, 1, 2
 
 # Cell coordinates closer than this to an integer are snapped onto the face (see module doc).
 FACE_SNAP_CELLS = 1e-4
+# Coordinates beyond this are refused: a pose or range error upstream, and cell indices of such
+# points would not fit the kernels' integers.
+MAX_ABS_METRES = 1e6
 
 
 @dataclass(frozen=True)
@@ -107,7 +110,8 @@ def raycast_bev(endpoints_xy: np.ndarray, origins_xy: np.ndarray, grid: GridConf
             "expected one origin per return (or use raycast_bev_indexed)"
         )
     nx, ny = grid.shape
-    occ, free = _cast_paired(endpoints, origins, grid.x_min, grid.y_min, grid.resolution, nx, ny)
+    occ, free = _cast_paired(endpoints, origins, float(grid.x_min), float(grid.y_min),
+                             float(grid.resolution), nx, ny)
     return BevGrid(occupied=occ.view(np.bool_), free=free.view(np.bool_))
 
 
@@ -122,7 +126,7 @@ def raycast_bev_indexed(
     """
     endpoints = _checked_xy(endpoints_xy, "endpoints_xy")
     origins = _checked_xy(origins_xy, "origins_xy")
-    index = np.ascontiguousarray(scan_index)
+    index = np.asarray(scan_index)
     if index.shape != (endpoints.shape[0],) or not np.issubdtype(index.dtype, np.integer):
         raise StageError(
             f"raycast_bev_indexed: scan_index must be ({endpoints.shape[0]},) integers, "
@@ -134,9 +138,8 @@ def raycast_bev_indexed(
             f"{origins.shape[0]} origins"
         )
     nx, ny = grid.shape
-    occ, free = _cast_indexed(
-        endpoints, origins, index, grid.x_min, grid.y_min, grid.resolution, nx, ny
-    )
+    occ, free = _cast_indexed(endpoints, origins, np.ascontiguousarray(index, dtype=np.int64),
+                              float(grid.x_min), float(grid.y_min), float(grid.resolution), nx, ny)
     return BevGrid(occupied=occ.view(np.bool_), free=free.view(np.bool_))
 
 
@@ -196,16 +199,21 @@ def _inside(cells: np.ndarray, nx: int, ny: int) -> np.ndarray:
 
 
 def _checked_xy(xy: np.ndarray, name: str) -> np.ndarray:
-    """(N, 2) float32/float64, finite, C-contiguous (a copy only when needed)."""
+    """(N, 2) -> (N, 2) float64 C-contiguous, finite and within MAX_ABS_METRES.
+
+    One dtype for the kernels: a single compiled specialisation (the float32 -> float64 copy of
+    16,384 points costs ~10 us, a second JIT compilation seconds).
+    """
     arr = np.asarray(xy)
     if arr.ndim != 2 or arr.shape[1] != 2:
         raise StageError(f"ray casting: {name} must be (N, 2), got shape {arr.shape}")
-    if arr.dtype not in (np.float32, np.float64):
-        arr = arr.astype(np.float64)
-    if not np.isfinite(arr).all():
-        bad = int(np.flatnonzero(~np.isfinite(arr).all(axis=1))[0])
-        raise StageError(f"ray casting: {name} row {bad} is not finite: {arr[bad].tolist()}")
-    return np.ascontiguousarray(arr)
+    arr = np.ascontiguousarray(arr, dtype=np.float64)
+    bad_rows = ~(np.abs(arr) <= MAX_ABS_METRES).all(axis=1)  # NaN compares False
+    if bad_rows.any():
+        bad = int(np.flatnonzero(bad_rows)[0])
+        raise StageError(f"ray casting: {name} row {bad} is not finite or beyond "
+                         f"{MAX_ABS_METRES:g} m: {arr[bad].tolist()}")
+    return arr
 
 
 # --- numba kernels -------------------------------------------------------------------------
