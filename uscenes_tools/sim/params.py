@@ -37,7 +37,7 @@ class RigParams:
     """
 
     sonar_xyz: tuple[float, float, float] = (0.45, 0.0, -0.12)
-    sonar_pitch_deg: float = 20.0  # positive = looking down
+    sonar_pitch_deg: float = 15.0  # positive = looking down
     camera_xyz: tuple[float, float, float] = (0.42, 0.0, 0.08)
     camera_pitch_deg: float = 14.0
     camera_hfov_deg: float = 80.0  # in water, after the flat port

@@ -42,7 +42,7 @@ class SonarModel:
     absorption_db_per_m: float = 0.12  # two-way at the 3D-15's 1.2 MHz is ~0.3 dB/m
     speckle_db: float = 6.0  # 1 sigma of the log-normal fading
     speckle_correlation: float = 1.2  # beams, of the correlated part
-    threshold_db: float = -33.0  # detection threshold, relative to a normal echo at 1 m
+    threshold_db: float = -35.0  # detection threshold, relative to a normal echo at 1 m
 
     def to_dict(self) -> dict[str, float]:
         return {k: float(v) for k, v in self.__dict__.items()}

@@ -3,7 +3,7 @@
 Planning happens in two steps. ``plan_path`` draws the horizontal path (x, y, yaw) of one kind
 at 100 Hz from speed and heading profiles (0.1-0.5 m/s). Once the world is built,
 ``follow_terrain`` adds the vertical: a smoothed ground profile under the path (ray cast
-straight down, so rocks and mounds count) plus an altitude of 1.5-2.4 m, and small roll and
+straight down, so rocks and mounds count) plus an altitude of 1.2-2.1 m, and small roll and
 pitch oscillations. The resulting ``Trajectory`` is a C2 cubic spline through those samples
 and is the ground truth ``T_world_base(t)``.
 """
@@ -181,7 +181,7 @@ def _smooth_pulse(t: np.ndarray, a: float, b: float, c: float, d: float) -> np.n
 
 def follow_terrain(plan: PathPlan, ground_height: Callable[[np.ndarray], np.ndarray],
                    rng: np.random.Generator, start_ns: int) -> Trajectory:
-    """The 3-D trajectory: ``plan`` at 1.5-2.4 m above the smoothed ground, roll/pitch added.
+    """The 3-D trajectory: ``plan`` at 1.2-2.1 m above the smoothed ground, roll/pitch added.
 
     ``ground_height((K, 2) xy) -> (K,)`` is the highest surface under the vehicle's footprint.
     """
@@ -189,7 +189,7 @@ def follow_terrain(plan: PathPlan, ground_height: Callable[[np.ndarray], np.ndar
     ground = ground_height(plan.xy)
     window = int(3.0 * PLAN_HZ)  # look 1.5 s ahead and behind: climb before an obstacle
     profile = gaussian_filter1d(maximum_filter1d(ground, size=window), sigma=1.2 * PLAN_HZ)
-    altitude = rng.uniform(1.5, 2.2) + np.abs(_wiggle(rng, t, 0.25))
+    altitude = rng.uniform(1.2, 1.8) + np.abs(_wiggle(rng, t, 0.25))
     z = profile + altitude
     roll = _wiggle(rng, t, np.deg2rad(2.5))
     pitch = np.deg2rad(rng.uniform(-2.0, 2.0)) + _wiggle(rng, t, np.deg2rad(2.5))

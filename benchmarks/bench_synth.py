@@ -1,0 +1,118 @@
+"""Speed of the simulator: frames/s of ``synthesize`` and the cost of each rendering step.
+
+    python benchmarks/bench_synth.py                      # 1 scene x 20 s at 640 x 360
+    python benchmarks/bench_synth.py --sessions 2-8 --scenes-per-session 2 --seconds 30  # demo size
+
+The first part times the whole job (world, trajectory, rendering, sonar, JPEG, writing the
+MCAP and the truth) through ``synthesize``; the second times one camera frame's steps on one
+scene (ray cast, shading, marine snow, exposure/noise, JPEG) and one sonar ping. Numba
+kernels are compiled (or loaded from the cache) before timing.
+"""
+
+from __future__ import annotations
+
+import argparse
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from uscenes_tools.config import load_pipeline
+from uscenes_tools.sessions import parse_sessions
+from uscenes_tools.sim import sonar
+from uscenes_tools.sim.camera import PinholeCamera
+from uscenes_tools.sim.caster import MeshCaster, rotate
+from uscenes_tools.sim.layout import plan_layout
+from uscenes_tools.sim.noise import make_lattice
+from uscenes_tools.sim.params import SynthParams
+from uscenes_tools.sim.render import SCATTER_SAMPLES, Renderer, _expose, _shade
+from uscenes_tools.sim.scene import SceneSpec, scene_rngs
+from uscenes_tools.sim.synth import synthesize_report
+from uscenes_tools.sim.trajectory import follow_terrain, plan_path
+from uscenes_tools.sim.water import conditions_for
+from uscenes_tools.sim.world import build_world, draw_seabed
+
+
+def bench_job(params: SynthParams, workers: int) -> None:
+    warm = SynthParams(**{**params.to_dict(), "sessions": (params.sessions[0],),
+                          "scenes_per_session": 1, "seconds": 0.5, "rig": params.rig})
+    with tempfile.TemporaryDirectory() as tmp:
+        synthesize_report(Path(tmp) / "warm", warm, progress=False)  # compile / load kernels
+        report = synthesize_report(Path(tmp) / "run", params, progress=False, workers=workers)
+        size = sum(p.stat().st_size for p in (Path(tmp) / "run").rglob("*") if p.is_file())
+    scenes = report.simulated
+    print(f"synthesize: {scenes} scenes, {report.frames} RGB frames at {params.width}x"
+          f"{params.height} in {report.seconds:.1f} s = {report.frames_per_second:.1f} frames/s "
+          f"({size / 1e6:.0f} MB written, workers={workers})")
+
+
+def bench_steps(params: SynthParams, repeat: int) -> None:
+    spec = SceneSpec(params.sessions[0], 0)
+    rngs = scene_rngs(params.seed, spec)
+    conditions = conditions_for(spec.session)
+    plan = plan_path(spec.trajectory_kind, rngs["layout"], params.seconds)
+    layout = plan_layout(plan, rngs["layout"], params.seconds)
+    world = build_world(layout, draw_seabed(rngs["world"], layout, make_lattice(rngs["world"])),
+                        conditions, rngs["world"])
+    caster = MeshCaster(world.vertices, world.triangles)
+    trajectory = follow_terrain(plan, caster.highest_surface, rngs["trajectory"], 0)
+    camera = PinholeCamera.from_rig(params.rig, params.width, params.height)
+    renderer = Renderer(world, caster, camera, conditions, params.rig.T_base_optical(),
+                        rngs["camera"], params.jpeg_quality)
+    poses = trajectory.poses_at(np.linspace(0, params.seconds * 1e9, repeat + 1).astype(np.int64))
+    renderer.render(poses[0], 0.0, 0)
+    steps: dict[str, float] = {}
+
+    def timed(name: str, fn, *args):
+        start = time.perf_counter()
+        out = fn(*args)
+        steps[name] = steps.get(name, 0.0) + time.perf_counter() - start
+        return out
+
+    for k, T in enumerate(poses[1:]):
+        T_optical = T @ renderer.T_base_optical
+        origin = T_optical[:3, 3].astype(np.float32)
+        dirs = timed("rotate rays", rotate, renderer.rays_optical, T_optical[:3, :3])
+        hits = timed("ray cast (open3d)", caster.cast, origin, dirs)
+        lamps = renderer._lamps(T_optical)
+        radiance = np.empty((dirs.shape[0], 3), dtype=np.float32)
+        timed("shade (numba)", _shade, origin, dirs, hits.t, hits.triangle, hits.uv,
+              world.triangles, world.vertex_normals, world.triangle_structure, world.materials,
+              world.lattice, lamps.positions, lamps.axes, lamps.radiance, renderer.water,
+              renderer.scatter, SCATTER_SAMPLES, radiance)
+        image = radiance.reshape(camera.height, camera.width, 3)
+        timed("marine snow", renderer._marine_snow, image, hits.t, T_optical, lamps, 1.0)
+        out = np.empty(image.shape, dtype=np.uint8)
+        timed("expose + noise", _expose, image, np.float32(conditions.exposure),
+              np.float32(conditions.noise), renderer.gauss, k, renderer.gamma_lut, out)
+        timed("jpeg (cv2)", renderer.encode, out)
+        timed("sonar ping", sonar.simulate_ping, caster, T @ params.rig.T_base_sonar(),
+              world.reflectivity, world.triangle_structure, sonar.SonarModel(), rngs["sonar"])
+    total = sum(v for k, v in steps.items() if k != "sonar ping")
+    print(f"one camera frame at {params.width}x{params.height} ({world.triangles.shape[0]} "
+          f"triangles), mean of {repeat}: {1e3 * total / repeat:.1f} ms")
+    for name, seconds in steps.items():
+        print(f"  {name:20s} {1e3 * seconds / repeat:7.2f} ms")
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--sessions", default="4")
+    parser.add_argument("--scenes-per-session", type=int, default=1)
+    parser.add_argument("--seconds", type=float, default=20.0)
+    parser.add_argument("--width", type=int, default=640)
+    parser.add_argument("--height", type=int, default=360)
+    parser.add_argument("--workers", type=int, default=1)
+    parser.add_argument("--repeat", type=int, default=30, help="frames for the step timing")
+    args = parser.parse_args()
+    params = SynthParams(sessions=parse_sessions(args.sessions),
+                         scenes_per_session=args.scenes_per_session, seconds=args.seconds,
+                         width=args.width, height=args.height)
+    load_pipeline(params.pipeline)
+    bench_steps(params, args.repeat)
+    bench_job(params, args.workers)
+
+
+if __name__ == "__main__":
+    main()
