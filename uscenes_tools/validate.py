@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import json
 import logging
+from collections import Counter
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -194,17 +195,18 @@ class _Checker:
 
     def _index_rows(self, table: pa.Table, marker: dict[str, Any] | None) -> None:
         rows = table.column("row").to_numpy()
-        reasons = table.column("drop_reason").to_pylist()
         written = np.sort(rows[rows >= 0])
         if written.size != self.num_frames or not np.array_equal(written, np.arange(self.num_frames)):
             self.p.add("index", f"written rows are not 0..{self.num_frames - 1} once each "
                                 f"({written.size} rows >= 0, {np.unique(written).size} distinct)")
         if marker is not None and marker.get("num_frames") != self.num_frames:
             self.p.add("index", f"{SUCCESS_NAME} says {marker.get('num_frames')} frames, attrs {self.num_frames}")
-        counted: dict[str, int] = {}
-        for reason in reasons:
-            if reason is not None:
-                counted[reason] = counted.get(reason, 0) + 1
+        self._drop_reasons(rows, table.column("drop_reason").to_pylist())
+        self._scene_names(table.column("scene_index").to_pylist(), table.column("scene").to_pylist())
+
+    def _drop_reasons(self, rows: np.ndarray, reasons: list[str | None]) -> None:
+        """A known reason exactly on dropped rows; attrs.drops equal to the index's counts."""
+        counted = dict(Counter(r for r in reasons if r is not None))
         if "drops" in self.attrs and self.attrs["drops"] != counted:
             self.p.add("index", f"attrs.drops {self.attrs['drops']} but the index drops {counted}")
         known = {r.value for r in DropReason}
@@ -213,9 +215,10 @@ class _Checker:
                 self.p.add("index", f"index row {k}: row {row} with drop_reason {reason!r}")
             elif reason is not None and reason not in known:
                 self.p.add("index", f"index row {k}: unknown drop_reason {reason!r}")
+
+    def _scene_names(self, scene_index: list[int], names: list[str]) -> None:
         scenes = self.attrs.get("scenes", [])
-        for k, (i, name) in enumerate(zip(table.column("scene_index").to_pylist(),
-                                          table.column("scene").to_pylist(), strict=True)):
+        for k, (i, name) in enumerate(zip(scene_index, names, strict=True)):
             if not 0 <= i < len(scenes) or scenes[i] != name:
                 self.p.add("index", f"index row {k}: scene {name!r} at scene_index {i}, attrs.scenes {scenes}")
 
