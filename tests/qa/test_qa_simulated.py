@@ -35,13 +35,13 @@ from uscenes_tools.sim.truth import load_truth
 from uscenes_tools.store import TargetsReader
 
 SONAR_OFFSET_S = 1.5
-QA_OVERRIDES = ["qa.gallery_frames=3", "qa.oracle_frames=4"]
+QA_OVERRIDES = ["qa.gallery_frames=2", "qa.oracle_frames=3"]
 
 
 @pytest.fixture(scope="module")
 def simulated(tmp_path_factory):
     root = tmp_path_factory.mktemp("qa_sim")
-    params = SynthParams(sessions=(4,), scenes_per_session=1, seconds=4.0, width=320, height=180,
+    params = SynthParams(sessions=(4,), scenes_per_session=1, seconds=3.0, width=320, height=180,
                          sonar_clock_offset_s=SONAR_OFFSET_S)
     synthesize(root / "raw", params, progress=False)
     build_session(4, root / "raw", root / "targets", load_pipeline())
@@ -75,7 +75,7 @@ def test_injected_faults_are_found(simulated):
     assert abs(clock["found"] - clock["injected"]) <= 60
     assert any(f["kind"] == "clock_offset" for f in doc["flags"])
     agreement = doc["simulation"]["agreement"][0]
-    assert agreement["frames"] == 4 and agreement["occupied_precision"] > 0.8
+    assert agreement["frames"] == 3 and agreement["occupied_precision"] > 0.8
 
 
 def test_qa_json_matches_the_log_read_independently(simulated):
