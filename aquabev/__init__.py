@@ -5,4 +5,8 @@ Reads the shards that ``uscenes-tools build-targets`` writes (``targets.zarr`` +
 ``aquabev.evaluate.evaluate``, ``aquabev.predict.predict_images`` and the ``aquabev`` CLI.
 """
 
-__version__ = "0.1.0"
+from importlib.metadata import version as _version
+
+# One distribution (uscenes-tools) ships both packages. The tests live in tests/aquabev/,
+# which pytest can put first on sys.path, so nothing may rely on this module having run.
+__version__ = _version("uscenes-tools")

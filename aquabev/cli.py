@@ -16,8 +16,6 @@ import click
 from uscenes_tools.errors import UScenesError
 from uscenes_tools.sessions import parse_sessions
 
-from . import __version__
-
 OVERRIDE_HELP = "Override a config value, e.g. --set train.epochs=5 (repeatable)."
 
 
@@ -33,7 +31,7 @@ def _load(config: str, overrides: tuple[str, ...], seed: int | None, pretrained:
 
 
 @click.group(context_settings={"help_option_names": ["-h", "--help"]})
-@click.version_option(__version__, prog_name="aquabev")
+@click.version_option(package_name="uscenes-tools", prog_name="aquabev")
 @click.option("-v", "--verbose", count=True, help="More log output (-v info, -vv debug).")
 def cli(verbose: int) -> None:
     """AquaBEV: monocular underwater BEV occupancy, trained on uscenes-tools shards."""

@@ -69,9 +69,8 @@ def write_synthetic_session(root: Path, session: int, num_frames: int, seed: int
     scene = f"scene_{session:02d}0"
     attrs = store.make_attrs(session=session, scenes=[scene], num_frames=num_frames, cfg=CFG,
                              provenance={"inputs": [], "code_version": "test", "command": "aquabev tests"})
-    writer = store.TargetsWriter(path / store.ZARR_NAME, num_frames=num_frames,
-                                 rgb_total_bytes=sum(map(len, jpegs)), grid=CFG.grid, sector=frames[0][3],
-                                 attrs=attrs, store_cfg=StoreConfig(frames_per_shard=frames_per_shard))
+    writer = store.TargetsWriter(path / store.ZARR_NAME, grid=CFG.grid, sector=frames[0][3],
+                                 store_cfg=StoreConfig(frames_per_shard=frames_per_shard))
     grid = np.stack([f[1] for f in frames])
     stamps = np.arange(num_frames, dtype=np.int64) * 100_000_000
     writer.append(store.TargetsBlock(
@@ -80,7 +79,7 @@ def write_synthetic_session(root: Path, session: int, num_frames: int, seed: int
         rgb_offsets=np.cumsum([0, *map(len, jpegs)]).astype(np.int64), stamp_ns=stamps,
         T_world_ref=np.tile(np.eye(4), (num_frames, 1, 1)), scene_index=np.zeros(num_frames, np.int32),
         frame_index=np.arange(num_frames, dtype=np.int32)))
-    writer.close()
+    writer.close(attrs)
     rows = [store.FrameRow(session=session, scene=scene, scene_index=0, frame_index=i, row=i,
                            stamp_ns=int(stamps[i]), log_time_ns=int(stamps[i]), rgb_encoding="jpeg",
                            rgb_width=image_hw[1], rgb_height=image_hw[0]) for i in range(num_frames)]

@@ -1,0 +1,141 @@
+"""Every registered variant honours the BevModel contract; the paper config trains a step on
+CPU; checkpoints round-trip; encoder weights load from a local file; the prior fits."""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import timm
+import torch
+
+from aquabev.checkpoint import load_model, save_checkpoint
+from aquabev.config import ModelConfig, load_config
+from aquabev.model.aquabev import VARIANTS, PriorCounts, PriorModel, build_model
+from aquabev.model.encoder import ImageEncoder
+from aquabev.train import make_optimizer
+from uscenes_tools.config import GridConfig, PolarConfig
+from uscenes_tools.errors import ConfigError
+
+GRID, POLAR = GridConfig(), PolarConfig()
+IMAGE = (32, 48)
+
+
+def _tiny(variant: str) -> ModelConfig:
+    return ModelConfig(variant=variant, encoder="resnet10t", embed_dim=16, num_heads=2,
+                       num_cross_layers=1, num_azimuth=16, num_range=24)
+
+
+@pytest.mark.parametrize("variant", sorted(VARIANTS))
+def test_variant_contract(variant: str) -> None:
+    torch.manual_seed(0)
+    model = build_model(_tiny(variant), GRID, POLAR, IMAGE)
+    images = torch.rand(2, 3, *IMAGE) * 255
+    out = model(images)
+    assert out.logits.shape == (2, *GRID.shape) and torch.isfinite(out.logits).all()
+    assert model.valid.shape == GRID.shape and model.valid.dtype == torch.bool
+    target = (torch.rand(2, *GRID.shape) > 0.9).float()
+    parts = model.loss(out, target, torch.ones_like(target))
+    assert parts["loss"].ndim == 0 and torch.isfinite(parts["loss"])
+    if model.trainable:
+        parts["loss"].backward()
+        grads = [p.grad for p in model.parameters() if p.requires_grad]
+        assert all(g is not None for g in grads) and any(float(g.abs().sum()) > 0 for g in grads)
+    else:
+        assert not list(model.parameters())
+
+
+def test_loss_ignores_unknown_and_out_of_sector_cells() -> None:
+    model = build_model(_tiny("aquabev"), GRID, POLAR, IMAGE)
+    out = model(torch.rand(1, 3, *IMAGE) * 255)
+    target = torch.zeros(1, *GRID.shape)
+    weight = torch.zeros_like(target)
+    weight[0, 50, 75] = 1.0
+    base = model.loss(out, target, weight)["loss"]
+    flipped = target.clone()
+    flipped[0, 10, 10] = 1.0  # unobserved cell
+    flipped[0, 0, 0] = 1.0
+    weight_outside = weight.clone()
+    weight_outside[0, 0, 0] = 1.0  # observed but outside the sector
+    assert not bool(model.valid[0, 0])
+    torch.testing.assert_close(model.loss(out, flipped, weight_outside)["loss"], base)
+
+
+@pytest.mark.slow
+def test_paper_config_builds_and_trains_one_step_on_cpu() -> None:
+    """ConvNeXt-B, C = 192, 96 x 96 polar queries; batch 2 at a small input to stay fast."""
+    cfg = load_config("paper", ["data.image_height=64", "data.image_width=96"])
+    assert (cfg.model.encoder, cfg.model.embed_dim, cfg.model.num_azimuth, cfg.model.num_range) == \
+        ("convnext_base", 192, 96, 96)
+    torch.manual_seed(0)
+    t0 = time.perf_counter()
+    model = build_model(cfg.model, GRID, POLAR, cfg.data.image_size)
+    assert 85e6 < sum(p.numel() for p in model.encoder.backbone.parameters()) < 90e6
+    optimizer = make_optimizer(model, cfg)
+    images = torch.rand(2, 3, *cfg.data.image_size) * 255
+    target = (torch.rand(2, *GRID.shape) > 0.95).float()
+    before = model.head.logit.weight.detach().clone()
+    out = model(images)
+    assert out.polar_logits.shape == (2, 96, 96)
+    loss = model.loss(out, target, torch.ones_like(target))["loss"]
+    loss.backward()
+    optimizer.step()
+    assert not torch.equal(before, model.head.logit.weight)
+    assert time.perf_counter() - t0 < 120  # generous: a shared CI machine
+
+
+def test_checkpoint_round_trip(tmp_path: Path) -> None:
+    cfg = load_config("tiny", ['model.variant="polar_metric_angular"', 'model.encoder="resnet10t"',
+                               "model.embed_dim=16", "model.num_heads=2", "model.num_azimuth=16",
+                               "model.num_range=24", "data.image_height=32", "data.image_width=48"])
+    model = build_model(cfg.model, GRID, POLAR, cfg.data.image_size).eval()
+    save_checkpoint(tmp_path / "best.pt", model, cfg, epoch=3)
+    loaded, loaded_cfg, payload = load_model(tmp_path / "best.pt")
+    assert loaded_cfg == cfg and payload["epoch"] == 3
+    images = torch.rand(1, 3, *cfg.data.image_size) * 255
+    with torch.no_grad():
+        torch.testing.assert_close(loaded(images).logits, model(images).logits)
+
+
+def test_encoder_weights_from_a_local_file(tmp_path: Path) -> None:
+    reference = timm.create_model("resnet10t", pretrained=False)
+    path = tmp_path / "resnet10t.pth"
+    torch.save(reference.state_dict(), path)
+    encoder = ImageEncoder("resnet10t", 16, (-1,), IMAGE, pretrained=str(path))
+    torch.testing.assert_close(encoder.backbone.conv1[0].weight, reference.conv1[0].weight)
+    with pytest.raises(ConfigError, match="not a file"):
+        ImageEncoder("resnet10t", 16, (-1,), IMAGE, pretrained=str(tmp_path / "missing.pth"))
+    with pytest.raises(ConfigError, match="no model"):
+        ImageEncoder("no_such_net", 16, (-1,), IMAGE)
+
+
+def test_prior_fits_frequency_and_maps_its_threshold_to_one_half() -> None:
+    grid = GridConfig(resolution=1.0, x_min=0.0, x_max=4.0, y_min=-2.0, y_max=2.0)
+    prior = PriorModel(grid, PolarConfig(range_min=0.1, range_max=10.0, azimuth_max_deg=89.0))
+    occupied = np.zeros((4, 4), np.int64)
+    observed = np.full((4, 4), 10, np.int64)
+    occupied[1, 1], occupied[2, 2], occupied[3, 3] = 8, 3, 1  # frequencies 0.8, 0.3, 0.1
+    counts = PriorCounts(occupied, observed, occupied, observed)
+    prior.fit(counts, threshold=0.5, choose_threshold=False)
+    prob = torch.sigmoid(prior(torch.zeros(1, 3, 8, 8)).logits[0])
+    assert (prob > 0.5).nonzero().tolist() == [[1, 1]]
+    prior.fit(counts, threshold=0.5, choose_threshold=True)
+    predicted = (torch.sigmoid(prior(torch.zeros(1, 3, 8, 8)).logits[0]) > 0.5).nonzero().tolist()
+    # Visible IoU of {0.8}: 8/(10+3+1)=0.57; of {0.8, 0.3}: 11/(20+1)=0.52; of all three: 12/30
+    assert predicted == [[1, 1]]
+
+
+def test_unknown_variant_and_bad_config_are_refused(tmp_path: Path) -> None:
+    with pytest.raises(ConfigError, match="registered"):
+        build_model(ModelConfig(variant="bevformer"), GRID, POLAR, IMAGE)
+    bad = tmp_path / "bad.toml"
+    bad.write_text('base = "tiny"\n[model]\nembed_dims = 3\n')
+    with pytest.raises(ConfigError, match="embed_dims"):
+        load_config(bad)
+    bad.write_text('base = "tiny"\n[train]\nepochs = "many"\n')
+    with pytest.raises(ConfigError, match="train.epochs"):
+        load_config(bad)
+    assert load_config("polar_survival").model.survival_weight == 0.1
+    assert load_config("polar", ["train.epochs=2"]).train.epochs == 2
