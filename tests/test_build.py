@@ -343,7 +343,7 @@ def test_targets_agree_with_the_oracle(simulated) -> None:
     The oracle is the builder's definition with everything imperfect removed (true poses, all
     16,384 beams of each scan, no noise or dropouts, no subsampling); it is given the scans the
     builder used (``max_scans`` = ``scans_used``). Measured on this scene: occupied IoU
-    0.58-0.64, 98 % of occupied cells within one cell of an oracle-occupied one, 5-7 % of free
+    0.61-0.69, 98 % of occupied cells within one cell of an oracle-occupied one, 4-6 % of free
     cells holding a true structure return. The thresholds leave room for the differences that
     are the data's, not the builder's: subsampling keeps about half of two scans' returns (a
     sparsely hit seabed ring at long range becomes free), range noise and DVL drift move returns
