@@ -219,6 +219,24 @@ def assert_same_arrays(a: Path, b: Path) -> None:
     assert ta.equals(tb)
 
 
+def test_parts_are_reused_across_store_settings_not_definitions(tmp_path: Path) -> None:
+    from uscenes_tools.build import SceneJob, build_scene
+
+    write_session(tmp_path / "raw", scenes=2)
+    parts = tmp_path / "out" / "session_04" / ".parts"
+    parts.mkdir(parents=True)
+    for scene in discover_scenes(tmp_path / "raw", 4):  # what an interrupted build leaves
+        build_scene(SceneJob(4, scene, CFG, parts))
+    other_shards = load_pipeline("uscenes", [*OVERRIDES[:-1], "store.frames_per_shard=8"])
+    summary = build_session(4, tmp_path / "raw", tmp_path / "out", other_shards, workers=1)
+    assert summary.scenes_reused == 2 and summary.frames_written == 80
+    assert zarr.open_group(tmp_path / "out" / "session_04" / "targets.zarr", mode="r")["grid"].shards[0] == 8
+    parts.mkdir()
+    build_scene(SceneJob(4, discover_scenes(tmp_path / "raw", 4)[0], CFG, parts))
+    other_window = load_pipeline("uscenes", [*OVERRIDES, "time.window_after_ms=500"])
+    assert build_session(4, tmp_path / "raw", tmp_path / "out", other_window, workers=1).scenes_reused == 0
+
+
 def test_changed_definition_rebuilds(built: tuple[Path, Path], tmp_path: Path) -> None:
     root, _ = built
     cfg = load_pipeline("uscenes", [*OVERRIDES, "time.sonar_tolerance_ms=20"])

@@ -45,7 +45,7 @@ from . import __version__
 from .accumulate import accumulate, frame_seed
 from .align import AlignedFrame, DropReason, SceneAlignment, align_scene
 from .clocks import MS
-from .config import PipelineConfig, load_pipeline
+from .config import PipelineConfig, StoreConfig, load_pipeline
 from .errors import ConfigError, LogReadError
 from .masks import camera_visible_mask, sector_mask
 from .raycast import raycast_bev_indexed
@@ -290,9 +290,14 @@ def _with_row(row: FrameRow, k: int) -> FrameRow:
 
 
 def part_key(scene: SceneInput, cfg: PipelineConfig) -> dict[str, Any]:
-    """What a finished scene part depends on; a mismatch rebuilds the scene."""
+    """What a finished scene part depends on; a mismatch rebuilds the scene.
+
+    The ``store`` section (shard size, compression) only matters to the merge, so changing it
+    reuses every part.
+    """
+    without_store = dataclasses.replace(cfg, store=StoreConfig())
     return {"input": scene.path.name, **input_fingerprint(scene.path), "index": scene.index,
-            "pipeline_digest": cfg.digest(), "code_version": __version__,
+            "pipeline_digest": without_store.digest(), "code_version": __version__,
             "format_version": FORMAT_VERSION}
 
 
