@@ -111,7 +111,7 @@ def raycast_bev(endpoints_xy: np.ndarray, origins_xy: np.ndarray, grid: GridConf
         )
     nx, ny = grid.shape
     occ, free = _cast_paired(endpoints, origins, float(grid.x_min), float(grid.y_min),
-                             float(grid.resolution), nx, ny)
+                             1.0 / grid.resolution, nx, ny)
     return BevGrid(occupied=occ.view(np.bool_), free=free.view(np.bool_))
 
 
@@ -139,7 +139,7 @@ def raycast_bev_indexed(
         )
     nx, ny = grid.shape
     occ, free = _cast_indexed(endpoints, origins, np.ascontiguousarray(index, dtype=np.int64),
-                              float(grid.x_min), float(grid.y_min), float(grid.resolution), nx, ny)
+                              float(grid.x_min), float(grid.y_min), 1.0 / grid.resolution, nx, ny)
     return BevGrid(occupied=occ.view(np.bool_), free=free.view(np.bool_))
 
 
@@ -150,8 +150,9 @@ def cell_coordinates(xy: np.ndarray, grid: GridConfig) -> np.ndarray:
     """
     xy = np.asarray(xy, dtype=np.float64)
     cells = np.empty_like(xy)
-    cells[:, 0] = (xy[:, 0] - grid.x_min) / grid.resolution
-    cells[:, 1] = (xy[:, 1] - grid.y_min) / grid.resolution
+    inverse_resolution = 1.0 / grid.resolution  # as the kernels compute it, bit for bit
+    cells[:, 0] = (xy[:, 0] - grid.x_min) * inverse_resolution
+    cells[:, 1] = (xy[:, 1] - grid.y_min) * inverse_resolution
     nearest = np.floor(cells + 0.5)
     return np.where(np.abs(cells - nearest) <= FACE_SNAP_CELLS, nearest, cells)
 
@@ -217,29 +218,33 @@ def _checked_xy(xy: np.ndarray, name: str) -> np.ndarray:
 
 
 # --- numba kernels -------------------------------------------------------------------------
+# Kernels work in cell units on flat uint8 grids of (nx + 1) x (ny + 1) cells (row stride
+# ny + 1; the extra row and column are cut off at the end). A ray is handled along its major
+# axis ``a`` (x when |du| >= |dv|, else y), minor axis ``b``, on the line
+# ``b(a) = b_O + (a - a_O) * slope`` through its origin O, |slope| <= 1, so that in column i
+# (a in [i, i+1)) it covers one or two minor cells. Per column of a ray:
+#   - the origin's column: every ray of the origin covers the origin's cell, so the union over
+#     the rays of one group (origin, axis, direction, slope sign) is the interval between the
+#     cells of its extreme slopes (``_mark_origin_columns``);
+#   - interior columns, crossed face to face: ``_sweep_bundle`` for many rays at once (exactly
+#     the union of the per-ray ``_walk_interior``);
+#   - the endpoint's column: the endpoint's own cell is occupied (or outside the grid), so only
+#     the cell where the ray enters that column is marked, ray by ray.
+MIN_BUNDLE = 48  # rays of one group worth a sweep; fewer are walked one by one
+MAX_BINS = 1 << 14  # a sweep needs ~4 slope bins per column of distance to the origin
+NUM_GROUPS = 8  # per origin: axis (x, y) x direction (-, +) x slope (<= 0, > 0)
+_DE_BRUIJN_32 = np.array([0, 1, 28, 2, 29, 14, 24, 3, 30, 22, 20, 15, 25, 17, 4, 8, 31, 27,
+                          13, 23, 21, 19, 16, 7, 26, 12, 18, 6, 11, 5, 10, 9], dtype=np.int64)
 
 
 @njit(cache=True, nogil=True, inline="always")
-def _to_cells(value: float, low: float, resolution: float) -> float:
-    """Metres -> cell units, snapped onto a face within FACE_SNAP_CELLS (same as numpy path)."""
-    c = (value - low) / resolution
+def _to_cells(value, low, inverse_resolution):
+    """Metres -> cell units, snapped onto a face within FACE_SNAP_CELLS (as ``cell_coordinates``)."""
+    c = (value - low) * inverse_resolution
     nearest = math.floor(c + 0.5)
     if abs(c - nearest) <= FACE_SNAP_CELLS:
         return float(nearest)
     return c
-
-
-# Kernels work in cell units on flat uint8 grids of (nx + 1) x (ny + 1) cells (row stride
-# ny + 1; the extra row and column are cut off at the end). Each ray is handled along its major
-# axis ``a`` (x when |du| >= |dv|, else y) with minor axis ``b``, on the line
-# ``b(a) = b_O + (a - a_O) * slope`` through its origin, |slope| <= 1: in column ``i`` (a in
-# [i, i+1)) the segment covers one or two minor cells. The two end columns of a ray are marked
-# ray by ray; its interior columns (crossed from face to face) are marked for many rays at once
-# by ``_sweep_bundle``, which yields exactly the union of the per-ray walk ``_walk_interior``.
-MIN_BUNDLE = 48  # rays of one (origin, axis, direction, slope sign) group worth a sweep
-MAX_BINS = 1 << 14  # a sweep needs ~4 slope bins per column of distance to the origin
-_DE_BRUIJN_32 = np.array([0, 1, 28, 2, 29, 14, 24, 3, 30, 22, 20, 15, 25, 17, 4, 8, 31, 27,
-                          13, 23, 21, 19, 16, 7, 26, 12, 18, 6, 11, 5, 10, 9], dtype=np.int64)
 
 
 @njit(cache=True, nogil=True, inline="always")
@@ -264,63 +269,68 @@ def _span(b_closed, b_other, other_open):
 
 
 @njit(cache=True, nogil=True, inline="always")
-def _mark_span(free, i, lo, hi, n_minor, stride_major, stride_minor):
-    """free[column i, minor cells lo..hi clipped to the grid] = 1 (i inside the grid)."""
-    base = i * stride_major
-    for j in range(max(lo, 0), min(hi, n_minor - 1) + 1):
-        free[base + j * stride_minor] = 1
+def _mark_span(free, i, lo, hi, n_major, n_minor, stride_major, stride_minor):
+    """free[column i, minor cells lo..hi], both clipped to the grid, = 1."""
+    if 0 <= i < n_major:
+        base = i * stride_major
+        for j in range(max(lo, 0), min(hi, n_minor - 1) + 1):
+            free[base + j * stride_minor] = 1
 
 
 @njit(cache=True, nogil=True, inline="always")
-def _mark_end_columns(free, a_o, b_o, a_e, b_e, slope, n_major, n_minor, stride_major,
-                      stride_minor):
-    """Mark the ray's first and last column; -> (first, last) interior column (may be empty).
+def _group_of(axis, step, slope):
+    return (axis * 2 + (1 if step > 0 else 0)) * 2 + (1 if slope > 0.0 else 0)
 
-    Interior columns are crossed from face to face, in the ray's direction from first to last.
+
+@njit(cache=True, nogil=True, inline="always")
+def _group_axes(group, origin_u, origin_v, nx, ny):
+    """-> a_o, b_o, n_major, n_minor, stride_major, stride_minor, step, sign of a group."""
+    step = 1 if (group // 2) % 2 else -1
+    sign = 1.0 if group % 2 else -1.0
+    if group // 4 == 0:
+        return origin_u, origin_v, nx, ny, ny + 1, 1, step, sign
+    return origin_v, origin_u, ny, nx, 1, ny + 1, step, sign
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _interior_range(c_o, step, c_e, n_major):
+    """Interior columns (strictly between the origin's and the end's), clipped to the grid.
+
+    -> (first column, last step d): column ``first + step * d`` for d in 0..last; last < 0: none.
     """
-    c_o, c_e = math.floor(a_o), math.floor(a_e)
-    if c_o == c_e:
-        if 0 <= c_o < n_major:
-            lo, hi = _span(b_o, b_e, False)
-            _mark_span(free, c_o, lo, hi, n_minor, stride_major, stride_minor)
-        return 0, 1, -1  # no interior column
-    step = 1 if a_e > a_o else -1
-    # Forward, the origin's column is left at its exit face (open) and the end's is entered at
-    # its face a = c_e (closed); backward it is the other way round.
-    if 0 <= c_o < n_major:
-        face = c_o + 1 if step > 0 else c_o
-        lo, hi = _span(b_o, _line(b_o, a_o, slope, face), step > 0)
-        _mark_span(free, c_o, lo, hi, n_minor, stride_major, stride_minor)
-    if 0 <= c_e < n_major:
-        face = c_e if step > 0 else c_e + 1
-        lo, hi = _span(b_e, _line(b_o, a_o, slope, face), step < 0)
-        _mark_span(free, c_e, lo, hi, n_minor, stride_major, stride_minor)
-    return c_o + step, step, c_e - step
-
-
-@njit(cache=True, nogil=True, inline="always")
-def _interior_range(first, step, last, n_major):
-    """Interior columns ``first -> last`` clipped to the grid -> (start, steps - 1 or < 0)."""
     if step > 0:
-        start = max(first, 0)
-        return start, min(last, n_major - 1) - start
-    start = min(first, n_major - 1)
-    return start, start - max(last, 0)
+        first = max(c_o + 1, 0)
+        return first, min(c_e - 1, n_major - 1) - first
+    first = min(c_o - 1, n_major - 1)
+    return first, first - max(c_e + 1, 0)
 
 
 @njit(cache=True, nogil=True, inline="always")
-def _mark_interior_column(free, i, b_o, a_o, slope, n_minor, stride_major, stride_minor):
+def _end_face_cell(b_o, a_o, slope, b_e, c_e, step):
+    """Minor cell where a ray enters its endpoint's column (the endpoint's own cell aside).
+
+    Forward it enters through the face a = c_e, which belongs to the column; backward through
+    a = c_e + 1, which does not (the open end of ``_span``).
+    """
+    if step > 0:
+        return math.floor(_line(b_o, a_o, slope, c_e))
+    lo, hi = _span(b_e, _line(b_o, a_o, slope, c_e + 1), True)
+    return hi if lo == math.floor(b_e) else lo
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _mark_interior_column(free, i, b_o, a_o, slope, n_major, n_minor, stride_major, stride_minor):
     lo, hi = _span(_line(b_o, a_o, slope, i), _line(b_o, a_o, slope, i + 1), True)
-    _mark_span(free, i, lo, hi, n_minor, stride_major, stride_minor)
+    _mark_span(free, i, lo, hi, n_major, n_minor, stride_major, stride_minor)
 
 
 @njit(cache=True, nogil=True)
-def _walk_interior(free, b_o, a_o, slope, start, step, last_step, n_minor, stride_major,
-                   stride_minor):
+def _walk_interior(free, b_o, a_o, slope, first, step, last_step, n_major, n_minor,
+                   stride_major, stride_minor):
     """The interior columns of one ray, one by one (the reference for ``_sweep_bundle``)."""
     for d in range(last_step + 1):
-        _mark_interior_column(free, start + step * d, b_o, a_o, slope, n_minor, stride_major,
-                              stride_minor)
+        _mark_interior_column(free, first + step * d, b_o, a_o, slope, n_major, n_minor,
+                              stride_major, stride_minor)
 
 
 # --- the bundle sweep ------------------------------------------------------------------------
@@ -383,13 +393,15 @@ def _bundle_order(bins, last_steps, nbins, max_step):
 
 
 @njit(cache=True, nogil=True)
-def _sweep_bundle(free, keys, last_steps, sign, b_o, a_o, start, step, n_minor, stride_major,
-                  stride_minor):
+def _sweep_bundle(free, rays, all_keys, all_last_steps, sign, b_o, a_o, start, step, n_major,
+                  n_minor, stride_major, stride_minor):
     """Mark the interior columns of a bundle of rays; False if it needs too many bins.
 
-    keys: (m,) |slope| of each ray (slope = sign * key), last_steps: (m,) its last step d
-    (column start + step * d). Equivalent to ``_walk_interior`` for every ray.
+    rays: (m,) indices into all_keys (|slope|; slope = sign * key) and all_last_steps (the
+    ray's last interior column is start + step * last_step). Equivalent to ``_walk_interior``
+    for every ray.
     """
+    keys, last_steps = all_keys[rays], all_last_steps[rays]
     max_step = last_steps.max()
     reach = max(abs(start - a_o), abs(start + step * max_step - a_o)) + 2.0
     nbins = (math.ceil(4.0 * reach) + 31) // 32 * 32
@@ -414,7 +426,7 @@ def _sweep_bundle(free, keys, last_steps, sign, b_o, a_o, start, step, n_minor, 
         i = start + step * d
         tolerance = 0.5 / (abs(i - a_o) + 1.0)
         _mark_chains(free, words, nbins, starts, active, low, high, tolerance, sign, b_o, a_o,
-                     i, n_minor, stride_major, stride_minor)
+                     i, n_major, n_minor, stride_major, stride_minor)
     return True
 
 
@@ -433,7 +445,7 @@ def _prefix_extremes(keys, order, starts):
 
 @njit(cache=True, nogil=True, inline="always")
 def _mark_chains(free, words, nbins, starts, active, low, high, tolerance, sign, b_o, a_o, i,
-                 n_minor, stride_major, stride_minor):
+                 n_major, n_minor, stride_major, stride_minor):
     """Column i: find the chains of close rays in the bitset and mark each one's interval."""
     chain_low, chain_high = -1.0, -1.0
     b = _next_bin(words, 0, nbins, 1)
@@ -442,70 +454,63 @@ def _mark_chains(free, words, nbins, starts, active, low, high, tolerance, sign,
         run_low = low[starts[b] + active[b] - 1]
         run_high = high[starts[end] + active[end] - 1]
         if chain_low >= 0.0 and run_low - chain_high >= tolerance:
-            _mark_chain(free, chain_low, chain_high, sign, b_o, a_o, i, n_minor, stride_major,
-                        stride_minor)
+            _mark_chain(free, chain_low, chain_high, sign, b_o, a_o, i, n_major, n_minor,
+                        stride_major, stride_minor)
             chain_low = -1.0
         if chain_low < 0.0:
             chain_low = run_low
         chain_high = run_high
         b = _next_bin(words, end + 1, nbins, 1)
     if chain_low >= 0.0:
-        _mark_chain(free, chain_low, chain_high, sign, b_o, a_o, i, n_minor, stride_major,
-                    stride_minor)
+        _mark_chain(free, chain_low, chain_high, sign, b_o, a_o, i, n_major, n_minor,
+                    stride_major, stride_minor)
 
 
 @njit(cache=True, nogil=True, inline="always")
-def _mark_chain(free, key_low, key_high, sign, b_o, a_o, i, n_minor, stride_major,
+def _mark_chain(free, key_low, key_high, sign, b_o, a_o, i, n_major, n_minor, stride_major,
                 stride_minor):
     """Column i cells of a chain: from those of its lowest-slope ray to its highest's."""
     s1, s2 = sign * key_low, sign * key_high
     lo1, hi1 = _span(_line(b_o, a_o, s1, i), _line(b_o, a_o, s1, i + 1), True)
     lo2, hi2 = _span(_line(b_o, a_o, s2, i), _line(b_o, a_o, s2, i + 1), True)
-    _mark_span(free, i, min(lo1, lo2), max(hi1, hi2), n_minor, stride_major, stride_minor)
+    _mark_span(free, i, min(lo1, lo2), max(hi1, hi2), n_major, n_minor, stride_major,
+               stride_minor)
 
 
 # --- driver ----------------------------------------------------------------------------------
 
 
-@njit(cache=True, nogil=True, inline="always")
-def _to_cells(value, low, resolution):
-    """Metres -> cell units, snapped onto a face within FACE_SNAP_CELLS (as ``cell_coordinates``)."""
-    c = (value - low) / resolution
-    nearest = math.floor(c + 0.5)
-    if abs(c - nearest) <= FACE_SNAP_CELLS:
-        return float(nearest)
-    return c
-
-
 @njit(cache=True, nogil=True)
-def _cast_indexed(endpoints, origins, scan_index, x_min, y_min, resolution, nx, ny):
+def _cast_indexed(endpoints, origins, scan_index, x_min, y_min, inverse_resolution, nx, ny):
     """(N, 2), (S, 2), (N,) -> occupied, free as (nx, ny) uint8 (0/1)."""
     stride = ny + 1
     free = np.zeros((nx + 1) * stride, dtype=np.uint8)
     occupied = np.zeros((nx + 1) * stride, dtype=np.uint8)
     origin_cells = np.empty((origins.shape[0], 2))
     for s in range(origins.shape[0]):
-        origin_cells[s, 0] = _to_cells(origins[s, 0], x_min, resolution)
-        origin_cells[s, 1] = _to_cells(origins[s, 1], y_min, resolution)
+        origin_cells[s, 0] = _to_cells(origins[s, 0], x_min, inverse_resolution)
+        origin_cells[s, 1] = _to_cells(origins[s, 1], y_min, inverse_resolution)
     n = endpoints.shape[0]
-    group = np.full(n, -1, dtype=np.int64)
+    groups = np.full(n, -1, dtype=np.int64)
     keys = np.empty(n)
-    last_steps = np.empty(n, dtype=np.int64)
-    starts = np.zeros(8 * origins.shape[0], dtype=np.int64)
+    last_steps = np.full(n, -1, dtype=np.int64)
+    used = np.zeros(origins.shape[0], dtype=np.bool_)
     for k in range(n):
         s = scan_index[k]
-        eu = _to_cells(endpoints[k, 0], x_min, resolution)
-        ev = _to_cells(endpoints[k, 1], y_min, resolution)
+        ou, ov = origin_cells[s, 0], origin_cells[s, 1]
+        eu = _to_cells(endpoints[k, 0], x_min, inverse_resolution)
+        ev = _to_cells(endpoints[k, 1], y_min, inverse_resolution)
         if 0.0 <= eu < nx and 0.0 <= ev < ny:
             occupied[int(eu) * stride + int(ev)] = 1
-        g, key, start, last_step = _prepare_ray(free, origin_cells[s, 0], origin_cells[s, 1],
-                                                eu, ev, nx, ny)
-        if last_step >= 0:
-            group[k] = 8 * s + g
-            keys[k] = key
-            last_steps[k] = last_step
-            starts[8 * s + g] = start
-    _cast_groups(free, group, keys, last_steps, starts, origin_cells, nx, ny)
+        used[s] = True
+        if eu != ou or ev != ov:  # a zero-length ray covers only its (occupied) cell
+            g, keys[k], last_steps[k] = _prepare_ray(free, ou, ov, eu, ev, nx, ny)
+            groups[k] = NUM_GROUPS * s + g if g >= 0 else -1
+    for s in range(origins.shape[0]):
+        u, v = origin_cells[s, 0], origin_cells[s, 1]
+        if used[s] and 0.0 <= u < nx and 0.0 <= v < ny:  # every ray covers its origin's cell
+            free[int(u) * stride + int(v)] = 1
+    _cast_groups(free, groups, keys, last_steps, origin_cells, nx, ny)
     for c in range(free.size):
         if occupied[c]:
             free[c] = 0
@@ -514,76 +519,89 @@ def _cast_indexed(endpoints, origins, scan_index, x_min, y_min, resolution, nx, 
 
 
 @njit(cache=True, nogil=True, inline="always")
-def _axes(ou, ov, eu, ev, nx, ny):
-    """Major / minor axis of a ray -> (axis, a_o, b_o, a_e, b_e, n_major, n_minor, strides)."""
-    stride = ny + 1
-    if abs(eu - ou) >= abs(ev - ov):
-        return 0, ou, ov, eu, ev, nx, ny, stride, 1
-    return 1, ov, ou, ev, eu, ny, nx, 1, stride
-
-
-@njit(cache=True, nogil=True, inline="always")
 def _prepare_ray(free, ou, ov, eu, ev, nx, ny):
-    """Mark a ray's end columns -> (group 0..7, |slope|, first interior column, last step).
+    """Mark where a ray enters its endpoint's column -> (group or -1, |slope|, last step).
 
-    Group = (axis, direction, rising) within its origin; last step < 0: no interior column.
+    Group -1: the ray stays in its origin's column (covers only the origin's and its own cell).
     """
-    if eu == ou and ev == ov:
-        return 0, 0.0, 0, -1  # zero-length: only its own cell, which is occupied
-    axis, a_o, b_o, a_e, b_e, n_major, n_minor, s_major, s_minor = _axes(ou, ov, eu, ev, nx, ny)
+    if abs(eu - ou) >= abs(ev - ov):
+        axis, a_o, b_o, a_e, b_e, n_major, n_minor, s_major, s_minor = 0, ou, ov, eu, ev, nx, ny, ny + 1, 1
+    else:
+        axis, a_o, b_o, a_e, b_e, n_major, n_minor, s_major, s_minor = 1, ov, ou, ev, eu, ny, nx, 1, ny + 1
+    c_o, c_e = math.floor(a_o), math.floor(a_e)
+    if c_o == c_e:
+        return -1, 0.0, -1
     slope = (b_e - b_o) / (a_e - a_o)
-    first, step, last = _mark_end_columns(free, a_o, b_o, a_e, b_e, slope, n_major, n_minor,
-                                          s_major, s_minor)
-    if (last - first) * step < 0:
-        return 0, 0.0, 0, -1
-    start, last_step = _interior_range(first, step, last, n_major)
-    group = (axis * 2 + (1 if step > 0 else 0)) * 2 + (1 if slope > 0.0 else 0)
-    return group, abs(slope), start, last_step
+    step = 1 if a_e > a_o else -1
+    cell = _end_face_cell(b_o, a_o, slope, b_e, c_e, step)
+    _mark_span(free, c_e, cell, cell, n_major, n_minor, s_major, s_minor)
+    _, last_step = _interior_range(c_o, step, c_e, n_major)
+    return _group_of(axis, step, slope), abs(slope), last_step
 
 
 @njit(cache=True, nogil=True)
-def _cast_groups(free, group, keys, last_steps, starts, origin_cells, nx, ny):
-    """Interior columns of every group of rays: swept together, or walked when few."""
-    members, offsets = _group_members(group, starts.size)
-    for g in range(starts.size):
+def _cast_groups(free, groups, keys, last_steps, origin_cells, nx, ny):
+    """Origin columns and interior columns of every group: swept, or walked when few."""
+    members, offsets = _group_members(groups, NUM_GROUPS * origin_cells.shape[0])
+    for g in range(offsets.size - 1):
         rays = members[offsets[g]:offsets[g + 1]]
         if rays.size == 0:
             continue
-        axis, forward, rising = (g % 8) // 4, (g % 4) // 2, g % 2
-        ou, ov = origin_cells[g // 8, 0], origin_cells[g // 8, 1]
-        a_o, b_o = (ou, ov) if axis == 0 else (ov, ou)
-        n_minor = ny if axis == 0 else nx
-        s_major, s_minor = (ny + 1, 1) if axis == 0 else (1, ny + 1)
-        step = 1 if forward else -1
-        sign = 1.0 if rising else -1.0
-        swept = rays.size >= MIN_BUNDLE and _sweep_bundle(
-            free, keys[rays], last_steps[rays], sign, b_o, a_o, starts[g], step, n_minor,
+        a_o, b_o, n_major, n_minor, s_major, s_minor, step, sign = _group_axes(
+            g % NUM_GROUPS, origin_cells[g // NUM_GROUPS, 0], origin_cells[g // NUM_GROUPS, 1],
+            nx, ny)
+        key_low, key_high = 2.0, -1.0
+        for k in rays:
+            key_low, key_high = min(key_low, keys[k]), max(key_high, keys[k])
+        _mark_origin_column(free, key_low, key_high, sign, b_o, a_o, step, n_major, n_minor,
+                            s_major, s_minor)
+        inner = rays[last_steps[rays] >= 0]  # rays with interior columns
+        first, _ = _interior_range(math.floor(a_o), step, math.floor(a_o), n_major)
+        swept = inner.size >= MIN_BUNDLE and _sweep_bundle(
+            free, inner, keys, last_steps, sign, b_o, a_o, first, step, n_major, n_minor,
             s_major, s_minor)
         if not swept:
-            for k in rays:
-                _walk_interior(free, b_o, a_o, sign * keys[k], starts[g], step, last_steps[k],
-                               n_minor, s_major, s_minor)
+            for k in inner:
+                _walk_interior(free, b_o, a_o, sign * keys[k], first, step, last_steps[k],
+                               n_major, n_minor, s_major, s_minor)
 
 
 @njit(cache=True, nogil=True, inline="always")
-def _group_members(group, num_groups):
+def _mark_origin_column(free, key_low, key_high, sign, b_o, a_o, step, n_major, n_minor,
+                        stride_major, stride_minor):
+    """The origin's column for all rays of a group that leave it, from its extreme slopes.
+
+    All of them cover the origin's cell, so their cells there form one interval; each ray's
+    cells are monotone in its slope. Forward the piece ends at the open exit face c_o + 1,
+    backward at the face c_o, which belongs to the column.
+    """
+    c_o = math.floor(a_o)
+    face = c_o + 1 if step > 0 else c_o
+    lo1, hi1 = _span(b_o, _line(b_o, a_o, sign * key_low, face), step > 0)
+    lo2, hi2 = _span(b_o, _line(b_o, a_o, sign * key_high, face), step > 0)
+    _mark_span(free, c_o, min(lo1, lo2), max(hi1, hi2), n_major, n_minor, stride_major,
+               stride_minor)
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _group_members(groups, num_groups):
     """Counting sort of ray indices by group (-1: none) -> members, offsets (num_groups + 1)."""
     offsets = np.zeros(num_groups + 1, dtype=np.int64)
-    for g in group:
+    for g in groups:
         if g >= 0:
             offsets[g + 1] += 1
     offsets = np.cumsum(offsets)
     fill = offsets[:-1].copy()
     members = np.empty(offsets[-1], dtype=np.int64)
-    for k in range(group.size):
-        if group[k] >= 0:
-            members[fill[group[k]]] = k
-            fill[group[k]] += 1
+    for k in range(groups.size):
+        if groups[k] >= 0:
+            members[fill[groups[k]]] = k
+            fill[groups[k]] += 1
     return members, offsets
 
 
 @njit(cache=True, nogil=True)
-def _cast_paired(endpoints, origins, x_min, y_min, resolution, nx, ny):
+def _cast_paired(endpoints, origins, x_min, y_min, inverse_resolution, nx, ny):
     """(N, 2), (N, 2): runs of equal consecutive origins become one scan -> ``_cast_indexed``."""
     n = origins.shape[0]
     scan_index = np.zeros(n, dtype=np.int64)
@@ -592,5 +610,5 @@ def _cast_paired(endpoints, origins, x_min, y_min, resolution, nx, ny):
         same = k > 0 and origins[k, 0] == origins[k - 1, 0] and origins[k, 1] == origins[k - 1, 1]
         distinct[k] = not same
         scan_index[k] = scan_index[k - 1] + (0 if same else 1) if k > 0 else 0
-    return _cast_indexed(endpoints, origins[distinct], scan_index, x_min, y_min, resolution,
-                         nx, ny)
+    return _cast_indexed(endpoints, origins[distinct], scan_index, x_min, y_min,
+                         inverse_resolution, nx, ny)
