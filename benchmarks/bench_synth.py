@@ -77,10 +77,10 @@ def bench_steps(params: SynthParams, repeat: int) -> None:
         hits = timed("ray cast (open3d)", caster.cast, origin, dirs)
         lamps = renderer._lamps(T_optical)
         radiance = np.empty((dirs.shape[0], 3), dtype=np.float32)
-        timed("shade (numba)", _shade, origin, dirs, hits.t, hits.triangle, hits.uv,
+        timed("shade (numba)", _shade, origin, dirs, hits.t, hits.primitive_ids, hits.uv,
               world.triangles, world.vertex_normals, world.triangle_structure, world.materials,
               world.lattice, lamps.positions, lamps.axes, lamps.radiance, renderer.water,
-              renderer.scatter, SCATTER_SAMPLES, radiance)
+              renderer.scatter, SCATTER_SAMPLES, np.float32(1.0 / camera.K[0, 0]), radiance)
         image = radiance.reshape(camera.height, camera.width, 3)
         timed("marine snow", renderer._marine_snow, image, hits.t, T_optical, lamps, 1.0)
         out = np.empty(image.shape, dtype=np.uint8)

@@ -21,13 +21,18 @@ class Hits:
     """First intersections of N rays; misses have ``t = inf`` and ``triangle = -1``."""
 
     t: np.ndarray  # (N,) float32 metres
-    triangle: np.ndarray  # (N,) int64
+    primitive_ids: np.ndarray  # (N,) uint32 as open3d returns them, INVALID_ID for a miss
     uv: np.ndarray  # (N, 2) float32 barycentric (u, v): p = (1-u-v) v0 + u v1 + v v2
     normal: np.ndarray  # (N, 3) float32 unit face normal (winding order)
 
     @property
     def hit(self) -> np.ndarray:
         return np.isfinite(self.t)
+
+    @property
+    def triangle(self) -> np.ndarray:
+        """(N,) int64 triangle index, -1 for a miss."""
+        return np.where(self.primitive_ids == INVALID_ID, -1, self.primitive_ids.astype(np.int64))
 
 
 class MeshCaster:
@@ -47,10 +52,8 @@ class MeshCaster:
         rays[:, :3] = origins
         rays[:, 3:] = dirs
         out = self._scene.cast_rays(o3d.core.Tensor(rays))
-        ids = out["primitive_ids"].numpy()
-        triangle = np.where(ids == INVALID_ID, -1, ids.astype(np.int64))
-        return Hits(out["t_hit"].numpy(), triangle, out["primitive_uvs"].numpy(),
-                    out["primitive_normals"].numpy())
+        return Hits(out["t_hit"].numpy(), out["primitive_ids"].numpy(),
+                    out["primitive_uvs"].numpy(), out["primitive_normals"].numpy())
 
     def highest_surface(self, xy: np.ndarray, z_from: float = 1000.0) -> np.ndarray:
         """(N, 2) -> (N,) float64 height of the first surface hit looking straight down."""

@@ -75,10 +75,31 @@ def noise3(lattice: np.ndarray, x: float, y: float, z: float) -> float:
 
 
 @numba.njit(cache=True, fastmath=True, inline="always")
-def fbm3(lattice: np.ndarray, x: float, y: float, z: float, scale: float) -> float:
-    """Three-octave fractal noise for shading (octaves offset against each other), [0, 1)."""
+def fbm3(lattice: np.ndarray, x: float, y: float, z: float, scale: float,
+         footprint: float = 0.0) -> float:
+    """Three-octave fractal noise for shading (octaves offset against each other), [0, 1).
+
+    ``footprint`` is the size of a pixel on the surface (m): octaves finer than two pixels
+    fade out (they would only alias) and are not evaluated once gone.
+    """
     inv = 1.0 / scale
     a = noise3(lattice, x * inv, y * inv, z * inv)
     b = noise3(lattice, x * inv * 2.7 + 17.3, y * inv * 2.7 + 5.1, z * inv * 2.7 + 11.7)
-    c = noise3(lattice, x * inv * 7.29 + 3.9, y * inv * 7.29 + 29.2, z * inv * 7.29 + 7.4)
+    weight = detail_weight(scale / 7.29, footprint)
+    c = 0.5
+    if weight > 0.0:
+        c = _mix(0.5, noise3(lattice, x * inv * 7.29 + 3.9, y * inv * 7.29 + 29.2,
+                             z * inv * 7.29 + 7.4), weight)
     return (a + 0.5 * b + 0.25 * c) / 1.75
+
+
+@numba.njit(cache=True, fastmath=True, inline="always")
+def detail_weight(period: float, footprint: float) -> float:
+    """1 for detail of ``period`` m much larger than the pixel footprint, 0 below 2 pixels."""
+    ratio = period / max(footprint, 1e-9)
+    return min(max((ratio - 2.0) / 2.0, 0.0), 1.0)
+
+
+@numba.njit(cache=True, fastmath=True, inline="always")
+def _mix(a: float, b: float, w: float) -> float:
+    return a * (1.0 - w) + b * w

@@ -30,8 +30,8 @@ import numpy as np
 
 from ..geometry import invert_transform, transform_points
 from .camera import PinholeCamera
-from .caster import MeshCaster, rotate
-from .noise import fbm3, noise3
+from .caster import INVALID_ID, MeshCaster, rotate
+from .noise import detail_weight, fbm3, noise3
 from .water import SessionConditions
 from .world import BLOCKS, FOULED, REEF, RIPPLE_WAVELENGTH, ROCK, RUST, SEDIMENT, WorldMesh
 
@@ -97,9 +97,10 @@ class Renderer:
         lamps = self._lamps(T_world_optical)
         w = self.world
         radiance = np.empty((dirs.shape[0], 3), dtype=np.float32)
-        _shade(origin, dirs, hits.t, hits.triangle, hits.uv, w.triangles, w.vertex_normals,
+        _shade(origin, dirs, hits.t, hits.primitive_ids, hits.uv, w.triangles, w.vertex_normals,
                w.triangle_structure, w.materials, w.lattice, lamps.positions, lamps.axes,
-               lamps.radiance, self.water, self.scatter, SCATTER_SAMPLES, radiance)
+               lamps.radiance, self.water, self.scatter, SCATTER_SAMPLES,
+               np.float32(1.0 / self.camera.K[0, 0]), radiance)
         image = radiance.reshape(self.camera.height, self.camera.width, 3)
         self._marine_snow(image, hits.t, T_world_optical, lamps, time_s)
         out = np.empty(image.shape, dtype=np.uint8)
@@ -167,12 +168,18 @@ def _mix(a: float, b: float, w: float) -> float:
 
 @numba.njit(cache=True, fastmath=True)
 def _albedo(m: np.ndarray, s: int, lattice: np.ndarray, x: float, y: float, z: float,
-            nz: float) -> tuple[float, float, float]:
-    """Surface colour (r, g, b) of the material row ``m[s]`` at world point (x, y, z)."""
+            nz: float, footprint: float) -> tuple[float, float, float]:
+    """Surface colour (r, g, b) of the material row ``m[s]`` at world point (x, y, z).
+
+    ``footprint``: pixel size on the surface (m); detail finer than that fades out.
+    """
     pattern = int(m[s, 0])
     scale, contrast, ax, ay = m[s, 10], m[s, 11], m[s, 12], m[s, 13]
-    f = fbm3(lattice, x, y, z, scale)
-    fine = noise3(lattice, x * 19.0, y * 19.0, z * 19.0)  # 5 cm grain; its peaks are specks
+    f = fbm3(lattice, x, y, z, scale, footprint)
+    fine = 0.5  # 5 cm grain (its peaks are specks: shells, barnacles), while resolved
+    weight = detail_weight(1.0 / 19.0, footprint)
+    if weight > 0.0:
+        fine = _mix(0.5, noise3(lattice, x * 19.0, y * 19.0, z * 19.0), weight)
     grain = 0.86 + 0.28 * fine
     wa, wb, wc, gain = 1.0, 0.0, 0.0, grain  # weights of colours A, B, C and a brightness
     if pattern == SEDIMENT:
@@ -285,13 +292,16 @@ def _scatter_at(table: np.ndarray, i: int, s: int, w: float, c: int) -> float:
 
 @numba.njit(parallel=True, cache=True, fastmath=True)
 def _shade(origin, dirs, t_hit, triangle, uv, triangles, vnormals, tri_struct, materials,
-           lattice, lamp_pos, lamp_axis, lamp_rgb, water, scatter, samples, out):
-    """Linear radiance (N, 3) of each camera ray; see the module docstring for the model."""
+           lattice, lamp_pos, lamp_axis, lamp_rgb, water, scatter, samples, pixel_angle, out):
+    """Linear radiance (N, 3) of each camera ray; see the module docstring for the model.
+
+    ``pixel_angle``: angle of one pixel (rad, 1 / focal length in pixels).
+    """
     for i in numba.prange(dirs.shape[0]):
         dx, dy, dz = dirs[i, 0], dirs[i, 1], dirs[i, 2]
         up = 0.75 + 0.5 * max(dz, 0.0)  # the veiling light is brighter towards the surface
         tri = triangle[i]
-        if tri < 0:
+        if tri == INVALID_ID:
             for c in range(3):
                 out[i, c] = water[3 + c] * up + scatter[i, samples.shape[0] - 1, c]
             continue
@@ -306,7 +316,10 @@ def _shade(origin, dirs, t_hit, triangle, uv, triangles, vnormals, tri_struct, m
             norm = -norm  # seen from behind: shade the visible side
         nx, ny, nz = nx / norm, ny / norm, nz / norm
         px, py, pz = origin[0] + t * dx, origin[1] + t * dy, origin[2] + t * dz
-        albedo = _albedo(materials, tri_struct[tri], lattice, px, py, pz, nz)
+        # A pixel's footprint on the surface grows with distance and obliquity.
+        facing = max(-(nx * dx + ny * dy + nz * dz), 0.15)
+        albedo = _albedo(materials, tri_struct[tri], lattice, px, py, pz, nz,
+                         t * pixel_angle / facing)
         g0, d0 = _lamp_geometry(px, py, pz, lamp_pos, lamp_axis, 0, nx, ny, nz)
         g1, d1 = _lamp_geometry(px, py, pz, lamp_pos, lamp_axis, 1, nx, ny, nz)
         # The lamps are 0.64 m apart: attenuate both over their mean distance (3 exps saved).
