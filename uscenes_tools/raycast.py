@@ -209,9 +209,8 @@ def _checked_xy(xy: np.ndarray, name: str) -> np.ndarray:
     if arr.ndim != 2 or arr.shape[1] != 2:
         raise StageError(f"ray casting: {name} must be (N, 2), got shape {arr.shape}")
     arr = np.ascontiguousarray(arr, dtype=np.float64)
-    bad_rows = ~(np.abs(arr) <= MAX_ABS_METRES).all(axis=1)  # NaN compares False
-    if bad_rows.any():
-        bad = int(np.flatnonzero(bad_rows)[0])
+    if arr.size and not np.abs(arr).max() <= MAX_ABS_METRES:  # NaN fails the comparison
+        bad = int(np.flatnonzero(~(np.abs(arr) <= MAX_ABS_METRES).all(axis=1))[0])
         raise StageError(f"ray casting: {name} row {bad} is not finite or beyond "
                          f"{MAX_ABS_METRES:g} m: {arr[bad].tolist()}")
     return arr
@@ -231,7 +230,10 @@ def _checked_xy(xy: np.ndarray, name: str) -> np.ndarray:
 #   - the endpoint's column: the endpoint's own cell is occupied (or outside the grid), so only
 #     the cell where the ray enters that column is marked, ray by ray.
 MIN_BUNDLE = 48  # rays of one group worth a sweep; fewer are walked one by one
-MAX_BINS = 1 << 14  # a sweep needs ~4 slope bins per column of distance to the origin
+MAX_BINS = 1 << 14  # a sweep needs ~2.2 slope bins per column of distance to the origin
+# Rays closer than CHAIN_GAP / |i - a_O| in slope cover adjacent cells in column i; below 1 by
+# far more than the float rounding of the line's coordinates.
+CHAIN_GAP = 0.9
 NUM_GROUPS = 8  # per origin: axis (x, y) x direction (-, +) x slope (<= 0, > 0)
 _DE_BRUIJN_32 = np.array([0, 1, 28, 2, 29, 14, 24, 3, 30, 22, 20, 15, 25, 17, 4, 8, 31, 27,
                           13, 23, 21, 19, 16, 7, 26, 12, 18, 6, 11, 5, 10, 9], dtype=np.int64)
@@ -339,9 +341,9 @@ def _walk_interior(free, b_o, a_o, slope, first, step, last_step, n_major, n_min
 # that are monotone in the slope, and two rays whose lines are less than one cell apart there,
 # |i - a_O| * |slope_q - slope_p| < 1, cover overlapping or adjacent cells. So the union over a
 # chain of such rays is the single interval from the first ray's cells to the last one's: only
-# the two end rays of each chain need computing. Slopes are binned (bin width <= 1/4 of the
-# closest tolerated spacing at the group's farthest column), rays leave when the sweep passes
-# their last interior column, and a bitset of non-empty bins gives the chains: runs of
+# the two end rays of each chain need computing. Slopes are binned (bins half the chain
+# tolerance CHAIN_GAP / |i - a_O| at the group's farthest column), rays leave when the sweep
+# passes their last interior column, and a bitset of non-empty bins gives the chains: runs of
 # non-empty bins, joined across empty bins when the exact slope gap is still small enough.
 
 
@@ -367,92 +369,97 @@ def _next_bin(words, position, nbins, alive):
     return min(w * 32 + _lowest_bit(bits), nbins)
 
 
-@njit(cache=True, nogil=True)
-def _bundle_order(bins, last_steps, nbins, max_step):
-    """Ray order by bin, and by last step descending within a bin; bin starts (nbins + 1)."""
-    m = bins.size
-    by_reach = np.empty(m, dtype=np.int64)
-    counts = np.zeros(max_step + 2, dtype=np.int64)
-    for r in range(m):
-        counts[max_step - last_steps[r] + 1] += 1
-    counts = np.cumsum(counts)
-    for r in range(m):
-        key = max_step - last_steps[r]
-        by_reach[counts[key]] = r
-        counts[key] += 1
+@njit(cache=True, nogil=True, inline="always")
+def _bins_of(rays, keys, last_steps, nbins):
+    """Rays by slope bin (CSR: members, starts) and each bin's reach (its rays' last step)."""
     starts = np.zeros(nbins + 1, dtype=np.int64)
-    for r in range(m):
-        starts[bins[r] + 1] += 1
-    starts = np.cumsum(starts)
-    order = np.empty(m, dtype=np.int64)
+    reach = np.full(nbins, -1, dtype=np.int64)
+    for k in rays:
+        b = min(int(keys[k] * nbins), nbins - 1)
+        starts[b + 1] += 1
+        reach[b] = max(reach[b], last_steps[k])
+    for b in range(nbins):
+        starts[b + 1] += starts[b]
     fill = starts[:-1].copy()
-    for r in by_reach:
-        order[fill[bins[r]]] = r
-        fill[bins[r]] += 1
-    return order, starts, by_reach
+    members = np.empty(rays.size, dtype=np.int64)
+    for k in rays:
+        b = min(int(keys[k] * nbins), nbins - 1)
+        members[fill[b]] = k
+        fill[b] += 1
+    return members, starts, reach
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _bins_by_reach(reach, max_step):
+    """Bins in order of reach (CSR over reach 0..max_step): when the sweep drops each bin."""
+    starts = np.zeros(max_step + 2, dtype=np.int64)
+    for r in reach:
+        if r >= 0:
+            starts[r + 1] += 1
+    for d in range(max_step + 1):
+        starts[d + 1] += starts[d]
+    fill = starts[:-1].copy()
+    order = np.empty(starts[-1], dtype=np.int64)
+    for b in range(reach.size):
+        if reach[b] >= 0:
+            order[fill[reach[b]]] = b
+            fill[reach[b]] += 1
+    return order, starts
 
 
 @njit(cache=True, nogil=True)
-def _sweep_bundle(free, rays, all_keys, all_last_steps, sign, b_o, a_o, start, step, n_major,
-                  n_minor, stride_major, stride_minor):
-    """Mark the interior columns of a bundle of rays; False if it needs too many bins.
+def _sweep_bundle(free, rays, keys, last_steps, sign, b_o, a_o, first, step, n_major, n_minor,
+                  stride_major, stride_minor):
+    """Mark the interior columns of a bundle of rays; False if it would need too many bins.
 
-    rays: (m,) indices into all_keys (|slope|; slope = sign * key) and all_last_steps (the
-    ray's last interior column is start + step * last_step). Equivalent to ``_walk_interior``
-    for every ray.
+    rays: (m,) indices into keys (|slope|; slope = sign * key) and last_steps (the ray's last
+    interior column is first + step * last_step). Equivalent to ``_walk_interior`` per ray.
     """
-    keys, last_steps = all_keys[rays], all_last_steps[rays]
-    max_step = last_steps.max()
-    reach = max(abs(start - a_o), abs(start + step * max_step - a_o)) + 2.0
-    nbins = (math.ceil(4.0 * reach) + 31) // 32 * 32
+    max_step = 0
+    for k in rays:
+        max_step = max(max_step, last_steps[k])
+    farthest = max(abs(first - a_o), abs(first + step * max_step - a_o)) + 2.0
+    # Rays in the same or adjacent bins are less than 2 / nbins apart in slope: a chain.
+    nbins = (math.ceil(2.0 * farthest / CHAIN_GAP) + 31) // 32 * 32
     if nbins > MAX_BINS:
         return False
-    bins = np.minimum((keys * nbins).astype(np.int64), nbins - 1)
-    order, starts, by_reach = _bundle_order(bins, last_steps, nbins, max_step)
-    low, high = _prefix_extremes(keys, order, starts)
-    active = starts[1:] - starts[:-1]
+    members, starts, reach = _bins_of(rays, keys, last_steps, nbins)
+    dropped, drop_starts = _bins_by_reach(reach, max_step)
     words = np.zeros(nbins // 32, dtype=np.int64)
     for b in range(nbins):
-        if active[b]:
+        if reach[b] >= 0:
             words[b >> 5] |= 1 << (b & 31)
-    leaving = by_reach.size - 1  # by_reach ends with the rays that stop first
     for d in range(max_step + 1):
-        while leaving >= 0 and last_steps[by_reach[leaving]] < d:
-            b = bins[by_reach[leaving]]
-            active[b] -= 1
-            if active[b] == 0:
+        if d > 0:  # bins whose rays all stopped at the previous column
+            for b in dropped[drop_starts[d - 1]:drop_starts[d]]:
                 words[b >> 5] &= ~(1 << (b & 31))
-            leaving -= 1
-        i = start + step * d
-        tolerance = 0.5 / (abs(i - a_o) + 1.0)
-        _mark_chains(free, words, nbins, starts, active, low, high, tolerance, sign, b_o, a_o,
-                     i, n_major, n_minor, stride_major, stride_minor)
+        i = first + step * d
+        tolerance = CHAIN_GAP / (abs(i - a_o) + 1.0)
+        _mark_chains(free, words, nbins, members, starts, keys, last_steps, d, tolerance, sign,
+                     b_o, a_o, i, n_major, n_minor, stride_major, stride_minor)
     return True
 
 
 @njit(cache=True, nogil=True, inline="always")
-def _prefix_extremes(keys, order, starts):
-    """Running min / max of the keys along each bin's order (the active rays are a prefix)."""
-    low = np.empty(order.size)
-    high = np.empty(order.size)
-    for b in range(starts.size - 1):
-        for p in range(starts[b], starts[b + 1]):
-            k = keys[order[p]]
-            low[p] = k if p == starts[b] else min(low[p - 1], k)
-            high[p] = k if p == starts[b] else max(high[p - 1], k)
-    return low, high
+def _active_extreme(members, starts, keys, last_steps, b, d, highest):
+    """Lowest (or highest) key among the rays of bin b still active at step d."""
+    best = -1.0 if highest else 2.0
+    for k in members[starts[b]:starts[b + 1]]:
+        if last_steps[k] >= d:
+            best = max(best, keys[k]) if highest else min(best, keys[k])
+    return best
 
 
 @njit(cache=True, nogil=True, inline="always")
-def _mark_chains(free, words, nbins, starts, active, low, high, tolerance, sign, b_o, a_o, i,
-                 n_major, n_minor, stride_major, stride_minor):
+def _mark_chains(free, words, nbins, members, starts, keys, last_steps, d, tolerance, sign, b_o,
+                 a_o, i, n_major, n_minor, stride_major, stride_minor):
     """Column i: find the chains of close rays in the bitset and mark each one's interval."""
     chain_low, chain_high = -1.0, -1.0
     b = _next_bin(words, 0, nbins, 1)
     while b < nbins:
         end = _next_bin(words, b, nbins, 0) - 1
-        run_low = low[starts[b] + active[b] - 1]
-        run_high = high[starts[end] + active[end] - 1]
+        run_low = _active_extreme(members, starts, keys, last_steps, b, d, False)
+        run_high = _active_extreme(members, starts, keys, last_steps, end, d, True)
         if chain_low >= 0.0 and run_low - chain_high >= tolerance:
             _mark_chain(free, chain_low, chain_high, sign, b_o, a_o, i, n_major, n_minor,
                         stride_major, stride_minor)
