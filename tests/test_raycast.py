@@ -4,6 +4,9 @@ BevGrid invariants, input errors, and the real Water Linked recording end to end
 from __future__ import annotations
 
 import json
+import os
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -184,14 +187,15 @@ def _union_of_single_rays(endpoints, origins, grid) -> BevGrid:
     [((0.0, 0.0), np.pi / 4),  # the sonar at the grid's back face, 90 deg fan
      ((-1.5, 0.3), np.pi / 5),  # an earlier scan, behind the grid
      ((5.0, 1.0), np.pi),  # inside, rays in every direction (all octants, backward too)
-     ((12.0, -9.0), np.pi)],  # beyond a corner
+     ((12.0, -9.0), np.pi),  # beyond a corner
+     ((-60.0, 2.0), np.pi / 12)],  # far behind: fine slope bins
 )
 def test_bundle_sweep_equals_the_union_of_single_rays(centre, spread) -> None:
     rng = np.random.default_rng(16)
     grid = GridConfig()
     origins = np.tile(np.asarray(centre), (600, 1))
     azimuth = rng.uniform(-spread, spread, size=600) + (np.pi * 0.75 if centre[0] > 10 else 0.0)
-    reach = rng.uniform(0.1, 18.0, size=600)
+    reach = rng.uniform(0.1, 18.0, size=600) + max(0.0, -centre[0])
     endpoints = origins + reach[:, None] * np.stack([np.cos(azimuth), np.sin(azimuth)], axis=1)
     bundled = raycast_bev_indexed(endpoints, origins[:1], np.zeros(600, np.int64), grid)
     single = _union_of_single_rays(endpoints, origins, grid)
@@ -209,6 +213,32 @@ def test_indexed_and_paired_agree() -> None:
     b = raycast_bev(endpoints, origins[scan_index], grid)
     np.testing.assert_array_equal(a.occupied, b.occupied)
     np.testing.assert_array_equal(a.free, b.free)
+
+
+BOUNDS_SCRIPT = """
+import numpy as np
+from uscenes_tools.config import GridConfig
+from uscenes_tools.raycast import raycast_bev, raycast_bev_indexed
+rng = np.random.default_rng(3)
+for grid in (GridConfig(), GridConfig(resolution=0.25, x_min=-1.0, x_max=4.25, y_min=-2.0, y_max=3.25)):
+    for centre in ((0.0, 0.0), (5.0, 1.0), (-3.0, 9.0), (20.0, -12.0), (-2000.0, 0.0), (0.3, 7.5)):
+        origins = np.array([centre])
+        azimuth = rng.uniform(-np.pi, np.pi, 3000)
+        reach = rng.uniform(0.0, 30.0, 3000) * (1 + abs(centre[0]) / 10)
+        ends = origins + reach[:, None] * np.stack([np.cos(azimuth), np.sin(azimuth)], axis=1)
+        ends[::7] = np.round(ends[::7] * 4) / 4  # on faces and corners
+        ends[::11] = origins  # zero length
+        raycast_bev_indexed(ends, origins, np.zeros(3000, np.int64), grid)
+        raycast_bev(ends[:200], np.repeat(origins, 200, axis=0), grid)
+"""
+
+
+@pytest.mark.slow
+def test_kernels_stay_in_bounds(tmp_path: Path) -> None:
+    """numba does not check indices: run adversarial inputs once with NUMBA_BOUNDSCHECK=1."""
+    env = {**os.environ, "NUMBA_BOUNDSCHECK": "1", "NUMBA_CACHE_DIR": str(tmp_path)}
+    subprocess.run([sys.executable, "-c", BOUNDS_SCRIPT], env=env, check=True, timeout=600,
+                   cwd=Path(__file__).resolve().parents[1])
 
 
 # --- BevGrid --------------------------------------------------------------------------------
