@@ -32,11 +32,13 @@ from rosbags.typesys import (
     get_typestore,
 )
 from rosbags.typesys.store import Typestore
+from zstandard import ZstdError
 
 from .source import LogSource, RawMessage, TopicInfo
 
-# What the mcap package raises on damaged input, besides its own McapError.
-_CONTAINER_ERRORS = (McapError, CRCValidationError, struct.error, zlib.error, EOFError,
+# What the mcap package raises on damaged input, besides its own McapError (a damaged zstd
+# chunk: ZstdError).
+_CONTAINER_ERRORS = (McapError, CRCValidationError, ZstdError, struct.error, zlib.error, EOFError,
                      OSError, ValueError, KeyError, IndexError, MemoryError)
 _IDL_SEPARATOR = "=" * 80 + "\n"
 
