@@ -146,6 +146,16 @@ def test_radius_outlier_filter_removes_isolated_returns() -> None:
     np.testing.assert_allclose(world[:, 0], WALL_X, atol=2e-5)
 
 
+def test_radius_inliers_match_ball_counts() -> None:
+    from uscenes_tools.accumulate import _radius_inliers
+
+    points = np.random.default_rng(5).uniform(0, 3, size=(3000, 3)).astype(np.float32)
+    counts = cKDTree(points).query_ball_point(points, r=0.2, return_length=True)
+    for neighbours in (0, 1, 2, 4):
+        np.testing.assert_array_equal(_radius_inliers(points, 0.2, neighbours),
+                                      counts - 1 >= neighbours)
+
+
 def test_no_scans_gives_an_empty_cloud() -> None:
     cloud = accumulate([], [], T0, AccumulateConfig(), seed=0)
     assert cloud.points.shape == (0, 3) and cloud.origins.shape == (0, 3)
