@@ -10,9 +10,10 @@ a cell that is both is occupied. All other cells are unknown.
 
 Conventions (contract, see ``docs/raycasting.md``)
 --------------------------------------------------
-Cell units: ``u = (x - x_min) / res``, ``v = (y - y_min) / res``; cell ``(i, j)`` is the
-half-open square ``[i, i+1) x [j, j+1)`` in cell units, ``i`` indexes x (forward), ``j``
-indexes y (left). A point belongs to exactly one cell, ``(floor(u), floor(v))``, so
+Cell units: ``u = (x - x_min) / res``, ``v = (y - y_min) / res`` (computed as ``(x - x_min) *
+(1 / res)``); cell ``(i, j)`` is the half-open square ``[i, i+1) x [j, j+1)`` in cell units,
+``i`` indexes x (forward), ``j`` indexes y (left). A point belongs to exactly one cell,
+``(floor(u), floor(v))``, so
 
 - a coordinate on a cell face belongs to the cell on the face's high side: ``x = x_min + 3 res``
   is in cell ``i = 3``; ``x = x_max`` is outside the grid;
@@ -22,16 +23,21 @@ indexes y (left). A point belongs to exactly one cell, ``(floor(u), floor(v))``,
   through the corner (from cell ``(k-1, l-1)`` to ``(k, l)``) therefore visits neither side
   neighbour; a ray going down-right (from ``(k-1, l)`` to ``(k, l-1)``) visits ``(k, l)`` too.
 - Decimal inputs: a cell coordinate within ``FACE_SNAP_CELLS`` (1e-4 cell, 10 um at 0.1 m) of an
-  integer is snapped onto it, so that ``x = 0.3`` on a 0.1 m grid (0.29999999999999998 in
-  binary, 2.9999999999999996 cells) is on the face it names instead of 1e-16 before it. The
-  snapped segment is then traversed exactly (in float64).
-- Clipping: the segment is clipped to the grid box first (Liang-Barsky), so origins outside the
-  grid and returns beyond it are handled without walking outside; a return outside the grid
+  integer is snapped onto it, so that ``x = 0.3`` on a 0.1 m grid (2.9999999999999996 cells in
+  binary) is on the face it names instead of 1e-16 before it. The snapped segment is then
+  traversed exactly, in float64: cell boundaries are decided by comparing the line's
+  coordinate at each face with integers, the only rounding being that of the line itself.
+- Clipping is done in index space: only the columns of the grid are visited and cells outside
+  it are cut, which is the segment clipped to the grid box without re-rounding entry points.
+  Origins outside the grid and returns beyond it need nothing else; a return outside the grid
   marks no occupied cell. A zero-length ray marks only its cell, occupied.
 
-The traversal walks the segment's major axis one column at a time and marks the one or two
-cells of the minor axis the segment covers in that column (|slope| <= 1). That is an exact
-grid traversal (the same cell set as Amanatides-Woo) with no data-dependent branch per step.
+How (see the kernel section): a ray is walked along its major axis, one column at a time, one
+or two minor cells per column (|slope| <= 1): the same cell set as Amanatides-Woo. The many
+rays of one scan origin are swept together, column by column, marking per column only the
+cells between the extreme rays of each chain of rays that lie less than a cell apart there;
+that is exactly the union of the single-ray walks (tested) at a fraction of the work. Coordinates
+beyond ``MAX_ABS_METRES`` are refused.
 """
 
 from __future__ import annotations
