@@ -146,6 +146,7 @@ def test_cli_writes_a_dataset(tmp_path: Path) -> None:
     (["--seconds", "0"], "must be > 0"),
     (["--format", "zip"], "'zip' is not one of"),
     (["--camera-hz", "30"], "not in the range 10.0<=x<=15.0"),
+    (["--pipeline", "nonesuch"], "unknown pipeline 'nonesuch'"),
 ])
 def test_cli_rejects_bad_arguments(tmp_path: Path, args: list[str], message: str) -> None:
     result = CliRunner().invoke(cli, ["synth", "--out", str(tmp_path / "out"), *args])

@@ -74,7 +74,7 @@ def draw(pairs: list[tuple[FramePair, str]], out: Path) -> None:
         _bev_panel(row[2], pair, "sonar scan from above (BEV frame)")
     fig.colorbar(scatter, ax=np.atleast_2d(axes)[:, 1], label="range (m)", shrink=0.8)
     out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out, dpi=90, bbox_inches="tight")
+    fig.savefig(out, dpi=110, bbox_inches="tight")
     plt.close(fig)
 
 
@@ -85,18 +85,28 @@ def _camera_panel(ax, pair: FramePair, title: str) -> None:
 
 
 def _overlay_panel(ax, pair: FramePair, title: str):
+    """The scan's points drawn into the frame as 2 x 2 pixel dots coloured by range."""
+    import matplotlib.pyplot as plt
+    from matplotlib.colors import Normalize
+
     points = transform_points(pair.T_optical_sonar, pair.points_sonar.astype(np.float64))
     front = points[:, 2] > 0.2
-    pixels = pair.camera.project(points[front])
-    inside = ((pixels[:, 0] >= 0) & (pixels[:, 0] < pair.camera.width) &
-              (pixels[:, 1] >= 0) & (pixels[:, 1] < pair.camera.height))
+    pixels = np.floor(pair.camera.project(points[front])).astype(int)
+    w, h = pair.camera.width, pair.camera.height
+    inside = ((pixels[:, 0] >= 0) & (pixels[:, 0] < w - 1) & (pixels[:, 1] >= 0) &
+              (pixels[:, 1] < h - 1))
     ranges = np.linalg.norm(pair.points_sonar[front][inside], axis=1)
-    ax.imshow(pair.image)
-    scatter = ax.scatter(pixels[inside, 0], pixels[inside, 1], c=ranges, s=0.6, cmap="turbo",
-                         vmin=0, vmax=10)
+    norm, cmap = Normalize(0.0, 10.0), plt.get_cmap("turbo")
+    colours = (255 * cmap(norm(ranges))[:, :3]).astype(np.uint8)
+    overlay = pair.image.copy()
+    u, v = pixels[inside, 0], pixels[inside, 1]
+    for du in (0, 1):
+        for dv in (0, 1):
+            overlay[v + dv, u + du] = colours
+    ax.imshow(overlay)
     ax.set_title(title, fontsize=10)
     ax.axis("off")
-    return scatter
+    return plt.cm.ScalarMappable(norm=norm, cmap=cmap)
 
 
 def _bev_panel(ax, pair: FramePair, title: str) -> None:

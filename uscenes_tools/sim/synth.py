@@ -79,6 +79,8 @@ def synthesize_report(out: Path, params: SynthParams, progress: bool = True,
     started = time.perf_counter()
     with _progress_bar(progress, specs, params, done) as bar:
         done.update(_run_scenes(out, todo, params, workers, bar.update))
+        bar.total = bar.n  # the estimate was seconds x rate; now the count is known
+        bar.refresh()
     seconds = time.perf_counter() - started
     manifest = build_manifest(params, cfg, [done[spec] for spec in specs])
     path = write_manifest(out, manifest)
@@ -153,6 +155,8 @@ def command_line(params: SynthParams) -> str:
                                     ("--no-faults", not params.faults)) if on]
     if params.sonar_clock_offset_s:
         parts.append(f"--sonar-clock-offset {params.sonar_clock_offset_s:g}")
+    if params.pipeline != "uscenes":
+        parts.append(f"--pipeline {params.pipeline}")
     return " ".join(parts)
 
 
@@ -259,19 +263,26 @@ def _positive(ctx: click.Context, param: click.Parameter, value: float) -> float
 @click.option("--no-faults", is_flag=True, help="No dropped or duplicated messages.")
 @click.option("--sonar-clock-offset", default=0.0, show_default=True, type=float,
               help="Seconds the sonar's device clock is ahead of true time.")
+@click.option("--pipeline", default="uscenes", show_default=True,
+              help="Pipeline definition (name or TOML path) whose topics and frame ids to write.")
 @click.option("--workers", default=1, show_default=True, type=click.IntRange(1, 64),
               help="Scenes simulated in parallel processes (each also uses threads).")
 @click.option("--no-progress", is_flag=True, help="No progress bar.")
 def synth_command(out: Path, sessions: tuple[int, ...], scenes_per_session: int, seconds: float,
                   fmt: str, seed: int, width: int, height: int, camera_hz: float, organized: bool,
-                  intensity: bool, no_faults: bool, sonar_clock_offset: float, workers: int,
-                  no_progress: bool) -> None:
+                  intensity: bool, no_faults: bool, sonar_clock_offset: float, pipeline: str,
+                  workers: int, no_progress: bool) -> None:
     """Simulate raw ROV logs (RGB + 3D sonar + pose) with known truth."""
+    try:
+        load_pipeline(pipeline)
+    except ConfigError as exc:
+        raise click.BadParameter(str(exc), param_hint="'--pipeline'") from None
     _check_out(out)
     params = SynthParams(sessions=sessions, scenes_per_session=scenes_per_session,
                          seconds=seconds, fmt=fmt, seed=seed, width=width, height=height,
                          camera_hz=camera_hz, organized=organized, intensity=intensity,
-                         faults=not no_faults, sonar_clock_offset_s=sonar_clock_offset)
+                         faults=not no_faults, sonar_clock_offset_s=sonar_clock_offset,
+                         pipeline=pipeline)
     report = synthesize_report(out, params, progress=not no_progress, workers=workers)
     m = report.manifest
     click.echo(f"synth: {len(m.scenes)} scenes in {len(m.sessions)} sessions -> "
