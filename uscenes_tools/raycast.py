@@ -230,7 +230,7 @@ def _checked_xy(xy: np.ndarray, name: str) -> np.ndarray:
 # (a in [i, i+1)) it covers one or two minor cells. Per column of a ray:
 #   - the origin's column: every ray of the origin covers the origin's cell, so the union over
 #     the rays of one group (origin, axis, direction, slope sign) is the interval between the
-#     cells of its extreme slopes (``_mark_origin_columns``);
+#     cells of its extreme slopes (``_mark_origin_column``);
 #   - interior columns, crossed face to face: ``_sweep_bundle`` for many rays at once (exactly
 #     the union of the per-ray ``_walk_interior``);
 #   - the endpoint's column: the endpoint's own cell is occupied (or outside the grid), so only
@@ -537,10 +537,9 @@ def _prepare_ray(free, ou, ov, eu, ev, nx, ny):
 
     Group -1: the ray stays in its origin's column (covers only the origin's and its own cell).
     """
-    if abs(eu - ou) >= abs(ev - ov):
-        axis, a_o, b_o, a_e, b_e, n_major, n_minor, s_major, s_minor = 0, ou, ov, eu, ev, nx, ny, ny + 1, 1
-    else:
-        axis, a_o, b_o, a_e, b_e, n_major, n_minor, s_major, s_minor = 1, ov, ou, ev, eu, ny, nx, 1, ny + 1
+    axis = 0 if abs(eu - ou) >= abs(ev - ov) else 1
+    a_o, b_o, n_major, n_minor, s_major, s_minor, _, _ = _group_axes(4 * axis, ou, ov, nx, ny)
+    a_e, b_e = (eu, ev) if axis == 0 else (ev, eu)
     c_o, c_e = math.floor(a_o), math.floor(a_e)
     if c_o == c_e:
         return -1, 0.0, -1
