@@ -31,9 +31,9 @@ import numpy as np
 from ..geometry import invert_transform, transform_points
 from .camera import PinholeCamera
 from .caster import INVALID_ID, MeshCaster, rotate
-from .noise import detail_weight, fbm3, noise3
+from .textures import albedo
 from .water import SessionConditions
-from .world import BLOCKS, FOULED, REEF, RIPPLE_WAVELENGTH, ROCK, RUST, SEDIMENT, WorldMesh
+from .world import WorldMesh
 
 # numba tries TBB first: the TBB of this environment is too old (it warns and falls back), and
 # both TBB and a spinning OpenMP pool fight open3d's ray casting threads for the cores. Use
@@ -156,75 +156,6 @@ class Renderer:
 
 
 @numba.njit(cache=True, fastmath=True, inline="always")
-def _smoothstep(a: float, b: float, x: float) -> float:
-    s = min(max((x - a) / (b - a), 0.0), 1.0)
-    return s * s * (3.0 - 2.0 * s)
-
-
-@numba.njit(cache=True, fastmath=True, inline="always")
-def _mix(a: float, b: float, w: float) -> float:
-    return a * (1.0 - w) + b * w
-
-
-@numba.njit(cache=True, fastmath=True)
-def _albedo(m: np.ndarray, s: int, lattice: np.ndarray, x: float, y: float, z: float,
-            nz: float, footprint: float) -> tuple[float, float, float]:
-    """Surface colour (r, g, b) of the material row ``m[s]`` at world point (x, y, z).
-
-    ``footprint``: pixel size on the surface (m); detail finer than that fades out.
-    """
-    pattern = int(m[s, 0])
-    scale, contrast, ax, ay = m[s, 10], m[s, 11], m[s, 12], m[s, 13]
-    f = fbm3(lattice, x, y, z, scale, footprint)
-    fine = 0.5  # 5 cm grain (its peaks are specks: shells, barnacles), while resolved
-    weight = detail_weight(1.0 / 19.0, footprint)
-    if weight > 0.0:
-        fine = _mix(0.5, noise3(lattice, x * 19.0, y * 19.0, z * 19.0), weight)
-    grain = 0.86 + 0.28 * fine
-    wa, wb, wc, gain = 1.0, 0.0, 0.0, grain  # weights of colours A, B, C and a brightness
-    if pattern == SEDIMENT:
-        wb = _smoothstep(0.38, 0.66, f)
-        ripple = 0.5 + 0.5 * math.sin(6.2831853 * (x * ax + y * ay) / RIPPLE_WAVELENGTH + 9.0 * f)
-        wc = _smoothstep(0.78, 0.84, fine)  # shell fragments
-        gain = (0.80 + 0.40 * ripple * contrast) * grain
-    elif pattern == BLOCKS:
-        along, course = (x * ax + y * ay) / 1.2, z / 0.6
-        row = math.floor(course)
-        if int(row) % 2 == 1:
-            along += 0.5
-        col = math.floor(along)
-        mask = lattice.shape[0] - 1
-        gain = grain * (0.75 + 0.5 * lattice[int(col) & mask, int(row) & mask, 7])  # per block
-        wb = _smoothstep(0.45, 0.7, f) * min(max(1.0 - z / 3.5, 0.0), 1.0)
-        if along - col < 0.035 or course - row < 0.06:
-            wc = 1.0  # mortar joint
-    elif pattern == FOULED:
-        gain = grain * (0.7 + 0.6 * noise3(lattice, x * 7.0, y * 7.0, z * 0.8))  # streaks
-        wb = _smoothstep(0.42, 0.62, f) * min(max(1.3 - z / 4.0, 0.3), 1.0)
-        wc = _smoothstep(0.74, 0.80, fine)  # barnacles
-    elif pattern == RUST:
-        drip = noise3(lattice, x * 5.0, y * 5.0, z * 0.6)
-        wb = _smoothstep(0.48, 0.7, 0.7 * f + 0.3 * drip)
-        wc = _smoothstep(0.5, 0.9, nz) * _smoothstep(0.35, 0.6, f)  # growth on the upper side
-        if z / 0.9 - math.floor(z / 0.9) < 0.04:
-            gain *= 0.55  # plate seam
-    elif pattern == ROCK:
-        wb = _smoothstep(0.35, 0.65, f) * contrast
-        wc = _smoothstep(0.68, 0.78, noise3(lattice, x * 3.0 + 11.0, y * 3.0, z * 3.0))
-    else:  # REEF: bands of three colours
-        wa = 1.0 - _smoothstep(0.35, 0.48, f)
-        wc = _smoothstep(0.55, 0.68, f)
-        wb = 1.0 - wa - wc
-    if pattern == REEF:
-        return (m[s, 1] * wa + m[s, 4] * wb + m[s, 7] * wc,
-                m[s, 2] * wa + m[s, 5] * wb + m[s, 8] * wc,
-                m[s, 3] * wa + m[s, 6] * wb + m[s, 9] * wc)
-    return (_mix(_mix(m[s, 1], m[s, 4], wb), m[s, 7], wc) * gain,
-            _mix(_mix(m[s, 2], m[s, 5], wb), m[s, 8], wc) * gain,
-            _mix(_mix(m[s, 3], m[s, 6], wb), m[s, 9], wc) * gain)
-
-
-@numba.njit(cache=True, fastmath=True, inline="always")
 def _lamp_geometry(px: float, py: float, pz: float, lamp_pos: np.ndarray, axis: np.ndarray,
                    k: int, nx: float, ny: float, nz: float) -> tuple[float, float]:
     """(geometric irradiance factor, distance) of lamp ``k`` at a point with normal n.
@@ -318,8 +249,8 @@ def _shade(origin, dirs, t_hit, triangle, uv, triangles, vnormals, tri_struct, m
         px, py, pz = origin[0] + t * dx, origin[1] + t * dy, origin[2] + t * dz
         # A pixel's footprint on the surface grows with distance and obliquity.
         facing = max(-(nx * dx + ny * dy + nz * dz), 0.15)
-        albedo = _albedo(materials, tri_struct[tri], lattice, px, py, pz, nz,
-                         t * pixel_angle / facing)
+        colour = albedo(materials, tri_struct[tri], lattice, px, py, pz, nz,
+                        t * pixel_angle / facing)
         g0, d0 = _lamp_geometry(px, py, pz, lamp_pos, lamp_axis, 0, nx, ny, nz)
         g1, d1 = _lamp_geometry(px, py, pz, lamp_pos, lamp_axis, 1, nx, ny, nz)
         # The lamps are 0.64 m apart: attenuate both over their mean distance (3 exps saved).
@@ -330,7 +261,7 @@ def _shade(origin, dirs, t_hit, triangle, uv, triangles, vnormals, tri_struct, m
             atten = water[c]
             lamp = (g0 + g1) * math.exp(-atten * lamp_path) * lamp_rgb[c]
             transmission = math.exp(-atten * t)
-            value = albedo[c] * (water[6 + c] * sky + lamp) * transmission
+            value = colour[c] * (water[6 + c] * sky + lamp) * transmission
             value += water[3 + c] * up * (1.0 - transmission)
             out[i, c] = value + _scatter_at(scatter, i, s, w, c)
 

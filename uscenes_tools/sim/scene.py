@@ -75,10 +75,33 @@ def scene_start_ns(spec: SceneSpec, seconds: float, rng: np.random.Generator) ->
     return session_start + spec.index * slot + int(rng.integers(0, 60 * faults.NS))
 
 
+@dataclass(frozen=True)
+class _Scene:
+    """The simulated world of one scene before any sensor message is made."""
+
+    conditions: SessionConditions
+    layout: SceneLayout
+    world: WorldMesh
+    caster: MeshCaster
+    timing: faults.SceneTiming
+    trajectory: Trajectory
+    dvl_errors: dvl.DvlErrors
+    published: np.ndarray  # (P, 4, 4) T_odom_base at the pose stamps
+    camera: PinholeCamera
+
+
 def simulate_scene(spec: SceneSpec, params: SynthParams, cfg: PipelineConfig,
                    on_frame: Callable[[int], None] | None = None) -> SimulatedScene:
     """Everything of one scene, in memory. ``on_frame(n)`` reports camera frames as done."""
     rngs = scene_rngs(params.seed, spec)
+    scene = _build(spec, params, rngs)
+    recording = _record(spec, scene, params, cfg, rngs, on_frame)
+    truth = SceneTruth(_truth_meta(spec, params, scene), _truth_arrays(scene, params))
+    return SimulatedScene(recording, truth, int(scene.timing.streams["image"].true_ns.size))
+
+
+def _build(spec: SceneSpec, params: SynthParams, rngs: dict[str, np.random.Generator]) -> _Scene:
+    """World, schedules and faults, true and published trajectory."""
     conditions = conditions_for(spec.session)
     plan = plan_path(spec.trajectory_kind, rngs["layout"], params.seconds)
     layout = plan_layout(plan, rngs["layout"], params.seconds)
@@ -87,31 +110,32 @@ def simulate_scene(spec: SceneSpec, params: SynthParams, cfg: PipelineConfig,
                         rngs["world"])
     caster = MeshCaster(world.vertices, world.triangles)
     start = scene_start_ns(spec, params.seconds, rngs["timing"])
-    offset = round(params.sonar_clock_offset_s * faults.NS)
     timing = faults.scene_timing(rngs["timing"], start, params.seconds, params.camera_hz,
-                                 params.pose_hz, params.faults, offset)
+                                 params.pose_hz, params.faults,
+                                 round(params.sonar_clock_offset_s * faults.NS))
     trajectory = follow_terrain(plan, _footprint_height(caster), rngs["trajectory"], start)
     errors = dvl.draw_errors(rngs["dvl"])
-    pose_stamps = timing.streams["pose"].true_ns
-    published = dvl.dead_reckoning(trajectory, pose_stamps, errors, rngs["dvl"])
+    published = dvl.dead_reckoning(trajectory, timing.streams["pose"].true_ns, errors, rngs["dvl"])
     camera = PinholeCamera.from_rig(params.rig, params.width, params.height)
-    renderer = Renderer(world, caster, camera, conditions, params.rig.T_base_optical(),
-                        rngs["camera"], params.jpeg_quality)
-    messages = [_tf_static(params, cfg, start)]
-    messages += _images(renderer, trajectory, timing, cfg, on_frame)
-    messages += _camera_infos(camera, timing.streams["camera_info"], cfg)
-    messages += _scans(caster, world, trajectory, timing.streams["sonar"], params, cfg,
-                       rngs["sonar"])
-    messages += _poses(published, timing.streams["pose"], cfg, "pose")
-    messages += _poses(published, timing.streams["tf"], cfg, "tf")
-    pose_msgtype = cfg.topics.pose_type
-    if pose_msgtype == "tf":  # the rig publishes its pose on /tf only
-        messages = [m for m in messages if m.kind != "pose"]
-    recording = SceneRecording.from_messages(spec.session, spec.name, messages, pose_msgtype)
-    meta = _truth_meta(spec, params, layout, conditions, errors, timing, world)
-    truth = SceneTruth(meta, _truth_arrays(world, trajectory, timing, pose_stamps, published,
-                                           params, camera))
-    return SimulatedScene(recording, truth, int(timing.streams["image"].true_ns.size))
+    return _Scene(conditions, layout, world, caster, timing, trajectory, errors, published, camera)
+
+
+def _record(spec: SceneSpec, scene: _Scene, params: SynthParams, cfg: PipelineConfig,
+            rngs: dict[str, np.random.Generator],
+            on_frame: Callable[[int], None] | None) -> SceneRecording:
+    """All messages of the scene, as the recorder would have written them."""
+    renderer = Renderer(scene.world, scene.caster, scene.camera, scene.conditions,
+                        params.rig.T_base_optical(), rngs["camera"], params.jpeg_quality)
+    streams = scene.timing.streams
+    messages = [_tf_static(params, cfg, scene.timing.start_ns)]
+    messages += _images(renderer, scene.trajectory, scene.timing, cfg, on_frame)
+    messages += _camera_infos(scene.camera, streams["camera_info"], cfg)
+    messages += _scans(scene.caster, scene.world, scene.trajectory, streams["sonar"], params,
+                       cfg, rngs["sonar"])
+    messages += _poses(scene.published, streams["tf"], cfg, "tf")
+    if cfg.topics.pose_type != "tf":  # else the rig publishes its pose on /tf only
+        messages += _poses(scene.published, streams["pose"], cfg, "pose")
+    return SceneRecording.from_messages(spec.session, spec.name, messages, cfg.topics.pose_type)
 
 
 def _footprint_height(caster: MeshCaster) -> Callable[[np.ndarray], np.ndarray]:
@@ -207,41 +231,40 @@ def _poses(published: np.ndarray, stream: faults.StreamTiming, cfg: PipelineConf
     return out
 
 
-def _truth_arrays(world: WorldMesh, trajectory: Trajectory, timing: faults.SceneTiming,
-                  pose_stamps: np.ndarray, published: np.ndarray, params: SynthParams,
-                  camera: PinholeCamera) -> dict[str, np.ndarray]:
+def _truth_arrays(scene: _Scene, params: SynthParams) -> dict[str, np.ndarray]:
+    timing, world, rig = scene.timing, scene.world, params.rig
     grid = np.arange(timing.start_ns - faults.NS, timing.end_ns + faults.NS,
                      round(faults.NS / TRUTH_RATE_HZ), dtype=np.int64)
     sensor = [s.true_ns for s in timing.streams.values()]
     stamps = np.unique(np.concatenate([grid, *sensor]))
-    rig = params.rig
     return {
         "mesh/vertices": world.vertices, "mesh/triangles": world.triangles,
         "mesh/triangle_structure": world.triangle_structure, "mesh/materials": world.materials,
-        "trajectory/stamps_ns": stamps, "trajectory/T_world_base": trajectory.poses_at(stamps),
-        "published/stamps_ns": pose_stamps.astype(np.int64), "published/T_odom_base": published,
+        "trajectory/stamps_ns": stamps,
+        "trajectory/T_world_base": scene.trajectory.poses_at(stamps),
+        "published/stamps_ns": timing.streams["pose"].true_ns.astype(np.int64),
+        "published/T_odom_base": scene.published,
         "extrinsics/T_base_sonar": rig.T_base_sonar(),
         "extrinsics/T_base_camera_link": rig.T_base_camera_link(),
         "extrinsics/T_camera_link_optical": rig.T_camera_link_optical(),
-        "camera/K": camera.K, "camera/D": camera.D,
+        "camera/K": scene.camera.K, "camera/D": scene.camera.D,
         **timing_arrays(timing.streams),
     }
 
 
-def _truth_meta(spec: SceneSpec, params: SynthParams, layout: SceneLayout,
-                conditions: SessionConditions, errors: dvl.DvlErrors, timing: faults.SceneTiming,
-                world: WorldMesh) -> dict:
+def _truth_meta(spec: SceneSpec, params: SynthParams, scene: _Scene) -> dict:
     return {
         "session": spec.session, "scene": spec.name, "seed": params.seed,
-        "model_version": SIM_MODEL_VERSION, "scene_digest": params.scene_digest(spec.session, spec.index),
-        "trajectory_kind": spec.trajectory_kind, "focus": layout.focus,
-        "start_ns": timing.start_ns, "end_ns": timing.end_ns,
-        "structures": [{"id": 0, "kind": "seabed"}] + [s.to_dict() for s in layout.structures],
-        "conditions": conditions.to_dict(), "sonar_model": sonar.SonarModel().to_dict(),
+        "model_version": SIM_MODEL_VERSION,
+        "scene_digest": params.scene_digest(spec.session, spec.index),
+        "trajectory_kind": spec.trajectory_kind, "focus": scene.layout.focus,
+        "start_ns": scene.timing.start_ns, "end_ns": scene.timing.end_ns,
+        "structures": [{"id": 0, "kind": "seabed"}] + [s.to_dict() for s in scene.layout.structures],
+        "conditions": scene.conditions.to_dict(), "sonar_model": sonar.SonarModel().to_dict(),
         "sonar": {"beams_h": sonar.BEAMS_H, "beams_v": sonar.BEAMS_V,
                   "fov_h_deg": sonar.FOV_H_DEG, "fov_v_deg": sonar.FOV_V_DEG,
                   "range_min": sonar.RANGE_MIN, "pixel_scale": sonar.PIXEL_SCALE},
         "camera": {"width": params.width, "height": params.height, "hz": params.camera_hz},
-        "dvl_errors": errors.to_dict(), "faults": timing.summary(),
-        "frames": {"camera_link": CAMERA_LINK}, "triangles": int(world.triangles.shape[0]),
+        "dvl_errors": scene.dvl_errors.to_dict(), "faults": scene.timing.summary(),
+        "frames": {"camera_link": CAMERA_LINK}, "triangles": int(scene.world.triangles.shape[0]),
     }
