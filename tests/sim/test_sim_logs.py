@@ -95,8 +95,10 @@ def test_frame_ids_and_static_transforms(dataset: Dataset) -> None:
     assert {m.msg.header.frame_id for m in of(dataset, TOPICS.camera_info)} == {frames.camera}
     assert {m.msg.header.frame_id for m in of(dataset, TOPICS.sonar)} == {frames.sonar}
     odometry = of(dataset, TOPICS.pose)
-    assert {(m.msg.header.frame_id, m.msg.child_frame_id) for m in odometry} == {(frames.world, frames.base)}
-    tf = {(t.header.frame_id, t.child_frame_id) for m in of(dataset, TOPICS.tf) for t in m.msg.transforms}
+    pairs = {(m.msg.header.frame_id, m.msg.child_frame_id) for m in odometry}
+    assert pairs == {(frames.world, frames.base)}
+    tf = {(t.header.frame_id, t.child_frame_id)
+          for m in of(dataset, TOPICS.tf) for t in m.msg.transforms}
     assert tf == {(frames.world, frames.base)}
     (static,) = of(dataset, TOPICS.tf_static)
     edges = {(t.header.frame_id, t.child_frame_id): transform_matrix(t.transform)
@@ -151,8 +153,7 @@ def test_images_and_camera_info(dataset: Dataset) -> None:
         assert image.std() > 5  # not a blank frame
     for m in of(dataset, TOPICS.camera_info)[:5]:
         info = m.msg
-        k = getattr(info, "k", None) if hasattr(info, "k") else info.K
-        d = getattr(info, "d", None) if hasattr(info, "d") else info.D
+        k, d = (info.k, info.d) if hasattr(info, "k") else (info.K, info.D)  # ROS 2 / ROS 1
         assert (info.width, info.height) == (dataset.params.width, dataset.params.height)
         assert info.distortion_model == "plumb_bob"
         np.testing.assert_allclose(np.asarray(k).reshape(3, 3), truth.arrays["camera/K"])
@@ -189,7 +190,8 @@ def test_sonar_points_lie_on_the_true_geometry(dataset: Dataset) -> None:
         dirs = (points / r[:, None]) @ T[:3, :3].T
         rays = np.column_stack([np.broadcast_to(T[:3, 3], dirs.shape), dirs]).astype(np.float32)
         t_hit = scene.cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy()
-        tolerance = 5 * (model.range_noise + model.range_noise_relative * t_hit) + PIXEL_SCALE + 1e-3
+        sigma = model.range_noise + model.range_noise_relative * t_hit
+        tolerance = 5 * sigma + PIXEL_SCALE + 1e-3
         on_surface = np.abs(r - t_hit) <= tolerance
         assert on_surface.mean() > 0.98
         # What is off the surface are speckle outliers: echoes in front of it, never behind.

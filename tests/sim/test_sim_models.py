@@ -156,7 +156,8 @@ def test_beam_layout_matches_wlsonar_range_image_to_xyz() -> None:
     xyz = wlsonar.range_image_to_xyz(image)
     directions = sonar.beam_directions().reshape(-1, 3)
     for index in probe:
-        np.testing.assert_allclose(np.array(xyz[index]), directions[index] * 13107 * sonar.PIXEL_SCALE,
+        expected = directions[index] * 13107 * sonar.PIXEL_SCALE
+        np.testing.assert_allclose(np.array(xyz[index]), expected,
                                    atol=1e-9)
 
 
@@ -279,7 +280,8 @@ def test_dead_reckoning_starts_true_and_drifts_slowly() -> None:
     published = dvl.dead_reckoning(trajectory, stamps, errors, rng)
     true = trajectory.poses_at(stamps)
     error = np.linalg.norm(published[:, :2, 3] - true[:, :2, 3], axis=1)  # horizontal drift
-    travelled = np.concatenate([[0], np.cumsum(np.linalg.norm(np.diff(true[:, :3, 3], axis=0), axis=1))])
+    steps = np.linalg.norm(np.diff(true[:, :3, 3], axis=0), axis=1)
+    travelled = np.concatenate([[0], np.cumsum(steps)])
     assert error[0] < 1e-9
     assert np.abs(published[:, 2, 3] - true[:, 2, 3]).max() < 5 * errors.depth_noise
     assert (error <= 0.02 + 0.03 * travelled).all()

@@ -39,7 +39,8 @@ def wall_truth(kept: np.ndarray | None = None) -> SceneTruth:
     arrays = {
         "mesh/vertices": v, "mesh/triangles": np.array([[0, 1, 2], [0, 2, 3]], np.int32),
         "mesh/triangle_structure": np.array([1, 1], np.int32),
-        "trajectory/stamps_ns": stamps, "trajectory/T_world_base": np.tile(np.eye(4), (stamps.size, 1, 1)),
+        "trajectory/stamps_ns": stamps,
+        "trajectory/T_world_base": np.tile(np.eye(4), (stamps.size, 1, 1)),
         "extrinsics/T_base_sonar": rig.T_base_sonar(),
         "extrinsics/T_base_camera_link": rig.T_base_camera_link(),
         "extrinsics/T_camera_link_optical": rig.T_camera_link_optical(),
@@ -110,7 +111,8 @@ def test_truth_files_round_trip_byte_stably(tmp_path: Path) -> None:
 def test_true_pose_is_exact_at_sensor_stamps(mcap_dataset: Dataset) -> None:
     truth = mcap_dataset.truth
     stamps = truth.arrays["trajectory/stamps_ns"]
-    assert np.isin(truth.sonar_true_ns, stamps).all() and np.isin(truth.camera_stamps_ns, stamps).all()
+    assert np.isin(truth.sonar_true_ns, stamps).all()
+    assert np.isin(truth.camera_stamps_ns, stamps).all()
     poses = truth.T_world_base_at(truth.sonar_true_ns)
     index = np.searchsorted(stamps, truth.sonar_true_ns)
     np.testing.assert_array_equal(poses, truth.arrays["trajectory/T_world_base"][index])
@@ -134,7 +136,8 @@ def test_noisy_scans_agree_with_the_oracle(mcap_dataset: Dataset) -> None:
         points = beam_directions()[keep] * (t[keep] + rng.normal(0, 0.01, keep.sum()))[:, None]
         scans.append(SonarScan(int(t_ns), int(t_ns), "sonar_link", points.astype(np.float32)))
         transforms.append(T_ref_world @ T_world_sonar)
-    cloud = accumulate(scans, transforms, stamp, CFG.accumulate, frame_seed(4, "scene_000", 0, stamp))
+    seed = frame_seed(4, "scene_000", 0, stamp)
+    cloud = accumulate(scans, transforms, stamp, CFG.accumulate, seed)
     got = raycast_bev_indexed(cloud.points[:, :2], cloud.origins[:, :2], cloud.scan_index, CFG.grid)
     inter = (got.occupied & expected.occupied).sum()
     union = (got.occupied | expected.occupied).sum()

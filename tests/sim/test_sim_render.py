@@ -15,7 +15,7 @@ from uscenes_tools.sim.params import RigParams
 from uscenes_tools.sim.render import Renderer
 from uscenes_tools.sim.trajectory import plan_path
 from uscenes_tools.sim.water import conditions_for
-from uscenes_tools.sim.world import MATERIAL_COLUMNS, Seabed, WorldMesh, _materials, build_world
+from uscenes_tools.sim.world import MATERIAL_COLUMNS, Seabed, WorldMesh, build_world, material_table
 
 RIG = RigParams()
 CAMERA = PinholeCamera.from_rig(RIG, 160, 96)
@@ -26,7 +26,7 @@ def wall_world(distance: float, session: int = 2) -> WorldMesh:
     v = np.array([[distance, -40, -20], [distance, 40, -20], [distance, 40, 20],
                   [distance, -40, 20]], dtype=np.float32)
     spec = StructureSpec(1, "quay_wall", (distance, 0.0), np.pi / 2, (80.0, 1.0, 40.0))
-    materials = _materials((spec,), conditions_for(session), np.random.default_rng(0))
+    materials = material_table((spec,), conditions_for(session), np.random.default_rng(0))
     return WorldMesh(v, np.array([[0, 2, 1], [0, 3, 2]], np.int32), np.array([1, 1], np.int32),
                      np.tile(np.array([[-1.0, 0, 0]], np.float32), (4, 1)), materials, (spec,),
                      make_lattice(np.random.default_rng(1)))
@@ -93,7 +93,8 @@ def rocky_scene() -> tuple[np.ndarray, np.ndarray]:
     T_world_optical = pose @ RIG.T_base_optical()
     hits = MeshCaster(world.vertices, world.triangles).cast(
         T_world_optical[:3, 3], CAMERA.pixel_rays() @ T_world_optical[:3, :3].T)
-    structure = np.where(hits.triangle >= 0, world.triangle_structure[np.maximum(hits.triangle, 0)], -1)
+    ids = world.triangle_structure[np.maximum(hits.triangle, 0)]
+    structure = np.where(hits.triangle >= 0, ids, -1)
     return image, structure.reshape(CAMERA.height, CAMERA.width)
 
 

@@ -100,7 +100,8 @@ def test_rerun_skips_complete_scenes(tmp_path: Path) -> None:
     assert third.simulated == 1  # other parameters: the scene is made again
 
 
-def test_interrupted_run_leaves_no_manifest(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+def test_interrupted_run_leaves_no_manifest(tmp_path: Path,
+                                            monkeypatch: pytest.MonkeyPatch) -> None:
     params = SynthParams(sessions=(2, 3), **TINY)
     real_run_scene = synth_module.run_scene
 
@@ -130,7 +131,8 @@ def test_cli_writes_a_dataset(tmp_path: Path) -> None:
     assert "frames/s" in result.output
     (entry,) = read_manifest(tmp_path).scenes
     assert entry.file.endswith(".bag") and (tmp_path / entry.file).is_file()
-    clouds = [m.msg for m in read_rosbags(tmp_path / entry.file) if m.topic == "/sonar_node/point_cloud"]
+    clouds = [m.msg for m in read_rosbags(tmp_path / entry.file)
+              if m.topic == "/sonar_node/point_cloud"]
     cloud = clouds[0]
     assert (cloud.height, cloud.width, cloud.is_dense) == (64, 256, False)
     assert [f.name for f in cloud.fields] == ["x", "y", "z", "intensity"]

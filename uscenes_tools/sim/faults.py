@@ -86,14 +86,16 @@ def sonar_schedule(rng: np.random.Generator, start_ns: int, end_ns: int) -> np.n
     count = int((end_ns - start_ns) / NS * rate) + 2
     periods = NS / rate + rng.normal(0.0, SONAR_PERIOD_JITTER_MS * MS, count)
     periods = np.clip(periods, NS / 7.0, NS / 4.5)
-    times = start_ns + MS + rng.uniform(0.0, NS / rate) + np.concatenate([[0.0], np.cumsum(periods[:-1])])
+    offsets = np.concatenate([[0.0], np.cumsum(periods[:-1])])
+    times = start_ns + MS + rng.uniform(0.0, NS / rate) + offsets
     return _inside(np.round(times).astype(np.int64), start_ns, end_ns)
 
 
 def regular_schedule(rng: np.random.Generator, start_ns: int, end_ns: int, hz: float) -> np.ndarray:
     """A navigation filter's output: fixed rate, random phase."""
     period = NS / hz
-    times = start_ns + MS + rng.uniform(0.0, period) + period * np.arange(int((end_ns - start_ns) / period) + 1)
+    count = int((end_ns - start_ns) / period) + 1
+    times = start_ns + MS + rng.uniform(0.0, period) + period * np.arange(count)
     return _inside(np.round(times).astype(np.int64), start_ns, end_ns)
 
 
@@ -132,7 +134,8 @@ def scene_timing(rng: np.random.Generator, start_ns: int, seconds: float, camera
     pose = regular_schedule(rng, start_ns, end_ns, pose_hz)
     image = stream_timing(rng, camera, LATENCY_MS["image"], faults)
     # The driver publishes CameraInfo right after each image.
-    info_latency = image.latency_ns + np.round(rng.uniform(0.05, 0.5, camera.size) * MS).astype(np.int64)
+    after_image = np.round(rng.uniform(0.05, 0.5, camera.size) * MS).astype(np.int64)
+    info_latency = image.latency_ns + after_image
     streams = {
         "image": image,
         "camera_info": stream_timing(rng, camera, (), faults, latency_ns=info_latency),

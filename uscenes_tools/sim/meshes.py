@@ -70,7 +70,8 @@ def height_field(xs: np.ndarray, ys: np.ndarray, heights: np.ndarray) -> MeshPar
 
 
 def cylinder(center_xy: np.ndarray, z_bottom: float, z_top: float, radius_of: callable,
-             segments: int = 20, ring_step: float = 0.5, lean: np.ndarray | None = None) -> MeshPart:
+             segments: int = 20, ring_step: float = 0.5,
+             lean: np.ndarray | None = None) -> MeshPart:
     """A vertical (optionally leaning) cylinder with a closed top.
 
     ``radius_of(theta, z)`` -> radius arrays, so pilings can carry fouling bumps; ``lean`` (2,)
@@ -96,7 +97,8 @@ def cylinder(center_xy: np.ndarray, z_bottom: float, z_top: float, radius_of: ca
     top_ring = idx[-1]
     centre_index = side.shape[0]
     cap = np.stack([top_ring, np.roll(top_ring, -1), np.full(segments, centre_index)], 1)
-    return MeshPart(np.concatenate([side, top_center]), np.concatenate([tris, cap]).astype(np.int64))
+    triangles = np.concatenate([tris, cap]).astype(np.int64)
+    return MeshPart(np.concatenate([side, top_center]), triangles)
 
 
 def box_face(origin: np.ndarray, edge_u: np.ndarray, edge_v: np.ndarray, nu: int, nv: int,

@@ -57,7 +57,8 @@ class Oracle:
         return (self.truth.T_world_base_at(np.array([stamp_ns]))[0] @ T_base_sonar
                 @ flu_reference_rotation(T_base_sonar))
 
-    def window_scans(self, stamp_ns: int, cfg: PipelineConfig, recorded_only: bool = True) -> np.ndarray:
+    def window_scans(self, stamp_ns: int, cfg: PipelineConfig,
+                     recorded_only: bool = True) -> np.ndarray:
         """(S,) int64 true scan times used for the frame, nearest first."""
         stream = self.truth.stream("sonar")
         times = stream.true_ns[stream.kept] if recorded_only else stream.true_ns

@@ -259,7 +259,8 @@ def _truth_meta(spec: SceneSpec, params: SynthParams, scene: _Scene) -> dict:
         "scene_digest": params.scene_digest(spec.session, spec.index),
         "trajectory_kind": spec.trajectory_kind, "focus": scene.layout.focus,
         "start_ns": scene.timing.start_ns, "end_ns": scene.timing.end_ns,
-        "structures": [{"id": 0, "kind": "seabed"}] + [s.to_dict() for s in scene.layout.structures],
+        "structures": [{"id": 0, "kind": "seabed"}]
+                      + [s.to_dict() for s in scene.layout.structures],
         "conditions": scene.conditions.to_dict(), "sonar_model": sonar.SonarModel().to_dict(),
         "sonar": {"beams_h": sonar.BEAMS_H, "beams_v": sonar.BEAMS_V,
                   "fov_h_deg": sonar.FOV_H_DEG, "fov_v_deg": sonar.FOV_V_DEG,

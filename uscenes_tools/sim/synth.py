@@ -95,7 +95,8 @@ def prepare_out_dir(out: Path) -> None:
         with tempfile.NamedTemporaryFile(dir=out, prefix=".write-test-"):
             pass
     except OSError as exc:
-        raise LogWriteError(f"output directory {out} is not writable: {exc.strerror or exc}") from exc
+        why = exc.strerror or exc
+        raise LogWriteError(f"output directory {out} is not writable: {why}") from exc
 
 
 def complete_entry(out: Path, spec: SceneSpec, params: SynthParams) -> SceneEntry | None:

@@ -68,7 +68,8 @@ class SceneTruth:
 
     @property
     def T_base_optical(self) -> np.ndarray:
-        return self.arrays["extrinsics/T_base_camera_link"] @ self.arrays["extrinsics/T_camera_link_optical"]
+        a = self.arrays
+        return a["extrinsics/T_base_camera_link"] @ a["extrinsics/T_camera_link_optical"]
 
     # -- time ----------------------------------------------------------------------------
     def stream(self, name: str) -> StreamTiming:

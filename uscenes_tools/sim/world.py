@@ -24,13 +24,15 @@ MAX_SEABED_VERTICES = 250_000
 # Material patterns (column PATTERN of the material table), evaluated by ``render``.
 SEDIMENT, BLOCKS, FOULED, RUST, ROCK, REEF = range(6)
 # Columns of the (S, MATERIAL_COLUMNS) float32 material table.
-PATTERN, COLOUR_A, COLOUR_B, COLOUR_C, SCALE, CONTRAST, AXIS, REFLECTIVITY = 0, 1, 4, 7, 10, 11, 12, 14
+PATTERN, COLOUR_A, COLOUR_B, COLOUR_C = 0, 1, 4, 7
+SCALE, CONTRAST, AXIS, REFLECTIVITY = 10, 11, 12, 14
 MATERIAL_COLUMNS = 16
 RIPPLE_WAVELENGTH = 0.55  # m, sand ripples drawn by the sediment texture
 
 _LOOKS: dict[str, tuple[int, tuple, tuple, tuple, float, float, float]] = {
     # kind: pattern, colour A (base), B (patches), C (detail), scale m, contrast, reflectivity
-    "quay_wall": (BLOCKS, (0.58, 0.57, 0.53), (0.30, 0.36, 0.24), (0.12, 0.12, 0.11), 0.6, 0.8, 0.95),
+    "quay_wall": (BLOCKS, (0.58, 0.57, 0.53), (0.30, 0.36, 0.24), (0.12, 0.12, 0.11), 0.6, 0.8,
+                  0.95),
     "piling": (FOULED, (0.46, 0.40, 0.32), (0.22, 0.42, 0.18), (0.88, 0.84, 0.74), 0.3, 0.9, 0.9),
     "hull": (RUST, (0.20, 0.25, 0.28), (0.58, 0.30, 0.12), (0.34, 0.42, 0.26), 0.8, 0.9, 1.2),
     "rock": (ROCK, (0.44, 0.41, 0.37), (0.20, 0.20, 0.21), (0.78, 0.56, 0.56), 0.4, 0.9, 1.0),
@@ -120,7 +122,7 @@ def build_world(layout: SceneLayout, seabed: Seabed, conditions: SessionConditio
         ids.append(np.full(part.triangles.shape[0], spec.id, dtype=np.int32))
     normals = [p.normals for p in parts]
     merged = meshes.merge(parts)
-    materials = _materials(layout.structures, conditions, rng)
+    materials = material_table(layout.structures, conditions, rng)
     return WorldMesh(merged.vertices.astype(np.float32), merged.triangles.astype(np.int32),
                      np.concatenate(ids), np.concatenate(normals).astype(np.float32),
                      materials, layout.structures, seabed.lattice)
@@ -211,7 +213,7 @@ def _hull(spec: StructureSpec, ground: float, seabed: Seabed) -> meshes.MeshPart
     return meshes.transformed(meshes.merge([shell, house]), R, t)
 
 
-def _materials(structures: tuple[StructureSpec, ...], conditions: SessionConditions,
+def material_table(structures: tuple[StructureSpec, ...], conditions: SessionConditions,
                rng: np.random.Generator) -> np.ndarray:
     """(1 + max id, MATERIAL_COLUMNS) float32; row 0 is the sediment of the session."""
     table = np.zeros((1 + max((s.id for s in structures), default=0), MATERIAL_COLUMNS),
