@@ -146,6 +146,7 @@ def test_cli_writes_a_dataset(tmp_path: Path) -> None:
     (["--sessions", "2,x"], "expected a number"),
     (["--seconds", "-1"], "must be > 0"),
     (["--seconds", "0"], "must be > 0"),
+    (["--seconds", "0.1"], "too short"),
     (["--format", "zip"], "'zip' is not one of"),
     (["--camera-hz", "30"], "not in the range 10.0<=x<=15.0"),
     (["--pipeline", "nonesuch"], "unknown pipeline 'nonesuch'"),

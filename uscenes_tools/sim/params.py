@@ -20,6 +20,7 @@ from ..geometry import make_transform, rpy_to_quat
 from ..sessions import ALL_SESSIONS
 
 LOG_FORMATS = ("mcap", "db3", "bag")
+MIN_SECONDS = 0.5
 SIM_MODEL_VERSION = 1  # bump when a change of the models changes the output bytes
 
 # Standard rotation camera_link (x forward, y left, z up) -> camera_optical_frame
@@ -85,7 +86,10 @@ class SynthParams:
     def __post_init__(self) -> None:
         _check_sessions(self.sessions)
         _check_range("scenes_per_session", self.scenes_per_session, 1, 1000)
-        _check_range("seconds", self.seconds, 1e-3, 3600.0, "must be > 0 (and at most 3600)")
+        if isinstance(self.seconds, int | float) and 0 < self.seconds < MIN_SECONDS:
+            raise ConfigError(f"seconds: {self.seconds!r} is too short; a scene needs at least "
+                              f"{MIN_SECONDS} s to hold a few sonar scans")
+        _check_range("seconds", self.seconds, MIN_SECONDS, 3600.0, "must be > 0 (and at most 3600)")
         if self.fmt not in LOG_FORMATS:
             raise ConfigError(f"format: {self.fmt!r} is not one of {', '.join(LOG_FORMATS)}")
         _check_range("seed", self.seed, 0, 2**63 - 1)

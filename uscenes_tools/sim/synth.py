@@ -279,11 +279,14 @@ def synth_command(out: Path, sessions: tuple[int, ...], scenes_per_session: int,
     except ConfigError as exc:
         raise click.BadParameter(str(exc), param_hint="'--pipeline'") from None
     _check_out(out)
-    params = SynthParams(sessions=sessions, scenes_per_session=scenes_per_session,
-                         seconds=seconds, fmt=fmt, seed=seed, width=width, height=height,
-                         camera_hz=camera_hz, organized=organized, intensity=intensity,
-                         faults=not no_faults, sonar_clock_offset_s=sonar_clock_offset,
-                         pipeline=pipeline)
+    try:
+        params = SynthParams(sessions=sessions, scenes_per_session=scenes_per_session,
+                             seconds=seconds, fmt=fmt, seed=seed, width=width, height=height,
+                             camera_hz=camera_hz, organized=organized, intensity=intensity,
+                             faults=not no_faults, sonar_clock_offset_s=sonar_clock_offset,
+                             pipeline=pipeline)
+    except ConfigError as exc:
+        raise click.UsageError(str(exc)) from None
     report = synthesize_report(out, params, progress=not no_progress, workers=workers)
     m = report.manifest
     click.echo(f"synth: {len(m.scenes)} scenes in {len(m.sessions)} sessions -> "
