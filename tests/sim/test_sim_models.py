@@ -134,6 +134,15 @@ def test_trajectory_speed_smoothness_and_altitude(scene_world: tuple) -> None:
     assert (poses[:, 2, 3] - ground).min() > 1.0  # never scraping the seabed or a rock
 
 
+@pytest.mark.parametrize("kind", TRAJECTORY_KINDS)
+@pytest.mark.parametrize("seconds", [0.5, 2.0, 45.0])
+def test_plans_of_any_length(kind: str, seconds: float) -> None:
+    plan = plan_path(kind, np.random.default_rng(1), seconds)
+    assert np.isfinite(plan.xy).all() and np.isfinite(plan.yaw).all()
+    np.testing.assert_allclose(plan.xy[np.searchsorted(plan.times_s, 0.0)], 0.0, atol=1e-9)
+    assert plan.times_s[0] < 0 and plan.times_s[-1] > seconds
+
+
 def test_trajectory_poses_are_rigid() -> None:
     t = np.linspace(-2, 12, 300)
     trajectory = Trajectory(0, t, np.column_stack([0.3 * t, np.sin(t), 0 * t + 2]),

@@ -117,7 +117,7 @@ def _transect(rng: np.random.Generator, t: np.ndarray, seconds: float) -> PathPl
     xy = _integrate(t, _speed(rng, t), course)
     yaw = course + _wiggle(rng, t, np.deg2rad(3.0))
     side = rng.choice([-1.0, 1.0])
-    mid = xy[np.searchsorted(t, seconds / 2)]
+    mid = xy[min(np.searchsorted(t, seconds / 2), t.size - 1)]
     lateral = side * rng.uniform(3.5, 6.0)
     normal = np.array([-np.sin(psi0), np.cos(psi0)])
     return PathPlan("transect", t, xy, yaw, mid + lateral * normal, psi0, (0.0, 0.0))
@@ -153,7 +153,7 @@ def _orbit_angle(t: np.ndarray, speed: np.ndarray, a: float, b: float, direction
 def _approach(rng: np.random.Generator, t: np.ndarray, seconds: float) -> PathPlan:
     """Fly at a wall or hull, slow down 2.5-3.5 m short of it, turn 100-160 deg, leave."""
     psi0 = rng.uniform(-np.pi, np.pi)
-    t_stop = max(3.0, rng.uniform(0.35, 0.5) * seconds)
+    t_stop = max(min(3.0, seconds), rng.uniform(0.35, 0.5) * seconds)  # 3 s of approach
     turn_s = rng.uniform(6.0, 10.0)
     cruise = _speed(rng, t)
     slow = 1 - _smooth_pulse(t, t_stop - 3.0, t_stop, t_stop + turn_s, t_stop + turn_s + 3.0)
@@ -162,7 +162,7 @@ def _approach(rng: np.random.Generator, t: np.ndarray, seconds: float) -> PathPl
     course = psi0 + turn * _smoothstep((t - t_stop) / turn_s)
     xy = _integrate(t, speed, course)
     yaw = course + _wiggle(rng, t, np.deg2rad(3.0))
-    here = xy[np.searchsorted(t, t_stop)]
+    here = xy[min(np.searchsorted(t, t_stop), t.size - 1)]
     heading = np.array([np.cos(psi0), np.sin(psi0)])
     standoff = rng.uniform(2.5, 3.5)
     return PathPlan("approach", t, xy, yaw, here + standoff * heading, psi0 + np.pi / 2,
