@@ -40,6 +40,7 @@ class ModelConfig:
     variant: str = "aquabev"
     encoder: str = "convnext_base"
     pretrained: str = "none"
+    input_norm: str = "dataset"  # "dataset" (the backbone's mean/std) or "per_image" (grey world)
     feature_levels: tuple[int, ...] = (-2, -1)
     embed_dim: int = 192
     num_heads: int = 6
@@ -111,6 +112,7 @@ class TrainConfig:
     grad_clip: float = 1.0  # 0 disables
     amp: bool = True  # bfloat16 autocast, used on CUDA only
     seed: int = 0
+    init_from_prior: bool = False  # start the per-cell output bias at the training-set frequency
     eval_batch_size: int = 32
     max_steps_per_epoch: int = 0  # 0: the whole training set every epoch
     val_max_frames: int = 0  # 0: the whole validation set (evenly strided subset otherwise)

@@ -127,6 +127,8 @@ def evaluate(checkpoint: Path, shards: Path, sessions: Sequence[int] | None, out
     """Evaluate a checkpoint on ``sessions`` (default: the config's test sessions); write
     ``out/metrics.json``, ``frames.parquet``, ``table.md``, ``table.tex``, ``qualitative.png``."""
     dev = pick_device(device)
+    if dev.type == "cpu":
+        torch.set_flush_denormal(True)  # see aquabev.train.train
     model, cfg, payload = load_model(checkpoint, dev)
     sessions = tuple(sessions or cfg.data.test_sessions)
     dataset = ShardDataset(shards, sessions, cfg.data.image_size)

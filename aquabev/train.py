@@ -36,7 +36,14 @@ from uscenes_tools.errors import ConfigError
 
 from .checkpoint import read_checkpoint, save_checkpoint
 from .config import ExperimentConfig
-from .data import BlockShuffleSampler, ShardDataset, mixup, strided_subset, to_train_batch
+from .data import (
+    BlockShuffleSampler,
+    ShardDataset,
+    TrainBatch,
+    mixup,
+    strided_subset,
+    to_train_batch,
+)
 from .evaluate import autocast_for, evaluate_model, json_safe, pick_device
 from .model.aquabev import BevModel, PriorCounts, PriorModel, build_model
 
@@ -125,6 +132,10 @@ def train(cfg: ExperimentConfig, shards: Path, run: Path, device: str | None = N
           resume: bool = False, progress: bool = True) -> Path:
     """Train ``cfg`` on ``shards`` into ``run``; returns the path of ``best.pt``."""
     info, dev = setup_distributed(device)
+    if dev.type == "cpu":
+        # Randomly initialised residual stages produce denormal floats, which x86 CPUs compute
+        # at a small fraction of normal speed (a 5x slower backbone was measured).
+        torch.set_flush_denormal(True)
     try:
         return _train(cfg, Path(shards), Path(run), info, dev, resume, progress)
     finally:
@@ -151,6 +162,8 @@ def _train(cfg: ExperimentConfig, shards: Path, run: Path, info: DistInfo, dev: 
         (run / "config.json").write_text(json.dumps(cfg.to_dict(), indent=2) + "\n")
     if not model.trainable:
         return _fit_prior(model, cfg, train_set, val_set, run, dev, info)
+    if cfg.train.init_from_prior and not (resume and (run / "last.pt").exists()):
+        model.init_from_prior(torch.from_numpy(prior_counts(train_set).frequency()).to(dev))
     return _optimise(model, cfg, train_set, val_set, run, dev, info, resume, progress)
 
 
@@ -220,23 +233,12 @@ def _optimise(model: BevModel, cfg: ExperimentConfig, train_set: ShardDataset, v
         bar = tqdm(loader, desc=f"epoch {epoch + 1}/{tc.epochs}", disable=not (progress and info.is_main),
                    leave=False, dynamic_ncols=True)
         for raw in bar:
-            batch = to_train_batch(raw, dev)
-            if cfg.data.mixup_prob > 0 and mix_rng.random() < cfg.data.mixup_prob:
-                lam = float(mix_rng.beta(cfg.data.mixup_alpha, cfg.data.mixup_alpha))
-                batch = mixup(batch, lam, torch.from_numpy(mix_rng.permutation(len(batch.images))).to(dev))
-            with autocast_for(dev, tc.amp):
-                output = net(batch.images)
-            parts = model.loss(output, batch.target, batch.weight)
-            optimizer.zero_grad(set_to_none=True)
-            parts["loss"].backward()
-            if tc.grad_clip > 0:
-                torch.nn.utils.clip_grad_norm_(model.parameters(), tc.grad_clip)
-            optimizer.step()
-            scheduler.step()
+            batch = _maybe_mixup(to_train_batch(raw, dev), cfg, mix_rng)
+            parts = _train_step(net, model, batch, optimizer, scheduler, cfg)
             step += 1
             for key, value in parts.items():
-                sums[key] = sums.get(key, 0.0) + float(value.detach())
-            bar.set_postfix(loss=f"{float(parts['loss']):.4f}", lr=f"{scheduler.get_last_lr()[0]:.2e}")
+                sums[key] = sums.get(key, 0.0) + value
+            bar.set_postfix(loss=f"{parts['loss']:.4f}", lr=f"{scheduler.get_last_lr()[0]:.2e}")
         seconds = time.perf_counter() - t0
         if info.is_main:
             row = {"epoch": epoch + 1, "step": step, "lr": scheduler.get_last_lr()[0],
@@ -249,6 +251,30 @@ def _optimise(model: BevModel, cfg: ExperimentConfig, train_set: ShardDataset, v
     if metrics_log is not None:
         metrics_log.close()
     return run / "best.pt"
+
+
+def _maybe_mixup(batch: TrainBatch, cfg: ExperimentConfig, rng: np.random.Generator) -> TrainBatch:
+    """MixUp with probability ``mixup_prob``: one Beta(alpha, alpha) weight, a random partner."""
+    if cfg.data.mixup_prob <= 0 or rng.random() >= cfg.data.mixup_prob:
+        return batch
+    lam = float(rng.beta(cfg.data.mixup_alpha, cfg.data.mixup_alpha))
+    partner = torch.from_numpy(rng.permutation(len(batch.images))).to(batch.images.device)
+    return mixup(batch, lam, partner)
+
+
+def _train_step(net: torch.nn.Module, model: BevModel, batch: TrainBatch, optimizer: torch.optim.Optimizer,
+                scheduler: torch.optim.lr_scheduler.LRScheduler, cfg: ExperimentConfig) -> dict[str, float]:
+    """Forward (autocast on CUDA), loss, backward, clip, step; the loss parts as floats."""
+    with autocast_for(batch.images.device, cfg.train.amp):
+        output = net(batch.images)
+    parts = model.loss(output, batch.target, batch.weight)
+    optimizer.zero_grad(set_to_none=True)
+    parts["loss"].backward()
+    if cfg.train.grad_clip > 0:
+        torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.train.grad_clip)
+    optimizer.step()
+    scheduler.step()
+    return {key: float(value.detach()) for key, value in parts.items()}
 
 
 def _end_of_epoch(model: BevModel, cfg: ExperimentConfig, val_set: ShardDataset, run: Path, dev: torch.device,

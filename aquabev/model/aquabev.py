@@ -33,8 +33,14 @@ from ..config import ModelConfig
 from ..losses import masked_bce, survival_loss
 from .decoders import OccupancyHead, RangeDecoder, SpatialDecoder
 from .encoder import ImageEncoder
-from .polar import QueryField, cartesian_positions, polar_bin_centres, polar_positions
-from .warp import PolarToCartesian, sector_mask
+from .polar import (
+    QueryField,
+    cartesian_positions,
+    polar_bin_centres,
+    polar_positions,
+    polar_query_init,
+)
+from .warp import PolarToCartesian, cartesian_to_polar, sector_mask
 
 
 @dataclass
@@ -59,6 +65,10 @@ class BevModel(nn.Module):
         occ = masked_bce(output.logits, target, weight * self.valid)
         return {"loss": occ, "occ": occ.detach()}
 
+    def init_from_prior(self, frequency: torch.Tensor) -> None:
+        """Start the per-cell output bias at the training set's occupancy frequency ``(X, Y)``
+        (``train.init_from_prior``); variants without one ignore it."""
+
 
 class PolarBEVModel(BevModel):
     """Encoder -> polar query field (A x R) -> decoder -> head -> polar logits -> warp."""
@@ -66,13 +76,18 @@ class PolarBEVModel(BevModel):
     def __init__(self, cfg: ModelConfig, grid: GridConfig, polar: PolarConfig,
                  image_size: tuple[int, int], decoder: nn.Module, survival_weight: float = 0.0) -> None:
         super().__init__(grid, polar)
-        self.encoder = ImageEncoder(cfg.timm_name, cfg.embed_dim, cfg.feature_levels, image_size, cfg.pretrained)
+        self.encoder = ImageEncoder(cfg.timm_name, cfg.embed_dim, cfg.feature_levels, image_size, cfg.pretrained,
+                                    cfg.input_norm)
         self.field = QueryField(polar.num_azimuth, polar.num_range, polar_positions(polar, cfg.embed_dim),
-                                cfg.num_heads, cfg.num_cross_layers, cfg.mlp_ratio)
+                                cfg.num_heads, cfg.num_cross_layers, cfg.mlp_ratio,
+                                query_init=polar_query_init(polar, cfg.embed_dim))
         self.decoder = decoder
-        self.head = OccupancyHead(cfg.embed_dim)
+        self.head = OccupancyHead(cfg.embed_dim, (polar.num_azimuth, polar.num_range))
         self.warp = PolarToCartesian(grid, polar)
         self.survival_weight = survival_weight
+
+    def init_from_prior(self, frequency: torch.Tensor) -> None:
+        self.head.set_cell_prior(cartesian_to_polar(frequency, self.grid_spec, self.polar_spec))
 
     def forward(self, images: torch.Tensor) -> BevOutput:
         polar_logits = self.head(self.decoder(self.field(self.encoder(images))))
@@ -93,11 +108,17 @@ class CartesianBEVModel(BevModel):
     def __init__(self, cfg: ModelConfig, grid: GridConfig, polar: PolarConfig, image_size: tuple[int, int]) -> None:
         super().__init__(grid, polar)
         rows, cols, position = cartesian_positions(grid, cfg.cartesian_stride, cfg.embed_dim)
-        self.encoder = ImageEncoder(cfg.timm_name, cfg.embed_dim, cfg.feature_levels, image_size, cfg.pretrained)
+        self.encoder = ImageEncoder(cfg.timm_name, cfg.embed_dim, cfg.feature_levels, image_size, cfg.pretrained,
+                                    cfg.input_norm)
         self.field = QueryField(rows, cols, position, cfg.num_heads, cfg.num_cross_layers, cfg.mlp_ratio)
         self.decoder = SpatialDecoder(cfg.embed_dim, cfg.dilations, cfg.decoder_kernel)
-        self.head = OccupancyHead(cfg.embed_dim)
+        self.head = OccupancyHead(cfg.embed_dim, (rows, cols))
         self.stride = cfg.cartesian_stride
+
+    def init_from_prior(self, frequency: torch.Tensor) -> None:
+        s = self.stride
+        coarse = F.avg_pool2d(frequency.float()[None, None], s, s, ceil_mode=True, count_include_pad=False)
+        self.head.set_cell_prior(coarse[0, 0])
 
     def forward(self, images: torch.Tensor) -> BevOutput:
         coarse = self.head(self.decoder(self.field(self.encoder(images))))
@@ -123,7 +144,7 @@ class PriorModel(BevModel):
         self.register_buffer("threshold", torch.tensor(0.5))
 
     def fit(self, counts: PriorCounts, threshold: float, choose_threshold: bool) -> None:
-        freq = counts.occupied / np.maximum(counts.observed, 1)
+        freq = counts.frequency()
         if choose_threshold:
             threshold = best_prior_threshold(freq, counts.visible_occupied, counts.visible)
         self.frequency.copy_(torch.from_numpy(freq).float())
@@ -145,6 +166,10 @@ class PriorCounts:
     observed: np.ndarray  # frames with the cell observed (occupied or free)
     visible_occupied: np.ndarray  # frames with the cell occupied and camera-visible
     visible: np.ndarray  # frames with the cell camera-visible
+
+    def frequency(self) -> np.ndarray:
+        """``(X, Y)`` float64 occupied / observed per cell (0 where never observed)."""
+        return self.occupied / np.maximum(self.observed, 1)
 
 
 def best_prior_threshold(freq: np.ndarray, visible_occupied: np.ndarray, visible: np.ndarray) -> float:

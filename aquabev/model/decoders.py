@@ -164,18 +164,27 @@ class SpatialDecoder(nn.Module):
 
 
 class OccupancyHead(nn.Module):
-    """Per-cell prediction head ``(B, C, H, W) -> (B, H, W)`` logits (1x1 convolutions only).
+    """Per-cell prediction head ``(B, C, H, W) -> (B, H, W)`` logits: 1x1 convolutions plus a
+    learned bias per output cell ``(H, W)``.
 
-    The last bias starts at ``initial_logit`` (occupancy is rare; starting at p = 0.5 wastes the
-    first epoch unlearning it).
+    The shared bias starts at ``initial_logit`` (occupancy is rare; starting at p = 0.5 wastes
+    the first epoch unlearning it) and the per-cell bias at 0, unless ``set_cell_prior`` starts
+    it at the training set's per-cell occupancy (``train.init_from_prior``).
     """
 
-    def __init__(self, dim: int, initial_logit: float = -2.0) -> None:
+    def __init__(self, dim: int, shape: tuple[int, int], initial_logit: float = -2.0) -> None:
         super().__init__()
         self.norm = ChannelNorm(dim)
         self.hidden = nn.Conv2d(dim, dim // 2, 1)
         self.logit = nn.Conv2d(dim // 2, 1, 1)
+        self.cell_bias = nn.Parameter(torch.zeros(shape))
         nn.init.constant_(self.logit.bias, initial_logit)
 
     def forward(self, h: torch.Tensor) -> torch.Tensor:
-        return self.logit(F.gelu(self.hidden(self.norm(h)))).squeeze(1)
+        return self.logit(F.gelu(self.hidden(self.norm(h)))).squeeze(1) + self.cell_bias
+
+    @torch.no_grad()
+    def set_cell_prior(self, frequency: torch.Tensor, eps: float = 0.02) -> None:
+        """Start at ``logit(frequency)`` per cell, ``frequency`` ``(H, W)`` in [0, 1]."""
+        self.logit.bias.zero_()
+        self.cell_bias.copy_(torch.logit(frequency.float().clamp(eps, 1 - eps)))

@@ -20,10 +20,17 @@ from .posenc import sincos_2d
 
 log = logging.getLogger(__name__)
 
+INPUT_NORMS = ("dataset", "per_image")
 
-def create_backbone(timm_name: str, pretrained: str, image_size: tuple[int, int]) -> nn.Module:
-    """A timm feature-pyramid model (``features_only``) with the requested weights."""
-    kwargs: dict = {"features_only": True}
+
+def create_backbone(timm_name: str, pretrained: str, image_size: tuple[int, int],
+                    levels: tuple[int, ...] = (-1,)) -> nn.Module:
+    """A timm feature-pyramid model returning pyramid ``levels`` with the requested weights.
+
+    timm prunes the stages after the deepest requested level, so no parameter goes unused
+    (DDP requires that).
+    """
+    kwargs: dict = {"features_only": True, "out_indices": tuple(sorted(set(levels), key=levels.index))}
     if "vit" in timm_name or "dinov2" in timm_name:
         # ViTs have a fixed token grid unless told otherwise; pad to the patch size.
         kwargs.update(img_size=image_size, dynamic_img_size=True, dynamic_img_pad=True)
@@ -50,6 +57,9 @@ def _create(timm_name: str, pretrained: bool, kwargs: dict) -> nn.Module:
         if "Unknown model" in str(exc):
             raise ConfigError(f"model.encoder: timm has no model {timm_name!r}") from exc
         raise
+    except IndexError as exc:
+        raise ConfigError(f"model.feature_levels {kwargs['out_indices']}: {timm_name} has no such "
+                          "pyramid level") from exc
 
 
 class ImageEncoder(nn.Module):
@@ -62,13 +72,15 @@ class ImageEncoder(nn.Module):
     """
 
     def __init__(self, timm_name: str, embed_dim: int, feature_levels: tuple[int, ...],
-                 image_size: tuple[int, int], pretrained: str = "none") -> None:
+                 image_size: tuple[int, int], pretrained: str = "none", input_norm: str = "dataset") -> None:
         super().__init__()
-        self.backbone = create_backbone(timm_name, pretrained, image_size)
+        if input_norm not in INPUT_NORMS:
+            raise ConfigError(f"model.input_norm: {input_norm!r}, expected one of {', '.join(INPUT_NORMS)}")
+        self.input_norm = input_norm
+        self.backbone = create_backbone(timm_name, pretrained, image_size, feature_levels)
         channels = self.backbone.feature_info.channels()
-        self.levels = _resolve_levels(feature_levels, len(channels), timm_name)
-        self.proj = nn.ModuleList(nn.Conv2d(channels[i], embed_dim, 1) for i in self.levels)
-        self.level_embed = nn.Parameter(torch.zeros(len(self.levels), embed_dim))
+        self.proj = nn.ModuleList(nn.Conv2d(c, embed_dim, 1) for c in channels)
+        self.level_embed = nn.Parameter(torch.zeros(len(channels), embed_dim))
         self.norm = nn.LayerNorm(embed_dim)
         self.embed_dim = embed_dim
         cfg = getattr(self.backbone, "pretrained_cfg", None) or {}
@@ -78,10 +90,24 @@ class ImageEncoder(nn.Module):
         self.register_buffer("pixel_std", std.view(1, 3, 1, 1), persistent=False)
 
     def forward(self, images: torch.Tensor) -> torch.Tensor:
-        x = (images.float() - self.pixel_mean) / self.pixel_std
-        features = self.backbone(x)
-        tokens = [self._tokens(k, features[i]) for k, i in enumerate(self.levels)]
+        features = self.backbone(self.normalise(images))
+        tokens = [self._tokens(k, feature) for k, feature in enumerate(features)]
         return self.norm(torch.cat(tokens, dim=1))
+
+    def normalise(self, images: torch.Tensor) -> torch.Tensor:
+        """``(B, 3, H, W)`` in [0, 255] -> the backbone's input.
+
+        "dataset": the backbone's (ImageNet) mean and std. "per_image": every image's own
+        per-channel mean and std (grey-world colour constancy): removes the colour cast and
+        brightness of the water, which differ from dive to dive and are the first shortcut a
+        model trained from scratch takes.
+        """
+        x = images.float()
+        if self.input_norm == "per_image":
+            mean = x.mean(dim=(2, 3), keepdim=True)
+            std = x.std(dim=(2, 3), keepdim=True).clamp(min=1.0)
+            return (x - mean) / std
+        return (x - self.pixel_mean) / self.pixel_std
 
     def _tokens(self, k: int, feature: torch.Tensor) -> torch.Tensor:
         """One level ``(B, c, h, w)`` -> ``(B, h * w, C)`` with position and level embedding."""
@@ -92,14 +118,3 @@ class ImageEncoder(nn.Module):
         pos = sincos_2d(rows, cols, self.embed_dim, scale=1.0 / torch.pi).to(f.dtype)
         return f.flatten(2).transpose(1, 2) + pos + self.level_embed[k].to(f.dtype)
 
-
-def _resolve_levels(levels: tuple[int, ...], available: int, timm_name: str) -> list[int]:
-    resolved = []
-    for level in levels:
-        index = level + available if level < 0 else level
-        if not 0 <= index < available:
-            raise ConfigError(
-                f"model.feature_levels: level {level} does not exist; {timm_name} has {available} levels"
-            )
-        resolved.append(index)
-    return sorted(set(resolved))

@@ -53,15 +53,17 @@ class QueryField(nn.Module):
     """Learned queries on a ``(rows, cols)`` grid -> refined field ``(B, C, rows, cols)``.
 
     ``position`` ``(rows * cols, C)`` is the fixed encoding of each cell's metric position
-    (row-major), added to the learned query once before the first layer.
+    (row-major), added to the learned query once before the first layer. ``query_init``
+    ``(rows * cols, C)``, if given, is where the learned queries start (plus small noise).
     """
 
     def __init__(self, rows: int, cols: int, position: torch.Tensor, num_heads: int,
-                 num_layers: int, mlp_ratio: float) -> None:
+                 num_layers: int, mlp_ratio: float, query_init: torch.Tensor | None = None) -> None:
         super().__init__()
         dim = position.shape[1]
         self.rows, self.cols = rows, cols
-        self.query = nn.Parameter(torch.randn(rows * cols, dim) * 0.02)
+        start = torch.randn(rows * cols, dim) * 0.02
+        self.query = nn.Parameter(start if query_init is None else start + query_init.float())
         self.register_buffer("position", position.float(), persistent=False)
         self.layers = nn.ModuleList(CrossAttentionLayer(dim, num_heads, mlp_ratio) for _ in range(num_layers))
         self.norm = nn.LayerNorm(dim)
@@ -88,11 +90,29 @@ def polar_bin_centres(polar: PolarConfig) -> tuple[torch.Tensor, torch.Tensor]:
 def polar_positions(polar: PolarConfig, dim: int) -> torch.Tensor:
     """Range positional encoding of every polar cell ``(A * R, C)``, azimuth-major.
 
-    Only range is encoded: azimuth identity lives in the learned per-cell query.
+    The encoding of the bin's range in metres fills the second half of the channels; the first
+    half is left to the learned query (``polar_query_init``).
     """
     _, ranges = polar_bin_centres(polar)
-    enc = sincos(ranges, dim, scale=polar.range_max / math.pi)
+    enc = torch.zeros(polar.num_range, dim)
+    enc[:, dim // 2:] = sincos(ranges, dim - dim // 2, scale=polar.range_max / math.pi)
     return enc.unsqueeze(0).expand(polar.num_azimuth, -1, -1).reshape(-1, dim)
+
+
+def polar_query_init(polar: PolarConfig, dim: int) -> torch.Tensor:
+    """Starting point of the learned per-cell queries ``(A * R, C)``: the encoding of the bin's
+    azimuth in the first half of the channels.
+
+    The queries are free to learn anything; starting them at their azimuth lets a short
+    training tell left from right at once instead of first having to break the symmetry of
+    small random queries (measured on the CPU proof: without it the tiny model predicts rings
+    of constant range).
+    """
+    azimuth, _ = polar_bin_centres(polar)
+    half = math.radians(polar.azimuth_max_deg)
+    enc = torch.zeros(polar.num_azimuth, dim)
+    enc[:, : dim // 2] = sincos(azimuth, dim // 2, scale=2 * half / math.pi)
+    return enc.unsqueeze(1).expand(-1, polar.num_range, -1).reshape(-1, dim)
 
 
 def cartesian_positions(grid: GridConfig, stride: int, dim: int) -> tuple[int, int, torch.Tensor]:

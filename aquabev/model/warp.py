@@ -70,3 +70,19 @@ class PolarToCartesian(nn.Module):
         out = F.grid_sample(polar_logits.unsqueeze(1), grid, mode="bilinear",
                             padding_mode="border", align_corners=False)
         return out.squeeze(1)
+
+
+def cartesian_to_polar(values: torch.Tensor, grid: GridConfig, polar: PolarConfig) -> torch.Tensor:
+    """``(X, Y)`` Cartesian map -> ``(A, R)`` values at the polar bin centres (bilinear), the
+    inverse direction of ``PolarToCartesian`` (used to start polar biases at a Cartesian prior)."""
+    from .polar import polar_bin_centres
+
+    azimuth, ranges = polar_bin_centres(polar)
+    theta, r = torch.meshgrid(azimuth.double(), ranges.double(), indexing="ij")
+    x, y = r * torch.cos(theta), r * torch.sin(theta)
+    u = 2.0 * (y - grid.y_min) / (grid.y_max - grid.y_min) - 1.0  # width axis = j = y
+    v = 2.0 * (x - grid.x_min) / (grid.x_max - grid.x_min) - 1.0  # height axis = i = x
+    sample_at = torch.stack([u, v], dim=-1).float().unsqueeze(0)
+    out = F.grid_sample(values.float()[None, None], sample_at, mode="bilinear",
+                        padding_mode="border", align_corners=False)
+    return out[0, 0]

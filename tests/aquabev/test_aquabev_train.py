@@ -82,7 +82,10 @@ def test_cli_train_resume_eval_predict(shard_root: Path, tmp_path: Path) -> None
 
 def test_cli_prior_is_evaluated_like_a_model(shard_root: Path, tmp_path: Path) -> None:
     run = tmp_path / "prior"
-    main(["train", "--shards", str(shard_root), "--config", "prior", "--out", str(run), *TINY])
+    # The synthetic obstacles are occupied in fewer than half of the frames that observe them,
+    # so the 0.5 threshold would predict nothing: use the fitted threshold here.
+    main(["train", "--shards", str(shard_root), "--config", "prior", "--out", str(run), *TINY,
+          "--set", "model.prior_fit_threshold=true"])
     main(["eval", "--checkpoint", str(run / "best.pt"), "--shards", str(shard_root), "--out",
           str(tmp_path / "eval"), "--workers", "0", "--figure-frames", "1"])
     report = json.loads((tmp_path / "eval" / "metrics.json").read_text())
@@ -100,3 +103,22 @@ def test_cli_help_and_bad_values(capsys: pytest.CaptureFixture[str]) -> None:
     with pytest.raises(SystemExit) as exit_info:
         main(["train", "--shards", "x", "--out", "y", "--config", "no_such_config"])
     assert exit_info.value.code == 2 and "unknown config" in capsys.readouterr().err
+
+
+@pytest.mark.slow
+def test_benchmark_tabulates_mean_and_sample_std_over_seeds(shard_root: Path, tmp_path: Path) -> None:
+    from aquabev.benchmark import benchmark, config_entries
+
+    overrides = [o for o in TINY[1::2] if "=" in o] + ["train.epochs=1", "train.max_steps_per_epoch=2"]
+    entries = config_entries(["prior", "tiny"], overrides)
+    table = benchmark(shard_root, entries, [0, 1], tmp_path / "bench", device="cpu", progress=False)
+    records = json.loads((tmp_path / "bench" / "results.json").read_text())
+    assert [(r["entry"], r["seed"]) for r in records] == [("prior", 0), ("prior", 1), ("tiny", 0), ("tiny", 1)]
+    text = table.read_text()
+    assert "| AquaBEV |" in text and "| Prior (per-cell frequency) |" in text
+    # The prior ignores the seed: its spread is exactly zero; the trained model's is not.
+    prior_row = next(line for line in text.splitlines() if line.startswith("| Prior"))
+    assert "± 0.0" in prior_row
+    first = (tmp_path / "bench" / "tiny" / "seed_0" / "eval" / "metrics.json").stat().st_mtime
+    benchmark(shard_root, entries[1:], [0], tmp_path / "bench", device="cpu", progress=False)
+    assert (tmp_path / "bench" / "tiny" / "seed_0" / "eval" / "metrics.json").stat().st_mtime == first  # reused
