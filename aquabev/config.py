@@ -83,6 +83,7 @@ class DataConfig:
     flip_prob: float = 0.5  # BEV flip: image mirrored together with the lateral BEV axis
     mixup_prob: float = 0.5  # fraction of training batches mixed
     mixup_alpha: float = 0.4  # Beta(alpha, alpha) mixing weight
+    photometric: float = 0.0  # strength of random water (veil, colour, gamma, noise); 0 = off
     num_workers: int = 4
     block_size: int = 16  # training order shuffles blocks of consecutive frames (fast reads)
 

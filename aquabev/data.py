@@ -264,6 +264,28 @@ def to_train_batch(batch: dict[str, torch.Tensor], device: torch.device) -> Trai
     )
 
 
+def photometric_jitter(images: torch.Tensor, strength: float, generator: torch.Generator) -> torch.Tensor:
+    """Random water per image (domain randomisation): ``(B, 3, H, W)`` float in [0, 255].
+
+    A veil of a random colour blended in (backscatter / turbidity, up to ``0.6 strength``),
+    random per-channel gains (attenuation colour), a random gamma (exposure curve) and read
+    noise. Dives differ in exactly these ways, and a model trained from scratch on a few of
+    them otherwise keys on their colour. Geometry, and so the targets, are untouched.
+    """
+    if strength <= 0:
+        return images
+    b, dev = images.shape[0], images.device
+    rand = lambda *shape: torch.rand(*shape, generator=generator).to(dev)  # noqa: E731
+    veil = rand(b, 1, 1, 1) * 0.6 * strength
+    veil_colour = rand(b, 3, 1, 1) * 255.0
+    gains = torch.exp((rand(b, 3, 1, 1) - 0.5) * 0.6 * strength)
+    gamma = torch.exp((rand(b, 1, 1, 1) - 0.5) * 0.6 * strength)
+    x = ((1 - veil) * images + veil * veil_colour) * gains
+    x = 255.0 * (x.clamp(0, 255) / 255.0) ** gamma
+    noise = torch.randn(images.shape, generator=generator).to(dev) * (rand(b, 1, 1, 1) * 8.0 * strength)
+    return (x + noise).clamp(0, 255)
+
+
 def mixup(batch: TrainBatch, lam: float, partner: torch.Tensor) -> TrainBatch:
     """MixUp of frame b with frame ``partner[b]`` at weight ``lam``, consistently:
 

@@ -16,6 +16,7 @@ pass and saved the same way, so evaluation treats it like any other model.
 from __future__ import annotations
 
 import csv
+import dataclasses
 import json
 import logging
 import math
@@ -41,6 +42,7 @@ from .data import (
     ShardDataset,
     TrainBatch,
     mixup,
+    photometric_jitter,
     strided_subset,
     to_train_batch,
 )
@@ -224,6 +226,7 @@ def _optimise(model: BevModel, cfg: ExperimentConfig, train_set: ShardDataset, v
     net = DistributedDataParallel(model, device_ids=[dev.index] if dev.type == "cuda" else None) \
         if info.enabled else model
     mix_rng = np.random.default_rng((tc.seed, info.rank, start_epoch))
+    photo_rng = torch.Generator().manual_seed(tc.seed * 1_000_003 + info.rank * 1009 + start_epoch)
     metrics_log = MetricsLog(run) if info.is_main else None
     for epoch in range(start_epoch, tc.epochs):
         sampler.set_epoch(epoch)
@@ -233,7 +236,7 @@ def _optimise(model: BevModel, cfg: ExperimentConfig, train_set: ShardDataset, v
         bar = tqdm(loader, desc=f"epoch {epoch + 1}/{tc.epochs}", disable=not (progress and info.is_main),
                    leave=False, dynamic_ncols=True)
         for raw in bar:
-            batch = _maybe_mixup(to_train_batch(raw, dev), cfg, mix_rng)
+            batch = _augment(to_train_batch(raw, dev), cfg, mix_rng, photo_rng)
             parts = _train_step(net, model, batch, optimizer, scheduler, cfg)
             step += 1
             for key, value in parts.items():
@@ -253,8 +256,12 @@ def _optimise(model: BevModel, cfg: ExperimentConfig, train_set: ShardDataset, v
     return run / "best.pt"
 
 
-def _maybe_mixup(batch: TrainBatch, cfg: ExperimentConfig, rng: np.random.Generator) -> TrainBatch:
-    """MixUp with probability ``mixup_prob``: one Beta(alpha, alpha) weight, a random partner."""
+def _augment(batch: TrainBatch, cfg: ExperimentConfig, rng: np.random.Generator,
+             photo_rng: torch.Generator) -> TrainBatch:
+    """Batch-level augmentation: random water (``photometric``), then MixUp with probability
+    ``mixup_prob`` (one Beta(alpha, alpha) weight, a random partner)."""
+    if cfg.data.photometric > 0:
+        batch = dataclasses.replace(batch, images=photometric_jitter(batch.images, cfg.data.photometric, photo_rng))
     if cfg.data.mixup_prob <= 0 or rng.random() >= cfg.data.mixup_prob:
         return batch
     lam = float(rng.beta(cfg.data.mixup_alpha, cfg.data.mixup_alpha))

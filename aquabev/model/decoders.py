@@ -185,6 +185,8 @@ class OccupancyHead(nn.Module):
 
     @torch.no_grad()
     def set_cell_prior(self, frequency: torch.Tensor, eps: float = 0.02) -> None:
-        """Start at ``logit(frequency)`` per cell, ``frequency`` ``(H, W)`` in [0, 1]."""
+        """Start exactly at ``logit(frequency)`` per cell, ``frequency`` ``(H, W)`` in [0, 1]:
+        the image-dependent part starts at zero (zero last layer) and is learned on top."""
+        self.logit.weight.zero_()
         self.logit.bias.zero_()
         self.cell_bias.copy_(torch.logit(frequency.float().clamp(eps, 1 - eps)))

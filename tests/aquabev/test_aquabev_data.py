@@ -139,3 +139,16 @@ def test_decode_resized_scales_large_jpegs() -> None:
     out = decode_resized(data, "jpeg", 640, 480, (96, 160))
     assert out.shape == (96, 160, 3)
     assert out[:, :70, 0].mean() > 200 and out[:, 90:, 0].mean() < 50
+
+
+def test_photometric_jitter_changes_only_the_pixels(shard_root: Path) -> None:
+    from aquabev.data import photometric_jitter
+
+    ds = ShardDataset(shard_root, [2], SIZE)
+    images = torch.stack([ds[i]["image"] for i in range(4)]).float()
+    out = photometric_jitter(images, 1.0, torch.Generator().manual_seed(0))
+    assert out.shape == images.shape and float(out.min()) >= 0 and float(out.max()) <= 255
+    assert (out - images).abs().mean() > 1.0
+    again = photometric_jitter(images, 1.0, torch.Generator().manual_seed(0))
+    torch.testing.assert_close(out, again)  # reproducible from the generator
+    assert photometric_jitter(images, 0.0, torch.Generator()) is images

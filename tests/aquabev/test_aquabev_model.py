@@ -127,6 +127,31 @@ def test_prior_fits_frequency_and_maps_its_threshold_to_one_half() -> None:
     assert predicted == [[1, 1]]
 
 
+@pytest.mark.parametrize("variant", ["aquabev", "cartesian"])
+def test_init_from_prior_starts_at_the_training_frequency(variant: str) -> None:
+    """With the per-cell bias at logit(frequency) and a zero last layer, the untrained model
+    predicts the (resampled) prior whatever the image."""
+    model = build_model(_tiny(variant), GRID, POLAR, IMAGE).eval()
+    x = torch.arange(GRID.shape[0], dtype=torch.float32)[:, None].expand(GRID.shape) / GRID.shape[0]
+    frequency = 0.1 + 0.8 * x  # grows with forward distance, from 0.1 to 0.9
+    model.init_from_prior(frequency)
+    with torch.no_grad():
+        a = torch.sigmoid(model(torch.rand(1, 3, *IMAGE) * 255).logits[0])
+        b = torch.sigmoid(model(torch.rand(1, 3, *IMAGE) * 255).logits[0])
+    torch.testing.assert_close(a, b)
+    inner = model.valid & (torch.arange(GRID.shape[0])[:, None] > 10).expand(GRID.shape)
+    assert (a[inner] - frequency[inner]).abs().max() < 0.06
+
+
+def test_per_image_normalisation_removes_colour_cast() -> None:
+    encoder = ImageEncoder("resnet10t", 16, (-1,), IMAGE, input_norm="per_image")
+    images = torch.rand(1, 3, *IMAGE) * 100
+    tinted = images * torch.tensor([0.5, 1.2, 0.8]).view(1, 3, 1, 1) + torch.tensor([30.0, 5.0, 0.0]).view(1, 3, 1, 1)
+    torch.testing.assert_close(encoder.normalise(tinted), encoder.normalise(images), rtol=1e-4, atol=1e-4)
+    with pytest.raises(ConfigError, match="input_norm"):
+        ImageEncoder("resnet10t", 16, (-1,), IMAGE, input_norm="whiten")
+
+
 def test_unknown_variant_and_bad_config_are_refused(tmp_path: Path) -> None:
     with pytest.raises(ConfigError, match="registered"):
         build_model(ModelConfig(variant="bevformer"), GRID, POLAR, IMAGE)
