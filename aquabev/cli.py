@@ -8,12 +8,11 @@ from __future__ import annotations
 
 import json
 import logging
-import sys
 from pathlib import Path
 
 import click
 
-from uscenes_tools.errors import UScenesError
+from uscenes_tools.cli import run_cli
 from uscenes_tools.sessions import parse_sessions
 
 OVERRIDE_HELP = "Override a config value, e.g. --set train.epochs=5 (repeatable)."
@@ -136,19 +135,7 @@ def benchmark_command(shards: Path, configs: str, encoders: str | None, seeds: s
 
 def main(argv: list[str] | None = None) -> None:
     """Entry point: errors of ours become one readable line and exit status 2."""
-    try:
-        cli.main(args=argv, prog_name="aquabev", standalone_mode=False)
-    except click.exceptions.Abort:
-        click.echo("Aborted.", err=True)
-        sys.exit(130)
-    except click.ClickException as exc:
-        exc.show()
-        sys.exit(exc.exit_code)
-    except UScenesError as exc:
-        click.secho(f"error: {exc}", fg="red", err=True)
-        sys.exit(2)
-    except click.exceptions.Exit as exc:
-        sys.exit(exc.exit_code)
+    run_cli(cli, "aquabev", argv)
 
 
 if __name__ == "__main__":

@@ -40,7 +40,7 @@ class ModelConfig:
     variant: str = "aquabev"
     encoder: str = "convnext_base"
     pretrained: str = "none"
-    input_norm: str = "dataset"  # "dataset" (the backbone's mean/std) or "per_image" (grey world)
+    input_norm: str = "dataset"  # "dataset" (backbone mean/std), "per_image" (grey world) or "retinex"
     feature_levels: tuple[int, ...] = (-2, -1)
     embed_dim: int = 192
     num_heads: int = 6
@@ -55,6 +55,10 @@ class ModelConfig:
     metric_length_scale_m: float = 0.3  # initial coupling length (metric angular variant)
     prior_threshold: float = 0.5  # prior baseline: frequency that maps to probability 0.5
     prior_fit_threshold: bool = False  # prior: choose the threshold on the training targets
+    # Polar variants: a learned bias per Cartesian cell added after the warp. With
+    # train.init_from_prior it starts at the prior's logits exactly (a polar bias can only hold
+    # the prior resampled to the coarser polar grid), so the network learns a residual on it.
+    cartesian_cell_bias: bool = False
 
     def __post_init__(self) -> None:
         if self.embed_dim % self.num_heads:

@@ -267,9 +267,9 @@ def to_train_batch(batch: dict[str, torch.Tensor], device: torch.device) -> Trai
 def photometric_jitter(images: torch.Tensor, strength: float, generator: torch.Generator) -> torch.Tensor:
     """Random water per image (domain randomisation): ``(B, 3, H, W)`` float in [0, 255].
 
-    A veil of a random colour blended in (backscatter / turbidity, up to ``0.6 strength``),
-    random per-channel gains (attenuation colour), a random gamma (exposure curve) and read
-    noise. Dives differ in exactly these ways, and a model trained from scratch on a few of
+    Uneven lamp light (``lamp_light``), a veil of a random colour blended in (backscatter /
+    turbidity, up to ``0.6 strength``), random per-channel gains (attenuation colour), a random
+    gamma (exposure curve) and read noise. Dives differ in exactly these ways, and a model trained from scratch on a few of
     them otherwise keys on their colour. Geometry, and so the targets, are untouched.
     """
     if strength <= 0:
@@ -280,10 +280,30 @@ def photometric_jitter(images: torch.Tensor, strength: float, generator: torch.G
     veil_colour = rand(b, 3, 1, 1) * 255.0
     gains = torch.exp((rand(b, 3, 1, 1) - 0.5) * 0.6 * strength)
     gamma = torch.exp((rand(b, 1, 1, 1) - 0.5) * 0.6 * strength)
-    x = ((1 - veil) * images + veil * veil_colour) * gains
+    light = lamp_light(b, images.shape[-2:], strength, rand)
+    x = ((1 - veil) * images * light + veil * veil_colour) * gains
     x = 255.0 * (x.clamp(0, 255) / 255.0) ** gamma
-    noise = torch.randn(images.shape, generator=generator).to(dev) * (rand(b, 1, 1, 1) * 8.0 * strength)
+    # Read noise on the resized image: resizing 640 x 360 to the model's input averages tens of
+    # pixels, so a few grey levels is already a noisy camera.
+    noise = torch.randn(images.shape, generator=generator).to(dev) * (rand(b, 1, 1, 1) * 2.0 * strength)
     return (x + noise).clamp(0, 255)
+
+
+def lamp_light(batch: int, size: tuple[int, int], strength: float, rand) -> torch.Tensor:
+    """``(B, 1, H, W)`` multiplicative illumination of an ROV's lamps at dusk: a Gaussian hotspot
+    at a random point (mostly in the lower half, where the lit seabed is) over a floor of
+    ambient light between ``1 - 0.8 strength`` and 1. Sunlit dives are evenly lit, lamp-lit
+    ones are bright in the middle and dark at the edges; without this the model learns the
+    former's brightness layout as geometry."""
+    h, w = size
+    cx, cy = (rand(batch, 1, 1, 1) - 0.5), rand(batch, 1, 1, 1) * 0.9 - 0.2
+    rows = torch.linspace(-1.0, 1.0, h, device=cx.device).view(1, 1, h, 1)
+    cols = torch.linspace(-1.0, 1.0, w, device=cx.device).view(1, 1, 1, w)
+    width = 0.3 + rand(batch, 1, 1, 1) * 0.9
+    floor = 1.0 - rand(batch, 1, 1, 1) * 0.8 * min(strength, 1.0)
+    spot = torch.exp(-((cols - cx) ** 2 + (rows - cy) ** 2) / (2 * width ** 2))
+    light = floor + (1 - floor) * spot
+    return light / light.amax(dim=(2, 3), keepdim=True)
 
 
 def mixup(batch: TrainBatch, lam: float, partner: torch.Tensor) -> TrainBatch:

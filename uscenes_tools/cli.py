@@ -83,8 +83,15 @@ def cli(verbose: int) -> None:
 
 def main(argv: list[str] | None = None) -> None:
     """Entry point: errors of ours become one readable line and exit status 2."""
+    run_cli(cli, "uscenes-tools", argv)
+
+
+def run_cli(group: click.Command, prog_name: str, argv: list[str] | None = None) -> None:
+    """Run a click group with the project's error contract (shared by both console scripts):
+    a ``UScenesError`` is one red line and exit status 2, Ctrl-C is 130, usage errors are
+    click's own message and status."""
     try:
-        cli.main(args=argv, prog_name="uscenes-tools", standalone_mode=False)
+        group.main(args=argv, prog_name=prog_name, standalone_mode=False)
     except click.exceptions.Abort:
         click.echo("Aborted.", err=True)
         sys.exit(130)

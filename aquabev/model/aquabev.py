@@ -43,6 +43,13 @@ from .polar import (
 from .warp import PolarToCartesian, cartesian_to_polar, sector_mask
 
 
+def prior_logits(frequency: torch.Tensor, eps: float = 0.02) -> torch.Tensor:
+    """``logit(frequency)`` clamped to ``[eps, 1 - eps]``: a start the optimiser can leave (a
+    never-occupied cell would otherwise start at -inf). The sign, and so the 0.5-threshold
+    decision, is the prior's."""
+    return torch.logit(frequency.float().clamp(eps, 1 - eps))
+
+
 @dataclass
 class BevOutput:
     logits: torch.Tensor  # (B, X, Y) Cartesian logits
@@ -85,13 +92,23 @@ class PolarBEVModel(BevModel):
         self.head = OccupancyHead(cfg.embed_dim, (polar.num_azimuth, polar.num_range))
         self.warp = PolarToCartesian(grid, polar)
         self.survival_weight = survival_weight
+        self.cartesian_bias = nn.Parameter(torch.zeros(grid.shape)) if cfg.cartesian_cell_bias else None
 
     def init_from_prior(self, frequency: torch.Tensor) -> None:
-        self.head.set_cell_prior(cartesian_to_polar(frequency, self.grid_spec, self.polar_spec))
+        if self.cartesian_bias is None:
+            self.head.set_cell_prior(cartesian_to_polar(frequency, self.grid_spec, self.polar_spec))
+            return
+        # The prior lives at full Cartesian resolution; the polar head starts at exactly zero.
+        self.head.set_cell_prior(torch.full((self.polar_spec.num_azimuth, self.polar_spec.num_range), 0.5))
+        with torch.no_grad():
+            self.cartesian_bias.copy_(prior_logits(frequency))
 
     def forward(self, images: torch.Tensor) -> BevOutput:
         polar_logits = self.head(self.decoder(self.field(self.encoder(images))))
-        return BevOutput(logits=self.warp(polar_logits), polar_logits=polar_logits)
+        logits = self.warp(polar_logits)
+        if self.cartesian_bias is not None:
+            logits = logits + self.cartesian_bias
+        return BevOutput(logits=logits, polar_logits=polar_logits)
 
     def loss(self, output: BevOutput, target: torch.Tensor, weight: torch.Tensor) -> dict[str, torch.Tensor]:
         parts = super().loss(output, target, weight)

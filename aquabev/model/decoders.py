@@ -189,4 +189,4 @@ class OccupancyHead(nn.Module):
         the image-dependent part starts at zero (zero last layer) and is learned on top."""
         self.logit.weight.zero_()
         self.logit.bias.zero_()
-        self.cell_bias.copy_(torch.logit(frequency.float().clamp(eps, 1 - eps)))
+        self.cell_bias.copy_(torch.logit(frequency.float().clamp(eps, 1 - eps)))  # = aquabev.prior_logits

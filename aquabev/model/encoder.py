@@ -8,6 +8,7 @@ random init, a path loads a local checkpoint file through timm's ``pretrained_cf
 from __future__ import annotations
 
 import logging
+import math
 from pathlib import Path
 
 import timm
@@ -20,7 +21,7 @@ from .posenc import sincos_2d
 
 log = logging.getLogger(__name__)
 
-INPUT_NORMS = ("dataset", "per_image")
+INPUT_NORMS = ("dataset", "per_image", "retinex")
 
 
 def create_backbone(timm_name: str, pretrained: str, image_size: tuple[int, int],
@@ -62,6 +63,23 @@ def _create(timm_name: str, pretrained: bool, kwargs: dict) -> nn.Module:
                           "pyramid level") from exc
 
 
+def retinex(images: torch.Tensor, sigma_fraction: float = 0.125) -> torch.Tensor:
+    """Single-scale retinex: ``log(1 + I) - blur(log(1 + I))`` per channel, ``(B, 3, H, W)``.
+
+    Image = reflectance x illumination; in the log domain a wide Gaussian blur estimates the
+    illumination (lamp hotspot, vignetting, the veil's smooth gradient) and subtracting it
+    keeps the reflectance edges the geometry is read from. The blur's sigma is
+    ``sigma_fraction`` of the shorter image side, so the result does not depend on resolution.
+    """
+    from torchvision.transforms.functional import gaussian_blur
+
+    log = torch.log1p(images.float())
+    side = min(images.shape[-2:])
+    sigma = max(sigma_fraction * side, 0.5)
+    radius = min(math.ceil(3 * sigma), (side - 1) // 2)  # reflect padding must stay inside
+    return log - gaussian_blur(log, [2 * radius + 1] * 2, [sigma, sigma])
+
+
 class ImageEncoder(nn.Module):
     """RGB ``(B, 3, H, W)`` float in [0, 255] -> image tokens ``(B, N_img, C)``.
 
@@ -100,14 +118,16 @@ class ImageEncoder(nn.Module):
         "dataset": the backbone's (ImageNet) mean and std. "per_image": every image's own
         per-channel mean and std (grey-world colour constancy): removes the colour cast and
         brightness of the water, which differ from dive to dive and are the first shortcut a
-        model trained from scratch takes.
+        model trained from scratch takes. "retinex": ``retinex`` first, then per image.
         """
         x = images.float()
-        if self.input_norm == "per_image":
-            mean = x.mean(dim=(2, 3), keepdim=True)
-            std = x.std(dim=(2, 3), keepdim=True).clamp(min=1.0)
-            return (x - mean) / std
-        return (x - self.pixel_mean) / self.pixel_std
+        if self.input_norm == "dataset":
+            return (x - self.pixel_mean) / self.pixel_std
+        if self.input_norm == "retinex":
+            x = retinex(x)
+        mean = x.mean(dim=(2, 3), keepdim=True)
+        std = x.std(dim=(2, 3), keepdim=True).clamp(min=1.0 if self.input_norm == "per_image" else 1e-3)
+        return (x - mean) / std
 
     def _tokens(self, k: int, feature: torch.Tensor) -> torch.Tensor:
         """One level ``(B, c, h, w)`` -> ``(B, h * w, C)`` with position and level embedding."""

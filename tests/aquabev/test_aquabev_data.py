@@ -152,3 +152,14 @@ def test_photometric_jitter_changes_only_the_pixels(shard_root: Path) -> None:
     again = photometric_jitter(images, 1.0, torch.Generator().manual_seed(0))
     torch.testing.assert_close(out, again)  # reproducible from the generator
     assert photometric_jitter(images, 0.0, torch.Generator()) is images
+
+
+def test_lamp_light_is_a_bright_spot_over_a_bounded_floor() -> None:
+    from aquabev.data import lamp_light
+
+    gen = torch.Generator().manual_seed(0)
+    light = lamp_light(64, (24, 40), 1.0, lambda *shape: torch.rand(*shape, generator=gen))
+    assert light.shape == (64, 1, 24, 40)
+    assert float(light.amax(dim=(2, 3)).min()) == pytest.approx(1.0)
+    assert float(light.min()) >= 0.2 - 1e-6  # the floor is at least 1 - 0.8 strength
+    assert float((light.amax(dim=(2, 3)) - light.amin(dim=(2, 3))).max()) > 0.5  # some are uneven

@@ -3,6 +3,7 @@ CPU; checkpoints round-trip; encoder weights load from a local file; the prior f
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from pathlib import Path
 
@@ -141,6 +142,42 @@ def test_init_from_prior_starts_at_the_training_frequency(variant: str) -> None:
     torch.testing.assert_close(a, b)
     inner = model.valid & (torch.arange(GRID.shape[0])[:, None] > 10).expand(GRID.shape)
     assert (a[inner] - frequency[inner]).abs().max() < 0.06
+
+
+def test_cartesian_cell_bias_starts_at_the_prior_exactly() -> None:
+    """With ``cartesian_cell_bias`` the untrained model is the prior at full resolution: the
+    0.5-threshold decision equals ``frequency > 0.5`` in every sector cell, whatever the image."""
+    cfg = dataclasses.replace(_tiny("aquabev"), cartesian_cell_bias=True)
+    model = build_model(cfg, GRID, POLAR, IMAGE).eval()
+    frequency = torch.rand(GRID.shape, generator=torch.Generator().manual_seed(0))
+    model.init_from_prior(frequency)
+    with torch.no_grad():
+        logits = model(torch.rand(2, 3, *IMAGE) * 255).logits
+    torch.testing.assert_close(logits[0], logits[1])
+    expected = torch.logit(frequency.clamp(0.02, 0.98))
+    torch.testing.assert_close(logits[0][model.valid], expected[model.valid])
+    assert ((logits[0] > 0) == (frequency > 0.5))[model.valid].all()
+    loss = model.loss(model(torch.rand(1, 3, *IMAGE) * 255), (frequency > 0.5).float()[None],
+                      torch.ones(1, *GRID.shape))["loss"]
+    loss.backward()
+    assert model.cartesian_bias.grad is not None and model.head.logit.weight.grad.abs().sum() > 0
+
+
+def test_retinex_removes_smooth_illumination() -> None:
+    """A lamp hotspot multiplies the scene by a smooth field; retinex + per-image
+    normalisation sees (nearly) the same image with and without it."""
+    encoder = ImageEncoder("resnet10t", 16, (-1,), (64, 112), input_norm="retinex")
+    gen = torch.Generator().manual_seed(0)
+    scene = 40 + 150 * torch.rand(1, 3, 64, 112, generator=gen)
+    rows = torch.linspace(-1, 1, 64).view(1, 1, 64, 1)
+    cols = torch.linspace(-1, 1, 112).view(1, 1, 1, 112)
+    lamp = 0.3 + 0.7 * torch.exp(-(rows ** 2 + cols ** 2) / 0.8)
+    lit, flat = encoder.normalise(scene * lamp), encoder.normalise(scene)
+    inner = (slice(None), slice(None), slice(8, -8), slice(8, -8))  # blur edges reflect
+    assert (lit - flat)[inner].abs().mean() < 0.15 * flat[inner].abs().mean()
+    per_image = ImageEncoder("resnet10t", 16, (-1,), (64, 112), input_norm="per_image")
+    naive = per_image.normalise(scene * lamp) - per_image.normalise(scene)
+    assert naive[inner].abs().mean() > 3 * (lit - flat)[inner].abs().mean()
 
 
 def test_per_image_normalisation_removes_colour_cast() -> None:

@@ -122,3 +122,14 @@ def test_benchmark_tabulates_mean_and_sample_std_over_seeds(shard_root: Path, tm
     first = (tmp_path / "bench" / "tiny" / "seed_0" / "eval" / "metrics.json").stat().st_mtime
     benchmark(shard_root, entries[1:], [0], tmp_path / "bench", device="cpu", progress=False)
     assert (tmp_path / "bench" / "tiny" / "seed_0" / "eval" / "metrics.json").stat().st_mtime == first  # reused
+
+
+def test_encoder_study_entries_override_only_the_encoder() -> None:
+    from aquabev.benchmark import encoder_entries
+    from aquabev.config import load_config
+
+    entries = encoder_entries("paper", ["resnet50", "dinov2_small"])
+    assert [e.name for e in entries] == ["paper-resnet50", "paper-dinov2_small"]
+    cfg = load_config(entries[1].config, list(entries[1].overrides))
+    assert cfg.model.encoder == "dinov2_small" and cfg.model.timm_name == "vit_small_patch14_dinov2"
+    assert cfg.model.embed_dim == load_config("paper").model.embed_dim
