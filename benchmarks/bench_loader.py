@@ -3,9 +3,9 @@
 ``ShardDataset`` + ``BlockShuffleSampler`` + ``DataLoader`` with worker processes: one
 ``read_block`` per run of consecutive frames, JPEG decoded at reduced size and resized to the
 input size, BEV flip on. The first batches (worker start-up) are excluded. Goal: >= 400
-samples/s with 2 workers at the tiny input size (96 x 160).
+samples/s with 2 workers at the tiny input size (64 x 112).
 
-    .venv/bin/python benchmarks/bench_loader.py --shards data/targets [--workers 2] [--size 96x160]
+    .venv/bin/python benchmarks/bench_loader.py --shards data/targets [--workers 2] [--size 64x112]
 """
 
 from __future__ import annotations
@@ -42,7 +42,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--shards", type=Path, default=Path("data/targets"))
     parser.add_argument("--sessions", default=",".join(map(str, DEFAULT_SPLIT["train"])))
-    parser.add_argument("--size", default="96x160", help="input HxW")
+    parser.add_argument("--size", default="64x112", help="input HxW (default: the tiny config)")
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--batch-size", type=int, default=16)
     parser.add_argument("--block-size", type=int, default=8)

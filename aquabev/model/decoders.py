@@ -185,8 +185,13 @@ class OccupancyHead(nn.Module):
 
     @torch.no_grad()
     def set_cell_prior(self, frequency: torch.Tensor, eps: float = 0.02) -> None:
-        """Start exactly at ``logit(frequency)`` per cell, ``frequency`` ``(H, W)`` in [0, 1]:
-        the image-dependent part starts at zero (zero last layer) and is learned on top."""
-        self.logit.weight.zero_()
+        """Start the per-cell bias at ``logit(frequency)``, ``frequency`` ``(H, W)`` in [0, 1],
+        and the shared bias at 0: the image-dependent part is learned on top.
+
+        The last layer's weights keep their random init on purpose. Zeroing them makes the
+        untrained model the prior exactly, but with a randomly initialised encoder it also
+        stalls learning: the gradient reaching the features is proportional to those weights,
+        which then flip sign step by step while the features carry no signal yet (measured:
+        after 400 steps the weights were ~0.007 and the training loss had not moved)."""
         self.logit.bias.zero_()
         self.cell_bias.copy_(torch.logit(frequency.float().clamp(eps, 1 - eps)))  # = aquabev.prior_logits

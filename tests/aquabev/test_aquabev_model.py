@@ -129,38 +129,47 @@ def test_prior_fits_frequency_and_maps_its_threshold_to_one_half() -> None:
 
 
 @pytest.mark.parametrize("variant", ["aquabev", "cartesian"])
-def test_init_from_prior_starts_at_the_training_frequency(variant: str) -> None:
-    """With the per-cell bias at logit(frequency) and a zero last layer, the untrained model
-    predicts the (resampled) prior whatever the image."""
-    model = build_model(_tiny(variant), GRID, POLAR, IMAGE).eval()
+def test_init_from_prior_starts_the_cell_bias_at_the_training_frequency(variant: str) -> None:
+    """The per-cell bias holds logit(frequency) (resampled to the model's grid); the image part
+    keeps its random init, so the first step already trains the encoder."""
+    model = build_model(_tiny(variant), GRID, POLAR, IMAGE)
     x = torch.arange(GRID.shape[0], dtype=torch.float32)[:, None].expand(GRID.shape) / GRID.shape[0]
     frequency = 0.1 + 0.8 * x  # grows with forward distance, from 0.1 to 0.9
     model.init_from_prior(frequency)
-    with torch.no_grad():
-        a = torch.sigmoid(model(torch.rand(1, 3, *IMAGE) * 255).logits[0])
-        b = torch.sigmoid(model(torch.rand(1, 3, *IMAGE) * 255).logits[0])
-    torch.testing.assert_close(a, b)
-    inner = model.valid & (torch.arange(GRID.shape[0])[:, None] > 10).expand(GRID.shape)
-    assert (a[inner] - frequency[inner]).abs().max() < 0.06
+    bias = torch.sigmoid(model.head.cell_bias.detach())
+    assert float(model.head.logit.bias) == 0.0
+    assert float(bias.min()) > 0.05 and float(bias.max()) < 0.95 and float(bias.std()) > 0.1
+    if variant == "aquabev":  # polar rows are azimuth, columns range: grows along range
+        assert (bias[:, 1:] >= bias[:, :-1] - 1e-4).all()
+    _assert_first_step_reaches_the_encoder(model)
 
 
-def test_cartesian_cell_bias_starts_at_the_prior_exactly() -> None:
-    """With ``cartesian_cell_bias`` the untrained model is the prior at full resolution: the
-    0.5-threshold decision equals ``frequency > 0.5`` in every sector cell, whatever the image."""
+def _assert_first_step_reaches_the_encoder(model) -> None:
+    target = (torch.rand(2, *GRID.shape) > 0.5).float()
+    loss = model.loss(model(torch.rand(2, 3, *IMAGE) * 255), target, torch.ones_like(target))["loss"]
+    loss.backward()
+    grads = [p.grad for p in model.encoder.parameters() if p.grad is not None]
+    assert grads and sum(float(g.abs().sum()) for g in grads) > 0
+
+
+def test_cartesian_cell_bias_starts_at_the_prior_at_full_resolution() -> None:
+    """With ``cartesian_cell_bias`` the prior sits on the Cartesian grid exactly (its logits,
+    so the 0.5-threshold decision is ``frequency > 0.5``) and the polar head adds only the
+    image-dependent part."""
     cfg = dataclasses.replace(_tiny("aquabev"), cartesian_cell_bias=True)
     model = build_model(cfg, GRID, POLAR, IMAGE).eval()
     frequency = torch.rand(GRID.shape, generator=torch.Generator().manual_seed(0))
     model.init_from_prior(frequency)
+    bias = model.cartesian_bias.detach()
+    torch.testing.assert_close(bias, torch.logit(frequency.clamp(0.02, 0.98)))
+    assert ((bias > 0) == (frequency > 0.5)).all()
+    assert float(model.head.cell_bias.abs().max()) == 0.0
     with torch.no_grad():
-        logits = model(torch.rand(2, 3, *IMAGE) * 255).logits
-    torch.testing.assert_close(logits[0], logits[1])
-    expected = torch.logit(frequency.clamp(0.02, 0.98))
-    torch.testing.assert_close(logits[0][model.valid], expected[model.valid])
-    assert ((logits[0] > 0) == (frequency > 0.5))[model.valid].all()
-    loss = model.loss(model(torch.rand(1, 3, *IMAGE) * 255), (frequency > 0.5).float()[None],
-                      torch.ones(1, *GRID.shape))["loss"]
-    loss.backward()
-    assert model.cartesian_bias.grad is not None and model.head.logit.weight.grad.abs().sum() > 0
+        out = model(torch.rand(1, 3, *IMAGE) * 255)
+    torch.testing.assert_close(out.logits[0] - bias, model.warp(out.polar_logits)[0])
+    model.train()
+    _assert_first_step_reaches_the_encoder(model)
+    assert model.cartesian_bias.grad is not None
 
 
 def test_retinex_removes_smooth_illumination() -> None:
