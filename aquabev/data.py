@@ -269,8 +269,9 @@ def photometric_jitter(images: torch.Tensor, strength: float, generator: torch.G
 
     Uneven lamp light (``lamp_light``), a veil of a random colour blended in (backscatter /
     turbidity, up to ``0.6 strength``), random per-channel gains (attenuation colour), a random
-    gamma (exposure curve) and read noise. Dives differ in exactly these ways, and a model trained from scratch on a few of
-    them otherwise keys on their colour. Geometry, and so the targets, are untouched.
+    gamma (exposure curve) and read noise. Dives differ in exactly these ways, and a model
+    trained from scratch on a few of them otherwise keys on their colour. Geometry, and so the
+    targets, are untouched.
     """
     if strength <= 0:
         return images

@@ -98,7 +98,8 @@ class PolarBEVModel(BevModel):
         if self.cartesian_bias is None:
             self.head.set_cell_prior(cartesian_to_polar(frequency, self.grid_spec, self.polar_spec))
             return
-        # The prior lives at full Cartesian resolution; the polar head starts at exactly zero.
+        # The prior lives at full Cartesian resolution; the polar head's biases start at zero
+        # and its image-dependent part at its random init (see ``OccupancyHead.set_cell_prior``).
         self.head.set_cell_prior(torch.full((self.polar_spec.num_azimuth, self.polar_spec.num_range), 0.5))
         with torch.no_grad():
             self.cartesian_bias.copy_(prior_logits(frequency))
