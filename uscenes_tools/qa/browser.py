@@ -16,6 +16,7 @@ import logging
 import os
 import select
 import shutil
+import signal
 import subprocess
 import tempfile
 import time
@@ -114,7 +115,9 @@ def check_page(html_path: Path, width_px: int = 1280, chromium: str | None = Non
     binary = chromium or find_chromium()
     if binary is None:
         raise BrowserError("no chromium binary on PATH (Debian: apt-get install chromium)")
-    with tempfile.TemporaryDirectory(prefix="uscenes-chromium-") as profile:
+    # ignore_cleanup_errors: a last line of defence; _stop already waits for every chromium
+    # process, so nothing should still be writing into the profile when it is removed.
+    with tempfile.TemporaryDirectory(prefix="uscenes-chromium-", ignore_cleanup_errors=True) as profile:
         to_browser_r, to_browser_w = os.pipe()
         from_browser_r, from_browser_w = os.pipe()
         proc = _start(binary, profile, to_browser_r, from_browser_w)
@@ -143,17 +146,43 @@ def _start(binary: str, profile: str, command_fd: int, reply_fd: int) -> subproc
     log.debug("starting %s", " ".join(args))
     # Chromium leaves scratch directories in $TMPDIR; keep them inside the profile we delete.
     env = {**os.environ, "TMPDIR": profile}
+    # Its own process group, so that _stop can end the renderer, GPU and utility children too.
     return subprocess.Popen(args, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
-                            stderr=subprocess.DEVNULL, preexec_fn=wire_fds, pass_fds=(3, 4), env=env)
+                            stderr=subprocess.DEVNULL, preexec_fn=wire_fds, pass_fds=(3, 4), env=env,
+                            process_group=0)
 
 
-def _stop(proc: subprocess.Popen[bytes]) -> None:
-    proc.terminate()
+def _stop(proc: subprocess.Popen[bytes], timeout_s: float = 10.0) -> None:
+    """End Chromium and all its children, and wait until they are gone.
+
+    Terminating only the browser process leaves children that may still write into the profile
+    for a moment, and removing the profile then fails with "Directory not empty" (seen in CI).
+    """
+    _signal_group(proc.pid, signal.SIGTERM)
     try:
-        proc.wait(timeout=10)
+        proc.wait(timeout=timeout_s)
     except subprocess.TimeoutExpired:
         proc.kill()
         proc.wait()
+    # Then the children: SIGTERM went to them too; SIGKILL whatever is left after a while.
+    # Bounded, because zombies that nobody reaps still count as group members.
+    for sig in (None, signal.SIGKILL):
+        if sig is not None:
+            _signal_group(proc.pid, sig)
+        deadline = time.monotonic() + timeout_s / 2
+        while _signal_group(proc.pid, 0) and time.monotonic() < deadline:
+            time.sleep(0.05)
+
+
+def _signal_group(pgid: int, sig: int) -> bool:
+    """Send ``sig`` to process group ``pgid``; False when the group no longer exists."""
+    try:
+        os.killpg(pgid, sig)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # a zombie-only group on some kernels: nothing left to stop
+        return False
+    return True
 
 
 def _inspect(pipe: _Pipe, html_path: Path, width_px: int, timeout_s: float) -> PageCheck:
