@@ -137,7 +137,7 @@ def test_init_from_prior_starts_the_cell_bias_at_the_training_frequency(variant:
     frequency = 0.1 + 0.8 * x  # grows with forward distance, from 0.1 to 0.9
     model.init_from_prior(frequency)
     bias = torch.sigmoid(model.head.cell_bias.detach())
-    assert float(model.head.logit.bias) == 0.0
+    assert float(model.head.logit.bias.detach()) == 0.0
     assert float(bias.min()) > 0.05 and float(bias.max()) < 0.95 and float(bias.std()) > 0.1
     if variant == "aquabev":  # polar rows are azimuth, columns range: grows along range
         assert (bias[:, 1:] >= bias[:, :-1] - 1e-4).all()
