@@ -46,10 +46,16 @@ def autocast_for(device: torch.device, amp: bool):
 
 
 def pick_device(name: str | None = None) -> torch.device:
-    """``name`` ("cpu", "cuda", "cuda:1", ...) or CUDA when available, else CPU."""
-    if name and name != "auto":
-        return torch.device(name)
-    return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    """``name`` ("cpu", "cuda", "cuda:1", ...) or CUDA when available, else CPU.
+
+    On CPU this also flushes denormal floats to zero: randomly initialised residual stages
+    produce them, and x86 CPUs compute them at a small fraction of normal speed (a 5x slower
+    backbone was measured). Every command that runs a model picks its device here.
+    """
+    device = torch.device(name if name and name != "auto" else "cuda" if torch.cuda.is_available() else "cpu")
+    if device.type == "cpu":
+        torch.set_flush_denormal(True)
+    return device
 
 
 def predict_batches(model: BevModel, dataset: ShardDataset, indices: Sequence[int], batch_size: int,
@@ -127,8 +133,6 @@ def evaluate(checkpoint: Path, shards: Path, sessions: Sequence[int] | None, out
     """Evaluate a checkpoint on ``sessions`` (default: the config's test sessions); write
     ``out/metrics.json``, ``frames.parquet``, ``table.md``, ``table.tex``, ``qualitative.png``."""
     dev = pick_device(device)
-    if dev.type == "cpu":
-        torch.set_flush_denormal(True)  # see aquabev.train.train
     model, cfg, payload = load_model(checkpoint, dev)
     sessions = tuple(sessions or cfg.data.test_sessions)
     dataset = ShardDataset(shards, sessions, cfg.data.image_size)

@@ -134,10 +134,6 @@ def train(cfg: ExperimentConfig, shards: Path, run: Path, device: str | None = N
           resume: bool = False, progress: bool = True) -> Path:
     """Train ``cfg`` on ``shards`` into ``run``; returns the path of ``best.pt``."""
     info, dev = setup_distributed(device)
-    if dev.type == "cpu":
-        # Randomly initialised residual stages produce denormal floats, which x86 CPUs compute
-        # at a small fraction of normal speed (a 5x slower backbone was measured).
-        torch.set_flush_denormal(True)
     try:
         return _train(cfg, Path(shards), Path(run), info, dev, resume, progress)
     finally:

@@ -31,7 +31,7 @@ from uscenes_tools.errors import ConfigError
 
 from ..config import ModelConfig
 from ..losses import masked_bce, survival_loss
-from .decoders import OccupancyHead, RangeDecoder, SpatialDecoder
+from .decoders import OccupancyHead, RangeDecoder, SpatialDecoder, prior_logits
 from .encoder import ImageEncoder
 from .polar import (
     QueryField,
@@ -41,13 +41,6 @@ from .polar import (
     polar_query_init,
 )
 from .warp import PolarToCartesian, cartesian_to_polar, sector_mask
-
-
-def prior_logits(frequency: torch.Tensor, eps: float = 0.02) -> torch.Tensor:
-    """``logit(frequency)`` clamped to ``[eps, 1 - eps]``: a start the optimiser can leave (a
-    never-occupied cell would otherwise start at -inf). The sign, and so the 0.5-threshold
-    decision, is the prior's."""
-    return torch.logit(frequency.float().clamp(eps, 1 - eps))
 
 
 @dataclass
@@ -100,7 +93,7 @@ class PolarBEVModel(BevModel):
             return
         # The prior lives at full Cartesian resolution; the polar head's biases start at zero
         # and its image-dependent part at its random init (see ``OccupancyHead.set_cell_prior``).
-        self.head.set_cell_prior(torch.full((self.polar_spec.num_azimuth, self.polar_spec.num_range), 0.5))
+        self.head.clear_biases()
         with torch.no_grad():
             self.cartesian_bias.copy_(prior_logits(frequency))
 

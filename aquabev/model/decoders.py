@@ -163,6 +163,13 @@ class SpatialDecoder(nn.Module):
         return self.layers(field)
 
 
+def prior_logits(frequency: torch.Tensor, eps: float = 0.02) -> torch.Tensor:
+    """``logit(frequency)`` clamped to ``[eps, 1 - eps]``: a start the optimiser can leave (a
+    never-occupied cell would otherwise start at -inf). The sign, and so the 0.5-threshold
+    decision, is the prior's."""
+    return torch.logit(frequency.float().clamp(eps, 1 - eps))
+
+
 class OccupancyHead(nn.Module):
     """Per-cell prediction head ``(B, C, H, W) -> (B, H, W)`` logits: 1x1 convolutions plus a
     learned bias per output cell ``(H, W)``.
@@ -184,14 +191,20 @@ class OccupancyHead(nn.Module):
         return self.logit(F.gelu(self.hidden(self.norm(h)))).squeeze(1) + self.cell_bias
 
     @torch.no_grad()
-    def set_cell_prior(self, frequency: torch.Tensor, eps: float = 0.02) -> None:
-        """Start the per-cell bias at ``logit(frequency)``, ``frequency`` ``(H, W)`` in [0, 1],
-        and the shared bias at 0: the image-dependent part is learned on top.
+    def clear_biases(self) -> None:
+        """Shared and per-cell bias to 0: the head then outputs only its image-dependent part."""
+        self.logit.bias.zero_()
+        self.cell_bias.zero_()
+
+    @torch.no_grad()
+    def set_cell_prior(self, frequency: torch.Tensor) -> None:
+        """Start the per-cell bias at ``prior_logits(frequency)``, ``frequency`` ``(H, W)`` in
+        [0, 1], and the shared bias at 0: the image-dependent part is learned on top.
 
         The last layer's weights keep their random init on purpose. Zeroing them makes the
         untrained model the prior exactly, but with a randomly initialised encoder it also
         stalls learning: the gradient reaching the features is proportional to those weights,
         which then flip sign step by step while the features carry no signal yet (measured:
         after 400 steps the weights were ~0.007 and the training loss had not moved)."""
-        self.logit.bias.zero_()
-        self.cell_bias.copy_(torch.logit(frequency.float().clamp(eps, 1 - eps)))  # = aquabev.prior_logits
+        self.clear_biases()
+        self.cell_bias.copy_(prior_logits(frequency))
