@@ -78,6 +78,17 @@ def test_session_4_is_the_odd_one_out() -> None:
         conditions_for(9)
 
 
+
+def test_sediment_echo_follows_the_sediment() -> None:
+    """Finer, darker sediment echoes weaker in every dive, and the held-out mud the weakest, so
+    the training dives show the model what a weak seabed echo looks like without showing it
+    session 4's water."""
+    train = sorted((PRESETS[s] for s in (2, 3, 5, 6, 7, 8)), key=lambda c: c.seabed_reflectivity)
+    assert len({c.seabed_reflectivity for c in train}) >= 4  # not one value for every dive
+    assert "muddy" in train[0].description and "gravel" in train[-1].description
+    assert conditions_for(4).seabed_reflectivity < train[0].seabed_reflectivity
+    assert sum(conditions_for(4).sediment_albedo) < sum(train[0].sediment_albedo)
+
 # -- meshes, layout, trajectories ------------------------------------------------------------
 @pytest.mark.parametrize("part", [
     meshes.icosphere(2), meshes.hull(10.0, 4.0, 2.0),
