@@ -59,6 +59,9 @@ class ModelConfig:
     # train.init_from_prior it starts at the prior's logits exactly (a polar bias can only hold
     # the prior resampled to the coarser polar grid), so the network learns a residual on it.
     cartesian_cell_bias: bool = False
+    # Polar variants: learned attention logits that start each azimuth's queries on the image
+    # columns of that azimuth (``aquabev.model.polar.AzimuthAttentionPrior``).
+    azimuth_attention_prior: bool = False
 
     def __post_init__(self) -> None:
         if self.embed_dim % self.num_heads:

@@ -34,6 +34,7 @@ from ..losses import masked_bce, survival_loss
 from .decoders import OccupancyHead, RangeDecoder, SpatialDecoder, prior_logits
 from .encoder import ImageEncoder
 from .polar import (
+    AzimuthAttentionPrior,
     QueryField,
     cartesian_positions,
     polar_bin_centres,
@@ -81,6 +82,7 @@ class PolarBEVModel(BevModel):
         self.field = QueryField(polar.num_azimuth, polar.num_range, polar_positions(polar, cfg.embed_dim),
                                 cfg.num_heads, cfg.num_cross_layers, cfg.mlp_ratio,
                                 query_init=polar_query_init(polar, cfg.embed_dim))
+        self.attention_prior = AzimuthAttentionPrior(polar, cfg.num_heads) if cfg.azimuth_attention_prior else None
         self.decoder = decoder
         self.head = OccupancyHead(cfg.embed_dim, (polar.num_azimuth, polar.num_range))
         self.warp = PolarToCartesian(grid, polar)
@@ -98,7 +100,9 @@ class PolarBEVModel(BevModel):
             self.cartesian_bias.copy_(prior_logits(frequency))
 
     def forward(self, images: torch.Tensor) -> BevOutput:
-        polar_logits = self.head(self.decoder(self.field(self.encoder(images))))
+        tokens, columns = self.encoder.tokens_and_columns(images)
+        prior = None if self.attention_prior is None else self.attention_prior(columns)
+        polar_logits = self.head(self.decoder(self.field(tokens, prior)))
         logits = self.warp(polar_logits)
         if self.cartesian_bias is not None:
             logits = logits + self.cartesian_bias

@@ -108,9 +108,16 @@ class ImageEncoder(nn.Module):
         self.register_buffer("pixel_std", std.view(1, 3, 1, 1), persistent=False)
 
     def forward(self, images: torch.Tensor) -> torch.Tensor:
+        return self.tokens_and_columns(images)[0]
+
+    def tokens_and_columns(self, images: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Image tokens ``(B, N, C)`` and the normalised column (0 left edge, 1 right edge) of
+        every token ``(N,)``, for attention biases that depend on where a token lies."""
         features = self.backbone(self.normalise(images))
         tokens = [self._tokens(k, feature) for k, feature in enumerate(features)]
-        return self.norm(torch.cat(tokens, dim=1))
+        columns = [((torch.arange(f.shape[-1], device=f.device) + 0.5) / f.shape[-1]).repeat(f.shape[-2])
+                   for f in features]
+        return self.norm(torch.cat(tokens, dim=1)), torch.cat(columns)
 
     def normalise(self, images: torch.Tensor) -> torch.Tensor:
         """``(B, 3, H, W)`` in [0, 255] -> the backbone's input.

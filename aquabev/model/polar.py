@@ -38,13 +38,24 @@ class CrossAttentionLayer(nn.Module):
         self.norm_mlp = nn.LayerNorm(dim)
         self.mlp = nn.Sequential(nn.Linear(dim, hidden), nn.GELU(), nn.Linear(hidden, dim))
 
-    def forward(self, queries: torch.Tensor, tokens: torch.Tensor) -> torch.Tensor:
+    def forward(self, queries: torch.Tensor, tokens: torch.Tensor,
+                attn_prior: tuple[torch.Tensor, torch.Tensor] | None = None) -> torch.Tensor:
+        """``attn_prior``: optional extra (query, key) channels whose dot product is added to the
+        attention logits unscaled, shapes broadcastable to ``(B, heads, Q, e)`` and
+        ``(B, heads, N, e)`` (see ``AzimuthAttentionPrior``)."""
         b, q_len, dim = queries.shape
         heads, head_dim = self.num_heads, dim // self.num_heads
         q = self.to_q(self.norm_q(queries)).view(b, q_len, heads, head_dim).transpose(1, 2)
         kv = self.to_kv(self.norm_kv(tokens)).view(b, tokens.shape[1], 2, heads, head_dim)
         k, v = kv.permute(2, 0, 3, 1, 4)
-        attended = F.scaled_dot_product_attention(q, k, v)
+        scale = head_dim ** -0.5
+        if attn_prior is not None:
+            q_extra, k_extra = (t.to(q.dtype) for t in attn_prior)
+            q = torch.cat([q, (q_extra / scale).expand(b, heads, q_len, -1)], dim=-1)
+            k = torch.cat([k, k_extra.expand(b, heads, k.shape[2], -1)], dim=-1)
+            # Values padded to the same width: the fused CPU kernels need it (3.5x faster).
+            v = F.pad(v, (0, q.shape[-1] - head_dim))
+        attended = F.scaled_dot_product_attention(q, k, v, scale=scale)[..., :head_dim]
         queries = queries + self.out(attended.transpose(1, 2).reshape(b, q_len, dim))
         return queries + self.mlp(self.norm_mlp(queries))
 
@@ -68,12 +79,61 @@ class QueryField(nn.Module):
         self.layers = nn.ModuleList(CrossAttentionLayer(dim, num_heads, mlp_ratio) for _ in range(num_layers))
         self.norm = nn.LayerNorm(dim)
 
-    def forward(self, tokens: torch.Tensor) -> torch.Tensor:
+    def forward(self, tokens: torch.Tensor,
+                attn_prior: tuple[torch.Tensor, torch.Tensor] | None = None) -> torch.Tensor:
         queries = (self.query + self.position).unsqueeze(0).expand(tokens.shape[0], -1, -1)
         for layer in self.layers:
-            queries = layer(queries, tokens)
+            queries = layer(queries, tokens, attn_prior)
         field = self.norm(queries)
         return field.transpose(1, 2).reshape(tokens.shape[0], -1, self.rows, self.cols)
+
+
+class AzimuthAttentionPrior(nn.Module):
+    """Learned attention logits that start every polar query looking at the image columns of
+    its own azimuth: ``-w_h (c_n - u(a))^2`` for head ``h``, token column ``c_n`` in [0, 1]
+    (left to right) and ``u(a) = 0.5 - 0.5 g a / a_max``.
+
+    It assumes only what the polar warp's "left is left" already does: the camera looks where
+    the sonar looks, so a larger (more leftward) azimuth lies further left in the image. The gain
+    ``g`` (how much of the image the sector spans) and each head's sharpness ``w_h`` are learned;
+    half the heads start sharp (a Gaussian of ``sigma`` image widths), the rest start without a
+    bias and keep the whole image in view. Without it a randomly initialised model must first
+    discover the column-azimuth correspondence through the query and key projections.
+
+    The bias is applied as two extra query/key channels, not as an additive mask: up to a
+    per-query constant (which softmax ignores) ``-w (c - u)^2 = [2 w u, -w] . [c, c^2]``. A
+    learned additive mask would make PyTorch's attention backward materialise a
+    ``(B, heads, Q, N)`` gradient, which tripled the attention's cost on CPU.
+    """
+
+    def __init__(self, polar: PolarConfig, num_heads: int, sigma: float = 0.1) -> None:
+        super().__init__()
+        azimuth, _ = polar_bin_centres(polar)
+        self.register_buffer("azimuth", azimuth / math.radians(polar.azimuth_max_deg), persistent=False)
+        self.num_range = polar.num_range
+        sharp = math.log(math.expm1(1.0 / (2 * sigma ** 2)))  # softplus^-1 of 1 / (2 sigma^2)
+        start = torch.full((num_heads,), -12.0)  # softplus(-12) ~ 6e-6: no bias
+        start[: max(1, num_heads // 2)] = sharp
+        self.raw_sharpness = nn.Parameter(start)
+        self.gain = nn.Parameter(torch.ones(()))
+
+    def forward(self, token_columns: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Token columns ``(N,)`` in [0, 1] -> (query channels ``(1, heads, A * R, 2)``, key
+        channels ``(1, 1, N, 2)``), queries azimuth-major like the polar field (every range bin
+        of an azimuth shares its row)."""
+        centre = 0.5 - 0.5 * self.gain * self.azimuth  # (A,)
+        w = F.softplus(self.raw_sharpness)[:, None]  # (H, 1)
+        q = torch.stack([2 * w * centre[None, :], -w.expand(-1, centre.shape[0])], dim=-1)  # (H, A, 2)
+        heads, a, _ = q.shape
+        q = q[:, :, None, :].expand(heads, a, self.num_range, 2).reshape(1, heads, a * self.num_range, 2)
+        c = token_columns.to(q.dtype)
+        return q, torch.stack([c, c * c], dim=-1)[None, None]
+
+    def bias(self, token_columns: torch.Tensor) -> torch.Tensor:
+        """The same logits as an explicit ``(1, heads, A * R, N)`` additive bias (for tests and
+        plots; softmax-equivalent to ``forward``)."""
+        q, k = self.forward(token_columns)
+        return q @ k.transpose(-1, -2)
 
 
 def polar_bin_centres(polar: PolarConfig) -> tuple[torch.Tensor, torch.Tensor]:

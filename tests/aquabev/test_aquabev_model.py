@@ -172,6 +172,61 @@ def test_cartesian_cell_bias_starts_at_the_prior_at_full_resolution() -> None:
     assert model.cartesian_bias.grad is not None
 
 
+
+def test_azimuth_attention_prior_points_each_azimuth_at_its_own_image_columns() -> None:
+    """Left is left: the leftmost azimuth (the last bin, +azimuth_max) attends most to the
+    leftmost tokens, the rightmost to the rightmost, the centre to the centre; every range bin
+    of an azimuth shares its row; the free heads start without a bias."""
+    from aquabev.model.polar import AzimuthAttentionPrior
+
+    prior = AzimuthAttentionPrior(POLAR, num_heads=4)
+    columns = torch.linspace(0.0, 1.0, 21)
+    bias = prior.bias(columns).detach()[0].view(4, POLAR.num_azimuth, POLAR.num_range, 21)
+    bias = bias - bias.amax(dim=-1, keepdim=True)  # the softmax-invariant per-query constant
+    sharp, free = bias[0], bias[-1]
+    assert float(columns[sharp[-1, 0].argmax()]) == 0.0  # +48 deg (left) -> left edge
+    assert float(columns[sharp[0, 0].argmax()]) == 1.0  # -48 deg (right) -> right edge
+    middle = POLAR.num_azimuth // 2
+    assert abs(float(columns[sharp[middle, 0].argmax()]) - 0.5) <= 0.05
+    assert torch.equal(sharp[:, :1].expand_as(sharp), sharp)  # the same for every range bin
+    assert float(free.abs().max()) < 1e-4
+    exact = -torch.nn.functional.softplus(prior.raw_sharpness.detach())[:, None, None] * (
+        columns[None, None, :] - (0.5 - 0.5 * prior.azimuth)[None, :, None]) ** 2
+    torch.testing.assert_close(bias[:, :, 0], exact - exact.amax(dim=-1, keepdim=True), atol=1e-4, rtol=0)
+
+
+def test_attention_prior_channels_equal_an_additive_bias() -> None:
+    """The extra query/key channels change the attention exactly as adding the bias to its
+    logits would."""
+    from aquabev.model.polar import AzimuthAttentionPrior, CrossAttentionLayer
+
+    torch.manual_seed(0)
+    polar = PolarConfig(num_azimuth=6, num_range=5)
+    prior, layer = AzimuthAttentionPrior(polar, num_heads=2), CrossAttentionLayer(8, 2, 2.0)
+    queries, tokens = torch.randn(3, 30, 8), torch.randn(3, 7, 8)
+    columns = torch.rand(7)
+    got = layer(queries, tokens, prior(columns))
+    q = layer.to_q(layer.norm_q(queries)).view(3, 30, 2, 4).transpose(1, 2)
+    k, v = layer.to_kv(layer.norm_kv(tokens)).view(3, 7, 2, 2, 4).permute(2, 0, 3, 1, 4)
+    attn = torch.softmax(q @ k.transpose(-1, -2) / 2.0 + prior.bias(columns), dim=-1)
+    attended = layer.out((attn @ v).transpose(1, 2).reshape(3, 30, 8))
+    want = queries + attended
+    want = want + layer.mlp(layer.norm_mlp(want))
+    torch.testing.assert_close(got, want, atol=1e-5, rtol=1e-5)
+
+
+def test_azimuth_attention_prior_is_learned_with_one_column_per_token() -> None:
+    """The prior's gain and sharpness get a gradient, and the encoder reports one column in
+    (0, 1) for every token it returns."""
+    cfg = dataclasses.replace(_tiny("aquabev"), azimuth_attention_prior=True)
+    model = build_model(cfg, GRID, POLAR, IMAGE)
+    images = torch.rand(2, 3, *IMAGE) * 255
+    out = model(images)
+    out.logits[:, model.valid].sum().backward()
+    assert model.attention_prior.gain.grad is not None and model.attention_prior.raw_sharpness.grad.abs().sum() > 0
+    _, columns = model.encoder.tokens_and_columns(images)
+    assert columns.shape[0] == model.encoder(images).shape[1] and 0 < columns.min() < columns.max() < 1
+
 def test_retinex_removes_smooth_illumination() -> None:
     """A lamp hotspot multiplies the scene by a smooth field; retinex + per-image
     normalisation sees (nearly) the same image with and without it."""
