@@ -97,7 +97,14 @@ class ImageEncoder(nn.Module):
         self.input_norm = input_norm
         self.backbone = create_backbone(timm_name, pretrained, image_size, feature_levels)
         channels = self.backbone.feature_info.channels()
-        self.proj = nn.ModuleList(nn.Conv2d(c, embed_dim, 1) for c in channels)
+        # 1x1 projection + GroupNorm, as Deformable DETR's input projection: the projected
+        # features must be on the scale of the position encoding added next. Without the norm
+        # a randomly initialised backbone's projected features were so small next to the
+        # position that the tokens varied between images by 3 % of their spread (measured), and
+        # every query read the same tokens whatever the image.
+        groups = math.gcd(32, embed_dim)
+        self.proj = nn.ModuleList(nn.Sequential(nn.Conv2d(c, embed_dim, 1), nn.GroupNorm(groups, embed_dim))
+                                  for c in channels)
         self.level_embed = nn.Parameter(torch.zeros(len(channels), embed_dim))
         self.norm = nn.LayerNorm(embed_dim)
         self.embed_dim = embed_dim

@@ -227,6 +227,18 @@ def test_azimuth_attention_prior_is_learned_with_one_column_per_token() -> None:
     _, columns = model.encoder.tokens_and_columns(images)
     assert columns.shape[0] == model.encoder(images).shape[1] and 0 < columns.min() < columns.max() < 1
 
+
+def test_image_tokens_carry_the_image_not_only_their_position() -> None:
+    """At random init the tokens must differ between images by a fair share of their spread
+    (the projection's GroupNorm puts features on the scale of the position encoding; without
+    it the share was 3 % and every query read the same tokens whatever the image)."""
+    torch.manual_seed(0)
+    encoder = ImageEncoder("resnet10t", 32, (-2, -1), IMAGE, input_norm="per_image").eval()
+    with torch.no_grad():
+        tokens = encoder(torch.rand(8, 3, *IMAGE) * 255)
+    between_images = tokens.std(dim=0).mean() / tokens.std()
+    assert between_images > 0.15
+
 def test_retinex_removes_smooth_illumination() -> None:
     """A lamp hotspot multiplies the scene by a smooth field; retinex + per-image
     normalisation sees (nearly) the same image with and without it."""
