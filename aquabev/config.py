@@ -40,7 +40,7 @@ class ModelConfig:
     variant: str = "aquabev"
     encoder: str = "convnext_base"
     pretrained: str = "none"
-    input_norm: str = "dataset"  # "dataset" (backbone mean/std), "per_image" (grey world) or "retinex"
+    input_norm: str = "dataset"  # "dataset" (backbone mean/std), "per_image" (grey world), "retinex", "luminance"
     feature_levels: tuple[int, ...] = (-2, -1)
     embed_dim: int = 192
     num_heads: int = 6

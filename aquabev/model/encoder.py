@@ -21,7 +21,7 @@ from .posenc import sincos_2d
 
 log = logging.getLogger(__name__)
 
-INPUT_NORMS = ("dataset", "per_image", "retinex")
+INPUT_NORMS = ("dataset", "per_image", "retinex", "luminance")
 
 
 def create_backbone(timm_name: str, pretrained: str, image_size: tuple[int, int],
@@ -113,6 +113,7 @@ class ImageEncoder(nn.Module):
         std = torch.tensor(cfg.get("std", (0.229, 0.224, 0.225))) * 255.0
         self.register_buffer("pixel_mean", mean.view(1, 3, 1, 1), persistent=False)
         self.register_buffer("pixel_std", std.view(1, 3, 1, 1), persistent=False)
+        self.register_buffer("luma", torch.tensor([0.299, 0.587, 0.114]).view(1, 3, 1, 1), persistent=False)  # Rec. 601
 
     def forward(self, images: torch.Tensor) -> torch.Tensor:
         return self.tokens_and_columns(images)[0]
@@ -133,10 +134,19 @@ class ImageEncoder(nn.Module):
         per-channel mean and std (grey-world colour constancy): removes the colour cast and
         brightness of the water, which differ from dive to dive and are the first shortcut a
         model trained from scratch takes. "retinex": ``retinex`` first, then per image.
+        "luminance": the image's luminance only, normalised by its own mean and std and given
+        to all three input channels. Water colours a scene by wavelength-dependent attenuation,
+        the most dive-specific thing in an underwater image; geometry is in the luminance. (In
+        olive water the blue channel holds almost nothing, and per-channel normalisation
+        blows its noise up into purple corners that no clear-water image has.)
         """
         x = images.float()
         if self.input_norm == "dataset":
             return (x - self.pixel_mean) / self.pixel_std
+        if self.input_norm == "luminance":
+            y = (x * self.luma.to(x.dtype)).sum(dim=1, keepdim=True)
+            y = (y - y.mean(dim=(2, 3), keepdim=True)) / y.std(dim=(2, 3), keepdim=True).clamp(min=1.0)
+            return y.expand(-1, 3, -1, -1)
         if self.input_norm == "retinex":
             x = retinex(x)
         mean = x.mean(dim=(2, 3), keepdim=True)

@@ -265,6 +265,16 @@ def test_per_image_normalisation_removes_colour_cast() -> None:
         ImageEncoder("resnet10t", 16, (-1,), IMAGE, input_norm="whiten")
 
 
+def test_luminance_normalisation_ignores_the_water_colour() -> None:
+    """Grey input, the same in all three channels, unchanged by brightness and contrast."""
+    encoder = ImageEncoder("resnet10t", 16, (-1,), IMAGE, input_norm="luminance")
+    grey = torch.rand(1, 1, *IMAGE) * 100
+    images = grey.expand(-1, 3, -1, -1).clone()
+    out = encoder.normalise(images)
+    assert torch.equal(out[:, 0], out[:, 1]) and torch.equal(out[:, 1], out[:, 2])
+    torch.testing.assert_close(encoder.normalise(images * 1.7 + 20), out, rtol=1e-4, atol=1e-4)
+
+
 def test_unknown_variant_and_bad_config_are_refused(tmp_path: Path) -> None:
     with pytest.raises(ConfigError, match="registered"):
         build_model(ModelConfig(variant="bevformer"), GRID, POLAR, IMAGE)
