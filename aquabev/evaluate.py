@@ -3,7 +3,8 @@
 
 ``evaluate`` writes into its output directory::
 
-    metrics.json       dataset metrics, the checkpoint, sessions and metric definitions
+    metrics.json       dataset metrics (plus ``logit_spread``, see ``LogitSpread``), the
+                       checkpoint, sessions and metric definitions
     frames.parquet     one row per frame: identity, TP/FP/FN and IoU per region, bF1, Chamfer
     table.md/.tex      a Table-1-style row for this model
     qualitative.png    RGB | prediction | target for a few frames
@@ -87,10 +88,12 @@ def evaluate_model(model: BevModel, dataset: ShardDataset, indices: Sequence[int
     indices = list(range(len(dataset))) if indices is None else list(indices)
     valid = model.valid.cpu().numpy() & dataset.sector
     acc = MetricAccumulator(dataset.grid)
+    spread = LogitSpread(valid)
     rows: list[dict[str, Any]] = []
     examples, wanted = [], set(example_indices)
     position = 0
     for batch, probs in predict_batches(model, dataset, indices, batch_size, device, num_workers, amp):
+        spread.update(probs)
         for b in range(len(probs)):
             occupied = batch["occupied"][b].numpy()
             target = np.where(occupied, metrics_mod.OCCUPIED, batch["observed"][b].numpy().astype(np.uint8))
@@ -100,7 +103,31 @@ def evaluate_model(model: BevModel, dataset: ShardDataset, indices: Sequence[int
             if indices[position] in wanted:
                 examples.append((batch["image"][b].permute(1, 2, 0).numpy(), probs[b], target, valid))
             position += 1
-    return EvalResult(acc.summary(), rows, examples)
+    return EvalResult({**acc.summary(), "logit_spread": spread.value()}, rows, examples)
+
+
+class LogitSpread:
+    """How much a model's output depends on the image: the standard deviation over frames of
+    each valid cell's logit, averaged over the cells. 0 for the prior (one map for every
+    frame); a model that only learned a calibrated map scores near 0 too, whatever its IoU."""
+
+    def __init__(self, valid: np.ndarray) -> None:
+        self.valid, self.count = valid, 0
+        self.total = np.zeros(int(valid.sum()))
+        self.squares = np.zeros(int(valid.sum()))
+
+    def update(self, probs: np.ndarray) -> None:
+        p = np.clip(probs[:, self.valid].astype(np.float64), 1e-6, 1 - 1e-6)
+        logits = np.log(p) - np.log1p(-p)
+        self.count += len(logits)
+        self.total += logits.sum(axis=0)
+        self.squares += (logits ** 2).sum(axis=0)
+
+    def value(self) -> float:
+        if self.count == 0:
+            return math.nan
+        mean = self.total / self.count
+        return float(np.sqrt(np.maximum(self.squares / self.count - mean ** 2, 0.0)).mean())
 
 
 def _identity_columns(dataset: ShardDataset, rows: list[dict[str, Any]]) -> None:

@@ -116,3 +116,20 @@ def test_boundary_of_a_solid_block_is_its_rim() -> None:
     block[1:5, 1:5] = True
     rim = boundary(block)
     assert rim.sum() == 12 and not rim[2:4, 2:4].any()
+
+
+def test_logit_spread_is_zero_for_one_map_and_the_std_of_the_logits_otherwise() -> None:
+    from aquabev.evaluate import LogitSpread
+
+    valid = np.zeros((3, 4), bool)
+    valid[1:, :2] = True
+    same = LogitSpread(valid)
+    frame = np.random.default_rng(0).uniform(0.1, 0.9, (3, 4)).astype(np.float32)
+    for _ in range(3):
+        same.update(np.stack([frame, frame]))
+    assert same.value() == pytest.approx(0.0, abs=1e-6)
+    two = LogitSpread(valid)
+    p = 1 / (1 + math.exp(-1.0))  # logit +1 and -1: std 1 in every valid cell
+    two.update(np.stack([np.full((3, 4), p), np.full((3, 4), 1 - p)]).astype(np.float32))
+    assert two.value() == pytest.approx(1.0, rel=1e-5)
+    assert math.isnan(LogitSpread(valid).value())
