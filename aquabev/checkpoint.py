@@ -20,7 +20,7 @@ from .config import ExperimentConfig, ModelConfig
 from .model.aquabev import BevModel, build_model
 
 FORMAT = "aquabev-checkpoint"
-VERSION = 1
+VERSION = 2  # 2: GroupNorm in the encoder's token projection
 
 
 def model_args(cfg: ExperimentConfig, grid: GridConfig, polar: PolarConfig) -> dict[str, Any]:
@@ -62,6 +62,10 @@ def load_model(path: Path, device: str | torch.device = "cpu") -> tuple[BevModel
     model_cfg = dataclasses.replace(model_cfg, pretrained="none")
     model = build_model(model_cfg, GridConfig(**args["grid"]), PolarConfig(**args["polar"]),
                         tuple(args["image_size"]))
-    model.load_state_dict(payload["model"])
+    try:
+        model.load_state_dict(payload["model"])
+    except RuntimeError as exc:  # the weights do not fit the network this code builds
+        raise FormatError(f"{path}: weights do not match the {model_cfg.variant!r} network of this "
+                          f"code ({str(exc).splitlines()[0]})") from exc
     cfg = ExperimentConfig.from_dict(payload["config"])
     return model.to(device).eval(), cfg, payload

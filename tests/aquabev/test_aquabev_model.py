@@ -100,6 +100,20 @@ def test_checkpoint_round_trip(tmp_path: Path) -> None:
         torch.testing.assert_close(loaded(images).logits, model(images).logits)
 
 
+
+def test_checkpoint_whose_weights_do_not_fit_is_refused_naming_the_file(tmp_path: Path) -> None:
+    from uscenes_tools.errors import FormatError
+
+    cfg = load_config("tiny", ['model.encoder="resnet10t"', "model.embed_dim=16", "model.num_heads=2",
+                               "model.num_azimuth=16", "model.num_range=24"])
+    model = build_model(cfg.model, GRID, POLAR, cfg.data.image_size)
+    save_checkpoint(tmp_path / "best.pt", model, cfg, epoch=1)
+    payload = torch.load(tmp_path / "best.pt", weights_only=True)
+    payload["model"] = {k.replace("proj.0.0.", "proj.0."): v for k, v in payload["model"].items()}  # v1 layout
+    torch.save(payload, tmp_path / "old.pt")
+    with pytest.raises(FormatError, match=r"old\.pt: weights do not match the 'aquabev' network"):
+        load_model(tmp_path / "old.pt")
+
 def test_encoder_weights_from_a_local_file(tmp_path: Path) -> None:
     reference = timm.create_model("resnet10t", pretrained=False)
     path = tmp_path / "resnet10t.pth"
