@@ -122,9 +122,7 @@ class ImageEncoder(nn.Module):
         """Image tokens ``(B, N, C)`` and the normalised column (0 left edge, 1 right edge) of
         every token ``(N,)``, for attention biases that depend on where a token lies."""
         features = self.backbone(self.normalise(images))
-        tokens = [self._tokens(k, feature) for k, feature in enumerate(features)]
-        columns = [((torch.arange(f.shape[-1], device=f.device) + 0.5) / f.shape[-1]).repeat(f.shape[-2])
-                   for f in features]
+        tokens, columns = zip(*(self._tokens(k, feature) for k, feature in enumerate(features)), strict=True)
         return self.norm(torch.cat(tokens, dim=1)), torch.cat(columns)
 
     def normalise(self, images: torch.Tensor) -> torch.Tensor:
@@ -143,22 +141,21 @@ class ImageEncoder(nn.Module):
         x = images.float()
         if self.input_norm == "dataset":
             return (x - self.pixel_mean) / self.pixel_std
-        if self.input_norm == "luminance":
-            y = (x * self.luma.to(x.dtype)).sum(dim=1, keepdim=True)
-            y = (y - y.mean(dim=(2, 3), keepdim=True)) / y.std(dim=(2, 3), keepdim=True).clamp(min=1.0)
-            return y.expand(-1, 3, -1, -1)
         if self.input_norm == "retinex":
             x = retinex(x)
+        elif self.input_norm == "luminance":
+            x = (x * self.luma.to(x.dtype)).sum(dim=1, keepdim=True)
         mean = x.mean(dim=(2, 3), keepdim=True)
-        std = x.std(dim=(2, 3), keepdim=True).clamp(min=1.0 if self.input_norm == "per_image" else 1e-3)
-        return (x - mean) / std
+        std = x.std(dim=(2, 3), keepdim=True).clamp(min=1e-3 if self.input_norm == "retinex" else 1.0)
+        return ((x - mean) / std).expand(-1, 3, -1, -1)
 
-    def _tokens(self, k: int, feature: torch.Tensor) -> torch.Tensor:
-        """One level ``(B, c, h, w)`` -> ``(B, h * w, C)`` with position and level embedding."""
+    def _tokens(self, k: int, feature: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """One level ``(B, c, h, w)`` -> tokens ``(B, h * w, C)`` with position and level
+        embedding, and each token's normalised column ``(h * w,)`` (row-major)."""
         f = self.proj[k](feature)
         h, w = f.shape[-2:]
         rows = (torch.arange(h, device=f.device) + 0.5) / h
         cols = (torch.arange(w, device=f.device) + 0.5) / w
         pos = sincos_2d(rows, cols, self.embed_dim, scale=1.0 / torch.pi).to(f.dtype)
-        return f.flatten(2).transpose(1, 2) + pos + self.level_embed[k].to(f.dtype)
+        return f.flatten(2).transpose(1, 2) + pos + self.level_embed[k].to(f.dtype), cols.repeat(h)
 
