@@ -29,7 +29,7 @@ from uscenes_tools.raycast import (
 
 GOLDEN = json.loads((Path(__file__).parent / "data" / "raycast_golden.json").read_text())
 GRIDS = {name: GridConfig(**spec) for name, spec in GOLDEN["grids"].items()}
-SONAR_RECORDING = Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "ship_short.sonar"
+SONAR_RECORDING = Path(__file__).resolve().parent / "data" / "real" / "ship_short.sonar"
 
 
 def _cells(mask: np.ndarray) -> set[tuple[int, int]]:
@@ -313,7 +313,6 @@ def _recording_cloud():
     return streams, cloud
 
 
-@pytest.mark.skipif(not SONAR_RECORDING.is_file(), reason="shared real recording not present")
 def test_real_recording_hull_is_occupied_with_free_water_in_front() -> None:
     streams, cloud = _recording_cloud()
     grid = GridConfig()

@@ -14,7 +14,7 @@ from uscenes_tools.rosio import LogWriter
 
 T0 = 1_716_815_835_840_639_990  # a real Sonar 3D-15 stamp (ship_short.sonar)
 PERIOD = 100_000_000  # 10 Hz
-SHARED_DATA = Path(__file__).resolve().parents[2] / ".." / "shared" / "data"
+REAL_DATA = Path(__file__).resolve().parents[1] / "data" / "real"  # the real recording, MIT
 FORMATS = ("mcap", "db3", "bag")
 
 

@@ -17,7 +17,7 @@ from uscenes_tools.errors import LogReadError, LogWriteError
 from uscenes_tools.records import SonarScan
 from uscenes_tools.rosio import LogWriter, open_log, read_streams
 
-from .conftest import SHARED_DATA, T0, log_path, make_rig_log, write_rig_log
+from .conftest import REAL_DATA, T0, log_path, make_rig_log, write_rig_log
 
 CFG = PipelineConfig()
 
@@ -177,7 +177,7 @@ def test_undecodable_message_is_skipped_and_reported(tmp_path: Path) -> None:
 
 
 def test_truncated_sonar_file(tmp_path: Path) -> None:
-    data = (SHARED_DATA / "ship_short.sonar").read_bytes()
+    data = (REAL_DATA / "ship_short.sonar").read_bytes()
     path = tmp_path / "cut.sonar"
     path.write_bytes(data[: len(data) // 2])
     with pytest.raises(LogReadError, match=r"cut\.sonar: broken Range Image Protocol packet"):
@@ -185,7 +185,7 @@ def test_truncated_sonar_file(tmp_path: Path) -> None:
 
 
 def test_sonar_packet_with_bad_crc_is_skipped(tmp_path: Path) -> None:
-    data = bytearray((SHARED_DATA / "ship_short.sonar").read_bytes())
+    data = bytearray((REAL_DATA / "ship_short.sonar").read_bytes())
     (length,) = struct.unpack_from("<I", data, 4)
     data[length - 1] ^= 0xFF  # the CRC of the first packet (a RangeImage)
     path = tmp_path / "crc.sonar"

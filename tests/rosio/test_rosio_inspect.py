@@ -11,7 +11,7 @@ from click.testing import CliRunner
 from uscenes_tools.cli import cli
 from uscenes_tools.rosio.inspect import format_utc, inspect_log
 
-from .conftest import FORMATS, SHARED_DATA, log_path, make_rig_log, write_rig_log
+from .conftest import FORMATS, REAL_DATA, log_path, make_rig_log, write_rig_log
 
 
 @pytest.mark.parametrize("fmt", FORMATS)
@@ -45,9 +45,7 @@ def test_cli_json_and_table(tmp_path: Path) -> None:
 
 
 def test_inspect_native_sonar_file() -> None:
-    if not (SHARED_DATA / "ship_short.sonar").is_file():
-        pytest.skip("shared data not present")
-    summary = inspect_log(SHARED_DATA / "ship_short.sonar")
+    summary = inspect_log(REAL_DATA / "ship_short.sonar")
     bitmap, ranges = summary.topics
     assert bitmap.name == "BitmapImageGreyscale8"
     assert ranges.name == "RangeImage" and ranges.count == 6

@@ -10,10 +10,9 @@ from uscenes_tools.config import load_pipeline
 from uscenes_tools.rosio import open_log, read_streams
 from uscenes_tools.rosio.sonar_source import RANGE_IMAGE, range_image_points
 
-from .conftest import SHARED_DATA
+from .conftest import REAL_DATA
 
-SONAR_FILE = SHARED_DATA / "ship_short.sonar"
-pytestmark = pytest.mark.skipif(not SONAR_FILE.is_file(), reason="shared data not present")
+SONAR_FILE = REAL_DATA / "ship_short.sonar"
 
 
 def test_read_streams_of_the_real_recording() -> None:
