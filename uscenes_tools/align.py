@@ -36,7 +36,7 @@ from scipy.spatial.transform import Rotation, Slerp
 from .clocks import MS, ClockReport, aligned_stamps, clock_report
 from .config import PipelineConfig, StaticTransformConfig
 from .geometry import flu_reference_rotation, invert_transform, make_transform, rpy_to_quat
-from .records import CameraInfo, ImageFrame, PoseSample, SonarScan, Transform
+from .records import CameraInfo, ImageFrame, PoseSample, SonarScan, Transform, tf2_frame_id
 
 log = logging.getLogger(__name__)
 
@@ -137,8 +137,8 @@ def _png_size(data: bytes) -> tuple[int, int] | None:
 
 
 def config_transforms(statics: Sequence[StaticTransformConfig]) -> list[Transform]:
-    """Static extrinsics of the pipeline definition as ``Transform`` records."""
-    return [Transform(0, s.parent, s.child, np.asarray(s.translation, dtype=np.float64),
+    """Static extrinsics of the pipeline definition as ``Transform`` records (tf2 frame ids)."""
+    return [Transform(0, tf2_frame_id(s.parent), tf2_frame_id(s.child), np.asarray(s.translation, dtype=np.float64),
                       rpy_to_quat(*np.deg2rad(np.asarray(s.rpy_deg, dtype=np.float64))))
             for s in statics]
 
@@ -187,6 +187,13 @@ class Extrinsics:
     def T_sonar_ref(self) -> np.ndarray:
         """(4, 4) rotation from the sonar driver's axes to REP-103."""
         return flu_reference_rotation(self.T_base_sonar)
+
+    def missing(self, cfg: PipelineConfig) -> str:
+        """What is not found, e.g. ``no TF path base_link -> sonar_link`` ("" when complete)."""
+        f = cfg.frames
+        gone = [f"{f.base} -> {child}" for child, T in ((f.sonar, self.T_base_sonar),
+                                                         (f.camera, self.T_base_camera)) if T is None]
+        return f"no TF path {' or '.join(gone)}" if gone else ""
 
     def T_ref_camera(self) -> np.ndarray:
         """(4, 4) camera frame in the reference frame (both fixed on the rig)."""
@@ -419,7 +426,7 @@ class _Context:
         if not check.ok:
             return DropReason.UNDECODABLE_IMAGE, check.problem
         if self.extrinsics.T_base_sonar is None or self.extrinsics.T_base_camera is None:
-            return DropReason.MISSING_EXTRINSICS, "sonar or camera extrinsics not found"
+            return DropReason.MISSING_EXTRINSICS, self.extrinsics.missing(self.cfg)
         if self.camera_info is None:
             return DropReason.MISSING_CAMERA_INFO, f"nothing on {self.cfg.topics.camera_info}"
         return None, ""

@@ -17,6 +17,7 @@ from pathlib import Path
 from typing import Any, Self
 
 from .errors import ConfigError
+from .records import tf2_frame_id
 
 PIPELINES_DIR = Path(__file__).resolve().parent.parent / "pipelines"
 
@@ -91,6 +92,13 @@ class FramesConfig:
     base: str = "base_link"
     sonar: str = "sonar_link"
     camera: str = "camera_optical_frame"
+
+    def __post_init__(self) -> None:
+        # tf2 semantics: "/base_link" in a definition is the frame "base_link" (records.tf2_frame_id)
+        for name in ("world", "base", "sonar", "camera"):
+            value = getattr(self, name)
+            if isinstance(value, str):
+                object.__setattr__(self, name, tf2_frame_id(value))
 
 
 @dataclass(frozen=True)

@@ -22,6 +22,17 @@ COMPRESSED_ENCODINGS = ("jpeg", "png")
 RAW_ENCODINGS = ("rgb8", "bgr8", "mono8")
 
 
+def tf2_frame_id(frame_id: str) -> str:
+    """A frame id as tf2 reads it: one leading ``/`` stripped (``/base_link`` -> ``base_link``).
+
+    ROS 1 drivers still publish ``/base_link``; tf2 (and so RViz, Foxglove and every ROS 2
+    tool) treats it as ``base_link``. The readers, the pipeline definition and the writers all
+    pass frame ids through this one function, so that a log and a definition that spell a
+    frame differently only by that slash name the same frame.
+    """
+    return frame_id[1:] if frame_id.startswith("/") else frame_id
+
+
 @dataclass(frozen=True, slots=True)
 class ImageFrame:
     """One camera image, bytes as they came (no re-encode)."""

@@ -4,6 +4,9 @@ ROS 2 logs use the Humble definitions, ROS 1 logs the Noetic ones. The two diffe
 builders hide: the ROS 1 ``std_msgs/Header`` has a ``seq``, ``CameraInfo`` spells its matrices
 ``D, K, R, P`` (ROS 2: ``d, k, r, p``), and the Noetic store of rosbags lacks
 ``tf2_msgs/TFMessage``, which we register from its (one-line) ROS 1 definition.
+
+Frame ids are written as tf2 reads them (``records.tf2_frame_id``: no leading ``/``), unless
+``leading_slash`` asks for the ``/base_link`` spelling of older ROS 1 drivers.
 """
 
 from __future__ import annotations
@@ -24,6 +27,7 @@ from ..records import (
     ImageFrame,
     PoseSample,
     Transform,
+    tf2_frame_id,
 )
 from .pointcloud2 import EncodedCloud
 
@@ -55,15 +59,22 @@ def stamp_parts(stamp_ns: int) -> tuple[int, int]:
 class MessageBuilder:
     """Builds rosbags message objects of one ROS version from the project's records."""
 
-    def __init__(self, ros_version: int) -> None:
+    def __init__(self, ros_version: int, *, leading_slash: bool = False) -> None:
         self.ros_version = ros_version
         self.store = typestore(ros_version)
         self.types = self.store.types
+        self.leading_slash = leading_slash
         self._seq: dict[str, int] = {}
+
+    def frame(self, frame_id: str) -> str:
+        """``frame_id`` normalised as tf2 does, with a ``/`` in front if ``leading_slash``."""
+        frame_id = tf2_frame_id(frame_id)
+        return f"/{frame_id}" if self.leading_slash and frame_id else frame_id
 
     def header(self, topic: str, stamp_ns: int, frame_id: str) -> Any:
         sec, nanosec = stamp_parts(stamp_ns)
         stamp = self.types["builtin_interfaces/msg/Time"](sec=sec, nanosec=nanosec)
+        frame_id = self.frame(frame_id)
         if self.ros_version == 2:
             return self.types["std_msgs/msg/Header"](stamp=stamp, frame_id=frame_id)
         seq = self._seq.get(topic, 0)
@@ -133,7 +144,7 @@ class MessageBuilder:
         zero = self.types["geometry_msgs/msg/Vector3"](x=0.0, y=0.0, z=0.0)
         twist = self.types["geometry_msgs/msg/Twist"](linear=zero, angular=zero)
         msg = self.types[msgtype](
-            header=header, child_frame_id=pose.child_frame_id,
+            header=header, child_frame_id=self.frame(pose.child_frame_id),
             pose=self.types["geometry_msgs/msg/PoseWithCovariance"](
                 pose=geometry, covariance=np.zeros(36)),
             twist=self.types["geometry_msgs/msg/TwistWithCovariance"](
@@ -142,7 +153,7 @@ class MessageBuilder:
 
     def tf(self, topic: str, transforms: Sequence[Transform]) -> tuple[str, Any]:
         stamped = [self.types["geometry_msgs/msg/TransformStamped"](
-            header=self.header(topic, t.stamp_ns, t.parent), child_frame_id=t.child,
+            header=self.header(topic, t.stamp_ns, t.parent), child_frame_id=self.frame(t.child),
             transform=self._transform(t.translation, t.rotation)) for t in transforms]
         return TFMESSAGE, self.types[TFMESSAGE](transforms=stamped)
 

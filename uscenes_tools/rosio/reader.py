@@ -29,6 +29,7 @@ from typing import Any
 from ruamel.yaml import YAML, YAMLError
 
 from ..config import PipelineConfig
+from ..diagnose import set_key, topic_suggestions
 from ..errors import LogReadError, format_stamp
 from ..records import CameraInfo, ImageFrame, PoseSample, SonarScan, Transform
 from . import convert
@@ -98,6 +99,8 @@ class LogStreams:
     source: Path
     topic_counts: dict[str, int]  # every topic of the log, read or not
     problems: list[str] = field(default_factory=list)  # non-fatal issues, one line each
+    topic_types: dict[str, str] = field(default_factory=dict)  # every topic -> message type
+    frame_ids: tuple[str, ...] = ()  # every frame the log names (TF and headers), tf2 ids
 
 
 def read_streams(path: Path, cfg: PipelineConfig) -> LogStreams:
@@ -133,21 +136,42 @@ def _topic_plan(path: Path, topics: dict[str, TopicInfo], cfg: PipelineConfig) -
     for role, topic, msgtypes, needed in expected:
         info = topics.get(topic)
         if info is None:
-            _missing_topic(path, topics, role, topic, needed, plan)
+            _missing_topic(path, topics, role, topic, msgtypes[0], needed, plan)
             continue
         if info.msgtype not in msgtypes:
             raise LogReadError(f"{path}: topic {topic} ({role}) has message type "
-                               f"{info.msgtype or 'unknown'}, expected {' or '.join(msgtypes)}")
+                               f"{info.msgtype or 'unknown'}, expected {' or '.join(msgtypes)}; "
+                               f"{_type_fix(role, topic, info.msgtype, msgtypes[0], topics)}")
         plan.roles[topic] = role
     return plan
 
 
+# The definition keys that name each role's topic and message type.
+_TOPIC_KEYS = {"image": ("topics.image", "topics.image_type"), "sonar": ("topics.sonar", ""),
+               "camera_info": ("topics.camera_info", ""), "pose": ("topics.pose", "topics.pose_type"),
+               "tf": ("topics.tf", ""), "tf_static": ("topics.tf_static", "")}
+_ROLE_TYPES = {"image": ("sensor_msgs/msg/CompressedImage", "sensor_msgs/msg/Image"),
+               "pose": POSE_TYPES}
+
+
+def _type_fix(role: str, topic: str, found: str, expected: str,
+              topics: dict[str, TopicInfo]) -> str:
+    """What to change for a topic of the wrong type: the type key, or the topic key."""
+    topic_key, type_key = _TOPIC_KEYS[role]
+    if type_key and found in _ROLE_TYPES.get(role, ()):
+        return f'set {type_key} = "{found}"'
+    types = {n: i.msgtype for n, i in topics.items()}
+    return set_key(topic_key, topic_suggestions(topic, expected, types))
+
+
 def _missing_topic(path: Path, topics: dict[str, TopicInfo], role: str, topic: str,
-                   needed: bool, plan: _TopicPlan) -> None:
+                   msgtype: str, needed: bool, plan: _TopicPlan) -> None:
     present = ", ".join(f"{n} ({i.msgtype})" for n, i in sorted(topics.items())) or "none"
     if role in ("image", "sonar"):
+        types = {n: i.msgtype for n, i in topics.items()}
+        fix = set_key(_TOPIC_KEYS[role][0], topic_suggestions(topic, msgtype, types))
         raise LogReadError(f"{path}: required {role} topic {topic} is not in the log; "
-                           f"topics present: {present}")
+                           f"topics present: {present}; {fix}")
     if needed or role in ("camera_info", "pose"):
         plan.problems.append(f"no {role} topic {topic} in the log")
 
@@ -223,7 +247,18 @@ class _Collector:
             poses=_by_stamp(poses, "poses", self.problems),
             static_transforms=static, dynamic_transforms=[t for t, _ in dynamic],
             source=source.path, topic_counts={n: i.count for n, i in sorted(topics.items())},
-            problems=source.problems + self.problems)
+            problems=source.problems + self.problems,
+            topic_types={n: i.msgtype for n, i in sorted(topics.items())},
+            frame_ids=self._frame_ids())
+
+    def _frame_ids(self) -> tuple[str, ...]:
+        """Every frame the log itself names (not the definition's fallbacks), sorted."""
+        named = {f for t in [*self.static, *(t for t, _ in self.dynamic)] for f in (t.parent, t.child)}
+        named |= {r.frame_id for r in [*self.images, *self.scans]}
+        named |= {f for p in self.poses for f in (p.frame_id, p.child_frame_id)}
+        if self.camera_info is not None:
+            named.add(self.camera_info.frame_id)
+        return tuple(sorted(named - {""}))
 
     def _check_frames(self, records: Iterable[ImageFrame | SonarScan], expected: str,
                       what: str) -> None:
@@ -276,4 +311,5 @@ def _native_streams(source: NativeSonarSource, cfg: PipelineConfig) -> LogStream
                       poses=[], static_transforms=complete_static([], cfg),
                       dynamic_transforms=[], source=source.path,
                       topic_counts=dict(sorted(counts.items())),
-                      problems=source.problems + problems)
+                      problems=source.problems + problems,
+                      frame_ids=(cfg.frames.sonar,) if scans else ())

@@ -10,7 +10,7 @@ import numpy as np
 
 from ..config import PipelineConfig
 from ..geometry import make_transform, rpy_to_quat, split_transform
-from ..records import PoseSample, Transform
+from ..records import PoseSample, Transform, tf2_frame_id
 
 log = logging.getLogger(__name__)
 
@@ -34,13 +34,13 @@ def complete_static(static: list[Transform], cfg: PipelineConfig) -> list[Transf
     have = {(t.parent, t.child) for t in static}
     out = list(static)
     for item in cfg.static_transforms:
-        if (item.parent, item.child) not in have:
+        parent, child = tf2_frame_id(item.parent), tf2_frame_id(item.child)
+        if (parent, child) not in have:
             roll, pitch, yaw = np.radians(np.asarray(item.rpy_deg, dtype=np.float64))
-            out.append(Transform(0, item.parent, item.child,
+            out.append(Transform(0, parent, child,
                                  np.asarray(item.translation, dtype=np.float64),
                                  rpy_to_quat(roll, pitch, yaw)))
-            log.info("static transform %s -> %s from the pipeline definition", item.parent,
-                     item.child)
+            log.info("static transform %s -> %s from the pipeline definition", parent, child)
     return out
 
 

@@ -13,6 +13,9 @@ container libraries:
   small sqlite writer here does.
 - ``bag``: a ROS 1 bag v2.0 from ``rosbags.rosbag1`` with lz4 chunks.
 
+Frame ids are written as tf2 reads them (no leading ``/``); ``leading_slash=True`` writes
+``/base_link`` instead, as many ROS 1 drivers still publish them (to test readers with such logs).
+
 Output is atomic: everything is written under a hidden staging directory beside ``path`` and
 renamed onto ``path`` on a successful close; on an exception the partial output is removed.
 Nothing in the output depends on the wall clock or on randomness: the same calls give
@@ -81,17 +84,18 @@ class LogWriter:
 
     ``path``: ``x.mcap`` for mcap, a rosbag2 directory ``x/`` for db3, ``x.bag`` for bag.
     Raises ``LogWriteError`` when ``path`` exists (unless ``overwrite``), when its suffix does
-    not fit ``fmt``, or for records that cannot become valid messages.
+    not fit ``fmt``, or for records that cannot become valid messages. ``leading_slash``:
+    write every frame id with a leading ``/`` (``/base_link``), as older ROS 1 drivers do.
     """
 
     def __init__(self, path: Path, fmt: LogFormat, *, embed_definitions: bool = True,
-                 overwrite: bool = False) -> None:
+                 overwrite: bool = False, leading_slash: bool = False) -> None:
         self.path = Path(path)
         self.fmt = fmt
         self.embed_definitions = embed_definitions
         self.overwrite = overwrite
         _check_target(self.path, fmt, embed_definitions, overwrite)
-        self._builder = MessageBuilder(1 if fmt == "bag" else 2)
+        self._builder = MessageBuilder(1 if fmt == "bag" else 2, leading_slash=leading_slash)
         self._staging: Path | None = None
         self._storage: _Storage | None = None
         self._channels: dict[tuple[str, str], Any] = {}
