@@ -80,12 +80,12 @@ class Faults:
 
 
 def write_wall_scene(path: Path, fmt: str = "mcap", seconds: float = 4.0, seed: int = 0,
-                     faults: Faults | None = None) -> Path:
+                     faults: Faults | None = None, **writer_options: bool) -> Path:
     """A scene log: 10 Hz images and scans, 50 Hz odometry, /tf_static, camera info."""
     faults = faults or Faults()
     rng = np.random.default_rng(seed)
     t = CFG.topics
-    with LogWriter(path, fmt) as writer:
+    with LogWriter(path, fmt, **writer_options) as writer:  # type: ignore[arg-type]
         if not faults.no_tf_static:
             writer.write_tf(t.tf_static, STATICS, T0)
         if t.camera_info not in faults.drop_topics:

@@ -46,6 +46,7 @@ from .accumulate import accumulate, frame_seed
 from .align import AlignedFrame, DropReason, SceneAlignment, align_scene
 from .clocks import MS
 from .config import PipelineConfig, StoreConfig, load_pipeline
+from .diagnose import Diagnosis, diagnose_scene
 from .errors import ConfigError, LogReadError
 from .masks import camera_visible_mask, sector_mask
 from .raycast import raycast_bev_indexed
@@ -153,6 +154,7 @@ class SceneTargets:
     rows: list[FrameRow] = field(default_factory=list)  # every RGB frame; row = local index
     clocks: list[dict[str, Any]] = field(default_factory=list)
     problems: list[str] = field(default_factory=list)
+    diagnoses: list[Diagnosis] = field(default_factory=list)  # why most frames dropped, if so
 
     ARRAYS = ("grid", "observed", "visible", "rgb_bytes", "rgb_offsets", "stamp_ns", "T_world_ref",
               "frame_index")
@@ -240,8 +242,10 @@ def targets_from_streams(streams: LogStreams, cfg: PipelineConfig, session: int,
             continue
         grid, row = maker.targets(frame)
         collected.add(frame, grid, maker.visible, row)
-    return collected.finish([c.to_dict() for c in alignment.clocks],
-                            [*streams.problems, *alignment.problems])
+    targets = collected.finish([c.to_dict() for c in alignment.clocks],
+                               [*streams.problems, *alignment.problems])
+    diagnoses = diagnose_scene(scene, streams, alignment, targets.rows, cfg)
+    return dataclasses.replace(targets, diagnoses=diagnoses)
 
 
 class _Collector:
@@ -328,7 +332,7 @@ def write_part(parts_dir: Path, scene: SceneInput, cfg: PipelineConfig, targets:
     meta = {"key": part_key(scene, cfg), "scene": scene.name, "sha256": sha256,
             "num_written": targets.num_written, "rgb_bytes": int(targets.rgb_offsets[-1]),
             "rows": [r.to_dict() for r in targets.rows], "clocks": targets.clocks,
-            "problems": targets.problems}
+            "problems": targets.problems, "diagnoses": [d.to_dict() for d in targets.diagnoses]}
     _write_json_atomic(meta_path, meta)
     return meta
 
@@ -426,6 +430,7 @@ class BuildSummary:
     up_to_date: bool = False
     clock_corrections: tuple[str, ...] = ()
     problems: tuple[str, ...] = ()
+    diagnoses: tuple[Diagnosis, ...] = ()
 
     @property
     def frames_per_s(self) -> float:
@@ -539,7 +544,8 @@ class _Merger:
                       "code_version": __version__, "command": command}
         attrs = make_attrs(session=session, scenes=[s.name for s in scenes],
                            num_frames=self.writer.num_frames, cfg=self.cfg, provenance=provenance,
-                           extra={"drops": summary.dropped, "clocks": [c for m in metas for c in m["clocks"]]})
+                           extra={"drops": summary.dropped, "clocks": [c for m in metas for c in m["clocks"]],
+                                  "diagnoses": [d.to_dict() for d in summary.diagnoses]})
         self.writer.close(attrs)
         write_index(self.index_tmp, rows)
         _swap_in(self.zarr_tmp, self.out_dir / ZARR_NAME)
@@ -584,8 +590,9 @@ def _summary(session: int, out_dir: Path, scenes: Sequence[SceneInput], rows: Se
                         for m in metas for c in m["clocks"] if c["corrected"])
     problems = tuple(f"{m['scene']}: {p}" for m in metas for p in m["problems"])
     written = sum(r.row >= 0 for r in rows)
+    diagnoses = tuple(Diagnosis.from_dict(d) for m in metas for d in m.get("diagnoses", ()))
     return BuildSummary(session, out_dir, len(scenes), 0, len(rows), written, dict(sorted(dropped.items())),
-                        0.0, False, corrections, problems)
+                        0.0, False, corrections, problems, diagnoses)
 
 
 def _swap_in(new: Path, target: Path) -> None:
@@ -617,6 +624,8 @@ def _print_summary(summary: BuildSummary) -> None:
     click.echo(f"{name}: {summary.frames_written} of {summary.frames_total} frames written to "
                f"{summary.out_dir} in {summary.seconds:.1f} s ({summary.frames_per_s:.0f} frames/s; "
                f"{summary.scenes} scenes, {summary.scenes_reused} reused)")
+    for diagnosis in summary.diagnoses:  # the one line that says what to change, first
+        click.echo(f"  {diagnosis.line()}")
     for reason, count in summary.dropped.items():
         click.echo(f"  dropped {count:6d}  {reason}")
     for line in summary.clock_corrections:

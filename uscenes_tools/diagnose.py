@@ -87,10 +87,10 @@ def set_key(key: str, suggestions: Sequence[str]) -> str:
 
 
 def topic_suggestions(topic: str, msgtype: str, topic_types: dict[str, str]) -> list[str]:
-    """Topics of the expected type first (the likely fix), then names close to ``topic``."""
+    """Topics of the expected type (the likely fix), else the names closest to ``topic``."""
     typed = [t for t, m in sorted(topic_types.items()) if m == msgtype and t != topic]
-    close = [t for t in nearest_names(topic, topic_types) if t not in typed and t != topic]
-    return [f"{t} ({topic_types[t]})" for t in [*typed, *close][:3]]
+    close = [t for t in nearest_names(topic, topic_types) if t != topic]
+    return [f"{t} ({topic_types[t]})" for t in (typed or close)[:3]]
 
 
 # ---------------------------------------------------------------------------------------------
