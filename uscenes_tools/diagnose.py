@@ -67,7 +67,7 @@ class Diagnosis:
 def nearest_names(name: str, candidates: Iterable[str], n: int = 3) -> list[str]:
     """The ``n`` names of ``candidates`` most like ``name`` (tf2 frame ids compare unslashed)."""
     pool = sorted(set(candidates))
-    close = difflib.get_close_matches(name, pool, n=n, cutoff=0.5)
+    close = difflib.get_close_matches(name, pool, n=n, cutoff=0.55)
     # "sonar" vs "sonar_link": a prefix or part match is as telling as a close spelling
     parts = [c for c in pool if c not in close and (name in c or c in name) and c]
     return (close + parts)[:n]

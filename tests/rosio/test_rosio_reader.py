@@ -265,3 +265,20 @@ def test_message_compressed_rosbag2_reads(tmp_path: Path) -> None:
     streams = read_streams(tmp_path / "zstd", CFG)
     np.testing.assert_array_equal(streams.scans[0].points, rig.scans[0].points)
     assert len(streams.images) == 2
+
+
+@pytest.mark.parametrize("fmt", ["mcap", "bag"])
+def test_leading_slash_frame_ids_are_read_as_tf2_does(tmp_path: Path, fmt: str) -> None:
+    rig = make_rig_log(3)
+    plain = read_streams(write_rig_log(log_path(tmp_path, fmt, "a"), fmt, rig), PipelineConfig())
+    slashed = read_streams(write_rig_log(log_path(tmp_path, fmt, "b"), fmt, rig, leading_slash=True),
+                           PipelineConfig())
+    assert [s.frame_id for s in slashed.scans] == ["sonar_link"] * 3
+    assert {(i.frame_id, p.frame_id, p.child_frame_id) for i, p in zip(slashed.images, slashed.poses,
+                                                                       strict=True)} \
+        == {("camera_optical_frame", "odom", "base_link")}
+    assert slashed.camera_info is not None and slashed.camera_info.frame_id == "camera_optical_frame"
+    assert [(t.parent, t.child) for t in slashed.static_transforms] == [("base_link", "sonar_link")]
+    assert slashed.frame_ids == plain.frame_ids == ("base_link", "camera_optical_frame", "odom",
+                                                   "sonar_link")
+    assert not [p for p in slashed.problems if "frame" in p]  # no frame mismatch reported

@@ -251,3 +251,30 @@ def test_tf_static_is_recorded_latched_in_mcap(tmp_path: Path) -> None:
         channels = make_reader(stream).get_summary().channels.values()
     qos = {c.topic: c.metadata["offered_qos_profiles"] for c in channels}
     assert "durability: 1" in qos["/tf_static"] and qos["/odometry"] == ""
+
+
+def _written_frame_ids(path: Path) -> set[str]:
+    ids = set()
+    for _, _, msg in _anyreader_messages(path):
+        for stamped in getattr(msg, "transforms", ()):
+            ids |= {stamped.header.frame_id, stamped.child_frame_id}
+        if hasattr(msg, "header"):
+            ids.add(msg.header.frame_id)
+        if isinstance(getattr(msg, "child_frame_id", None), str):
+            ids.add(msg.child_frame_id)
+    return ids
+
+
+@pytest.mark.parametrize("fmt", ["db3", "bag"])
+def test_frame_ids_are_written_as_tf2_reads_them(tmp_path: Path, fmt: str) -> None:
+    """Slashed records come out normalised; ``leading_slash`` writes ROS 1-style ids."""
+    rig = make_rig_log(2)
+    rig.static[0] = Transform(0, "/base_link", "/sonar_link", *(rig.static[0].translation,
+                                                                rig.static[0].rotation))
+    rig.scans = [SonarScan(s.stamp_ns, s.log_time_ns, "/sonar_link", s.points, s.intensity)
+                 for s in rig.scans]
+    plain = write_rig_log(log_path(tmp_path, fmt, "plain"), fmt, rig)
+    expected = {"base_link", "sonar_link", "camera_optical_frame", "odom"}
+    assert _written_frame_ids(plain) == expected
+    slashed = write_rig_log(log_path(tmp_path, fmt, "slashed"), fmt, rig, leading_slash=True)
+    assert _written_frame_ids(slashed) == {f"/{f}" for f in expected}
