@@ -8,17 +8,20 @@ ROS 1 drivers publish them.
 from __future__ import annotations
 
 import dataclasses
+import json
 from pathlib import Path
 
 import numpy as np
 import pytest
 import zarr
 from click.testing import CliRunner
-from test_build import CFG, OVERRIDES, write_session
+from test_build import CFG, OVERRIDES, Faults, write_session, write_wall_scene
 
 from uscenes_tools.build import build_session, targets_from_streams
 from uscenes_tools.cli import cli
 from uscenes_tools.config import load_pipeline
+from uscenes_tools.qa.export import export_scene
+from uscenes_tools.qa.report import run_qa
 from uscenes_tools.rosio.inspect import inspect_log
 from uscenes_tools.rosio.reader import read_streams
 
@@ -116,3 +119,35 @@ def test_missing_sonar_topic_names_the_nearest(raw_root: Path, tmp_path: Path) -
     assert "required sonar topic /sonar/points is not in the log" in output
     assert ("set topics.sonar (nearest in the log: /sonar_node/point_cloud "
             "(sensor_msgs/msg/PointCloud2))") in output
+
+
+def test_qa_reports_the_build_diagnosis(tmp_path: Path) -> None:
+    raw = tmp_path / "raw" / "session_04"
+    raw.mkdir(parents=True)
+    write_wall_scene(raw / "scene_000.mcap", seed=0)
+    write_wall_scene(raw / "scene_001.mcap", seed=1, faults=Faults(drop_topics=(CFG.topics.camera_info,)))
+    summary = build_session(4, tmp_path / "raw", tmp_path / "out", CFG, workers=1)
+    (diagnosis,) = summary.diagnoses
+    assert diagnosis.line().startswith("scene scene_001: 40/40 frames dropped (missing_camera_info): "
+                                       "no camera_info topic /camera/camera_info in the log;")
+    report = run_qa(summary.out_dir, overrides=["qa.gallery_frames=0"]).report
+    assert report.diagnoses == (diagnosis,)
+    (flag,) = [f for f in report.flags if f.kind == "drop_diagnosis"]
+    assert (flag.scene, flag.severity, flag.message) == ("scene_001", "fail", diagnosis.line())
+    assert len(flag.frames) == 40
+    assert json.loads(summary.out_dir.joinpath("qa", "qa.json").read_text())["diagnoses"] == [
+        diagnosis.to_dict()]
+
+
+def test_export_writes_tf2_frame_ids(tmp_path: Path) -> None:
+    write_session(tmp_path / "raw", scenes=1, fmt="bag", leading_slash=True)
+    summary = build_session(4, tmp_path / "raw", tmp_path / "out", CFG, workers=1)
+    out = export_scene(summary.out_dir, "scene_000", tmp_path / "scene_000.targets.mcap",
+                       with_points=False)
+    assert out.frames == summary.frames_written
+    frame_ids = {t.name: set(t.frame_ids) for t in inspect_log(out.path).topics}
+    assert frame_ids["/tf"] == {"odom->base_link"}
+    assert frame_ids["/tf_static"] == {"base_link->sonar_link", "base_link->camera_optical_frame",
+                                       "sonar_link->uscenes_ref"}
+    assert frame_ids["/uscenes/camera/image"] == {"camera_optical_frame"}
+    assert not [f for ids in frame_ids.values() for f in ids if f.startswith("/") or "->/" in f]

@@ -15,6 +15,7 @@ from typing import Any
 
 import numpy as np
 
+from ..diagnose import Diagnosis
 from ..errors import format_stamp
 
 VERDICTS = ("info", "pass", "warn", "fail")  # in increasing severity (info: not applicable)
@@ -657,6 +658,20 @@ class QAReport(Record):
     invariants: InvariantFindings
     simulation: SimulationFindings | None
     gallery: tuple[GalleryPick, ...]
+    diagnoses: tuple[Diagnosis, ...] = ()  # the build's: why a scene dropped most frames
+
+
+def diagnosis_flags(diagnoses: tuple[Diagnosis, ...], cols: FrameColumns,
+                    fail_fraction: float) -> list[Flag]:
+    """One flag per build diagnosis: its one line, and the frames it dropped."""
+    flags = []
+    for d in diagnoses:
+        mask = (cols.scene == d.scene) & np.array([r == d.reason for r in cols.drop_reason], bool)
+        severity = "fail" if d.dropped / max(d.frames, 1) > fail_fraction else "warn"
+        flags.append(Flag("drop_diagnosis", severity, d.scene, d.line(),
+                          "one drop reason for >= 50 % of a scene's frames "
+                          f"(qa.max_drop_fraction_fail = {fail_fraction})", cols.refs(mask)))
+    return flags
 
 
 def describe_frame(ref: FrameRef) -> str:

@@ -28,6 +28,7 @@ import numpy as np
 from .. import __version__
 from ..clocks import MS, clock_report
 from ..config import PipelineConfig, apply_overrides
+from ..diagnose import Diagnosis
 from ..sessions import DEFAULT_TARGETS_ROOT, parse_sessions, session_dirname
 from ..store import TargetsReader
 from . import figures as fig
@@ -45,6 +46,7 @@ from .findings import (
     TopicClock,
     accumulation_findings,
     alignment_findings,
+    diagnosis_flags,
     drop_findings,
     index_fractions,
     topic_clock,
@@ -334,7 +336,9 @@ def assemble(reader: TargetsReader, cols: FrameColumns, evidence: Sequence[Scene
     accumulation = accumulation_findings(cols, cfg.accumulate.num_points, cfg.qa.min_points_warn,
                                          {e.inputs.scene: corrected_scan_stamps(e, cfg) for e in evidence})
     targets = target_findings(cols, sums, cfg)
-    flags = (rules.input_flags(inputs, cols, cfg) + rules.clock_flags(clocks, cols, cfg)
+    diagnoses = tuple(Diagnosis.from_dict(d) for d in reader.attrs.get("diagnoses", ()))
+    flags = (diagnosis_flags(diagnoses, cols, cfg.qa.max_drop_fraction_fail)
+             + rules.input_flags(inputs, cols, cfg) + rules.clock_flags(clocks, cols, cfg)
              + rules.pose_gap_flags(cols, cfg) + rules.drop_flags(drops, cols, cfg)
              + rules.point_flags(cols, cfg) + rules.unknown_flags(targets, cols, cfg)
              + rules.invariant_flags(invariants) + rules.simulation_flags(simulation, cfg))
@@ -346,7 +350,7 @@ def assemble(reader: TargetsReader, cols: FrameColumns, evidence: Sequence[Scene
         str(reader.attrs.get("pipeline_digest", cfg.digest())),
         {**reader.attrs["provenance"], "qa_code_version": __version__},
         worst([c.verdict for c in checks]), checks, tuple(flags), inputs, clocks, alignment, drops,
-        accumulation, targets, invariants, simulation, gallery)
+        accumulation, targets, invariants, simulation, gallery, diagnoses)
 
 
 def gallery_entries(reader: TargetsReader, logs: Sequence[SceneLog], picks: Sequence[GalleryPick],
