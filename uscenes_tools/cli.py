@@ -31,7 +31,7 @@ COMMANDS: dict[str, str] = {
 SHORT_HELP: dict[str, str] = {
     "demo": "Synthesise sample data and run the main jobs on it.",
     "synth": "Simulate raw ROV logs (RGB + 3D sonar + pose) with known truth.",
-    "inspect": "Topics, types, counts, rates, time range and frame ids of a log.",
+    "inspect": "Topics, types, rates, frame ids and TF tree of a log; --pipeline checks a definition.",
     "build-targets": "Build BEV occupancy targets (Zarr shards + Parquet index) for sessions.",
     "validate": "Check a built session against its schema and invariants.",
     "qa": "Write a dataset QA report (HTML + JSON) for a session.",
