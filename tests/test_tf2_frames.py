@@ -151,3 +151,17 @@ def test_export_writes_tf2_frame_ids(tmp_path: Path) -> None:
                                        "sonar_link->uscenes_ref"}
     assert frame_ids["/uscenes/camera/image"] == {"camera_optical_frame"}
     assert not [f for ids in frame_ids.values() for f in ids if f.startswith("/") or "->/" in f]
+
+
+@pytest.mark.parametrize(("override", "expected"), [
+    ("time.sonar_tolerance_ms=10", "40/40 frames dropped (no_sonar_in_tolerance): the nearest scan is a "
+     "median +30 ms away (time.sonar_tolerance_ms = 10); check the sonar clock"),
+    ("time.max_pose_gap_ms=5", "40/40 frames dropped (too_few_points): no scan in the accumulation "
+     "window has a pose (pose gap > time.max_pose_gap_ms = 5 at the scan stamps)"),
+    ("topics.pose_type=tf", "40/40 frames dropped (pose_out_of_range): pose_type is tf and /tf has "
+     "no messages; topics in the log: "),
+])
+def test_other_dominant_reasons_are_diagnosed(raw_root: Path, tmp_path: Path, override: str,
+                                              expected: str) -> None:
+    code, output = _build(raw_root, tmp_path, override)
+    assert code == 0 and expected in output, output

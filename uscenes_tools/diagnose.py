@@ -36,6 +36,7 @@ DIAGNOSE_FRACTION = 0.5  # a reason dropping at least this share of a scene's fr
 MS = 1_000_000
 _LISTED = 8  # names listed in a line before "..."
 CAMERA_INFO_TYPE = "sensor_msgs/msg/CameraInfo"
+POSE_TYPES = ("nav_msgs/msg/Odometry", "geometry_msgs/msg/PoseStamped")
 POINTCLOUD2_TYPE = "sensor_msgs/msg/PointCloud2"
 
 
@@ -158,6 +159,14 @@ def _pose_out_of_range(streams: LogStreams, alignment: SceneAlignment, rows: Seq
                        cfg: PipelineConfig) -> tuple[str, str, str]:
     t = cfg.topics
     if not streams.poses:
+        if t.pose_type == "tf" and not streams.topic_counts.get(t.tf):
+            types = streams.topic_types
+            odometry = [f"{n} ({m})" for n, m in sorted(types.items()) if m in POSE_TYPES]
+            dynamic = {n: m for n, m in types.items() if n != t.tf_static}  # never a pose source
+            fix = set_key("topics.tf", topic_suggestions(t.tf, "tf2_msgs/msg/TFMessage", dynamic))
+            if odometry:
+                fix += f", or read poses from {', '.join(odometry)} (set topics.pose and topics.pose_type)"
+            return f"pose_type is tf and {t.tf} has no messages", listed(sorted(types), "topics in the log"), fix
         if t.pose_type == "tf":
             f = cfg.frames
             frames = list(streams.frame_ids)
@@ -198,6 +207,11 @@ def _too_few_points(streams: LogStreams, alignment: SceneAlignment, rows: Sequen
                     cfg: PipelineConfig) -> tuple[str, str, str]:
     points = np.array([r.points_after for r in rows], dtype=np.float64)
     median = float(np.median(points)) if points.size else 0.0
+    no_pose = sum(r.scans_used == 0 and "window_scan_without_pose" in r.flags for r in rows)
+    if no_pose >= len(rows) / 2:  # the window had scans, none of them with a pose
+        return (f"no scan in the accumulation window has a pose (pose gap > "
+                f"time.max_pose_gap_ms = {cfg.time.max_pose_gap_ms} at the scan stamps)", "",
+                "set time.max_pose_gap_ms above the pose period, or check the pose topic")
     return (f"a median {median:.0f} points in the window (accumulate.min_points = "
             f"{cfg.accumulate.min_points})", "",
             "set accumulate.min_points, or widen time.window_before_ms / window_after_ms")
