@@ -164,7 +164,7 @@ def test_incomplete_session_refused(tmp_path: Path) -> None:
     (tmp_path / store.SUCCESS_NAME).unlink()
     with pytest.raises(FormatError, match="incomplete session .* re-run"):
         store.TargetsReader(tmp_path)
-    with pytest.raises(FormatError, match="no targets.zarr"):
+    with pytest.raises(FormatError, match="missing does not exist"):
         store.TargetsReader(tmp_path / "missing")
 
 

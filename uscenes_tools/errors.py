@@ -37,3 +37,18 @@ def format_stamp(stamp_ns: int) -> str:
     sign = "-" if stamp_ns < 0 else ""
     s, ns = divmod(abs(int(stamp_ns)), 1_000_000_000)
     return f"{sign}{s}.{ns:09d}"
+
+
+class OutputError(UScenesError):
+    """The output directory cannot be written (full disk, a file where a directory belongs,
+    no permission); names the path and what to do."""
+
+
+class BuildLockedError(UScenesError):
+    """Another build holds the lock of a session's output (``--no-wait``)."""
+
+    def __init__(self, lock_path: str, holder_pid: int | None) -> None:
+        self.lock_path, self.holder_pid = lock_path, holder_pid
+        holder = f"pid {holder_pid}" if holder_pid is not None else "another process"
+        super().__init__(f"another build-targets ({holder}) is building this session and holds {lock_path}; "
+                         "wait for it to finish, or run again without --no-wait to wait for it")

@@ -33,6 +33,7 @@ faster per frame than single-frame reads, which pay zarr's per-call overhead (~2
 
 from __future__ import annotations
 
+import hashlib
 import json
 import logging
 from collections import OrderedDict
@@ -74,6 +75,10 @@ _GRID_ARRAYS = ("grid", "observed", "visible")
 # staying on the calling thread is ~2-3x faster for both writes and reads (bench_build.py --read).
 _ZARR_IO = {"codec_pipeline.batch_size": 256, "threading.max_workers": 1}
 _SMALL_ARRAYS = ("stamp_ns", "T_world_ref", "scene_index", "frame_index")
+# zarr skips (and reads back as the fill value) a shard whose values all equal the fill value,
+# so a deleted shard file would be indistinguishable from an all-zero one. Writing every shard
+# makes "every shard the shape implies exists" a check readers can make (``missing_shards``).
+_WRITE_EVERY_CHUNK = {"write_empty_chunks": True}
 
 
 # ---------------------------------------------------------------------------------------------
@@ -353,10 +358,12 @@ class TargetsWriter:
         appenders = {}
         for name, (shape, chunks, shards, dtype) in specs.items():
             array = self._root.create_array(name, shape=shape, chunks=chunks, shards=shards,
-                                            dtype=dtype, compressors=codecs, fill_value=0)
+                                            dtype=dtype, compressors=codecs, fill_value=0,
+                                            config=_WRITE_EVERY_CHUNK)
             appenders[name] = _ShardAlignedAppender(array, shards[0])
         sector_array = self._root.create_array("sector", shape=(X, Y), chunks=(X, Y), dtype="bool",
-                                               compressors=codecs, fill_value=False)
+                                               compressors=codecs, fill_value=False,
+                                               config=_WRITE_EVERY_CHUNK)
         sector_array[...] = np.asarray(sector, dtype=bool)
         return appenders
 
@@ -389,6 +396,112 @@ class TargetsWriter:
         for appender in self._appenders.values():
             appender.close()
         self._root.attrs.put(attrs)
+
+
+# ---------------------------------------------------------------------------------------------
+# Integrity: shard files and the manifest
+
+
+@dataclass(frozen=True)
+class ShardFile:
+    """One shard (or unsharded chunk) file of an array: its key and the rows it holds."""
+
+    array: str
+    key: str  # relative to the array's directory, e.g. "c/1/0/0"
+    start: int  # rows [start, stop) along axis 0
+    stop: int
+
+
+def shard_files(name: str, array: zarr.Array) -> list[ShardFile]:
+    """Every shard file that ``array``'s shape implies, in row order (none for 0 rows)."""
+    step = array.shards or array.chunks
+    counts = [-(-size // s) for size, s in zip(array.shape, step, strict=True)]
+    files = []
+    for coords in np.ndindex(*counts):
+        start = coords[0] * step[0] if coords else 0
+        stop = min(start + step[0], array.shape[0]) if coords else 1
+        files.append(ShardFile(name, array.metadata.encode_chunk_key(coords), start, stop))
+    return files
+
+
+def missing_shards(zarr_path: Path, arrays: dict[str, zarr.Array]) -> list[ShardFile]:
+    """Shard files of ``arrays`` (stored under ``zarr_path/<name>/``) that do not exist.
+
+    Zarr reads a missing shard as the fill value, silently: a deleted file would read as
+    all-unknown grids and all-False masks. The writer stores every shard, so a missing one is
+    damage, never an empty shard.
+    """
+    return [f for name, array in arrays.items() for f in shard_files(name, array)
+            if not (Path(zarr_path) / name / f.key).is_file()]
+
+
+def attrs_digest(attrs: dict[str, Any]) -> str:
+    """sha256 of the group attributes as canonical JSON."""
+    return hashlib.sha256(json.dumps(attrs, sort_keys=True, separators=(",", ":")).encode()).hexdigest()
+
+
+def _file_sha256(path: Path) -> str:
+    with path.open("rb") as fh:
+        return hashlib.file_digest(fh, "sha256").hexdigest()
+
+
+def _store_files(session_dir: Path) -> list[Path]:
+    zarr_files = sorted(p for p in (session_dir / ZARR_NAME).rglob("*") if p.is_file())
+    return [*zarr_files, session_dir / INDEX_NAME]
+
+
+def make_manifest(session_dir: Path, attrs: dict[str, Any]) -> dict[str, Any]:
+    """What a complete session holds: every file of the store and the index with its size,
+    mtime and sha256, and the digest of the group attributes (kept in ``_SUCCESS``)."""
+    session_dir = Path(session_dir)
+    files = {}
+    for path in _store_files(session_dir):
+        stat = path.stat()
+        files[path.relative_to(session_dir).as_posix()] = {
+            "size": stat.st_size, "mtime_ns": stat.st_mtime_ns, "sha256": _file_sha256(path)}
+    return {"version": 1, "files": files, "attrs_digest": attrs_digest(attrs)}
+
+
+def manifest_problems(session_dir: Path, manifest: Any, *, content: str = "changed") -> list[str]:
+    """How ``session_dir`` differs from ``manifest`` (empty: it is what the build wrote).
+
+    Files missing or of another size always count. ``content`` says when file bytes are
+    hashed: ``"changed"`` only for files whose mtime differs from the manifest's (cheap: an
+    untouched store is checked with stats alone, a copy that kept mtimes too), ``"all"``
+    for every file (``validate``), ``"none"`` never (the reader, on open).
+    """
+    session_dir = Path(session_dir)
+    if not isinstance(manifest, dict) or not isinstance(manifest.get("files"), dict):
+        return [f"{session_dir / SUCCESS_NAME} holds no manifest of the store"]
+    problems = []
+    for rel, expected in manifest["files"].items():
+        path = session_dir / rel
+        try:
+            stat = path.stat()
+        except OSError:
+            problems.append(f"{rel} missing")
+            continue
+        if stat.st_size != expected.get("size"):
+            problems.append(f"{rel} is {stat.st_size} bytes, the build wrote {expected.get('size')}")
+        elif _hash_it(content, stat.st_mtime_ns, expected) and _file_sha256(path) != expected.get("sha256"):
+            problems.append(f"{rel} changed since the build (sha256 differs)")
+    if not problems and content != "none":
+        problems += _attrs_problem(session_dir, manifest)
+    return problems
+
+
+def _hash_it(content: str, mtime_ns: int, expected: dict[str, Any]) -> bool:
+    return content == "all" or (content == "changed" and mtime_ns != expected.get("mtime_ns"))
+
+
+def _attrs_problem(session_dir: Path, manifest: dict[str, Any]) -> list[str]:
+    try:
+        attrs = dict(zarr.open_group(session_dir / ZARR_NAME, mode="r", zarr_format=3).attrs)
+    except Exception as exc:  # zarr raises several unrelated types for a bad store
+        return [f"{ZARR_NAME} cannot be opened ({exc})"]
+    if attrs_digest(attrs) != manifest.get("attrs_digest"):
+        return [f"{ZARR_NAME} attributes differ from those the build wrote"]
+    return []
 
 
 # ---------------------------------------------------------------------------------------------
@@ -451,7 +564,7 @@ class TargetsReader:
 
     def __init__(self, session_dir: Path, cache_shards: int = 2) -> None:
         self.path = Path(session_dir)
-        self._check_complete()
+        self._marker = self._check_complete()
         self._root = self._open_group()
         self.attrs: dict[str, Any] = dict(self._root.attrs)
         self._arrays: dict[str, zarr.Array] = {}
@@ -465,20 +578,27 @@ class TargetsReader:
         self.grid = GridConfig(**{k: v for k, v in self.attrs["grid"].items() if k != "shape"})
         self.polar = PolarConfig(**self.attrs["polar"])
         self._arrays = self._open_arrays()
+        self._check_files()
         self.frames_per_shard = int(self._arrays["grid"].shards[0])
         self.index_all = self._read_index()
         self.index = self._written_rows(self.index_all)
+        self.rgb_offsets: np.ndarray | None = None
         self._load_metadata()
         self._cache = _ShardCache(cache_shards)
         self._last_index = -2
 
-    def _check_complete(self) -> None:
+    def _check_complete(self) -> dict[str, Any]:
+        if not self.path.exists():
+            raise FormatError(f"{self.path} does not exist; build it with "
+                              "`uscenes-tools build-targets --session N --out DIR`")
         if not (self.path / ZARR_NAME).is_dir():
             raise FormatError(f"{self.path}: no {ZARR_NAME}; build it with "
                               "`uscenes-tools build-targets --session N --out DIR`")
-        if read_success(self.path) is None:
+        marker = read_success(self.path)
+        if marker is None:
             raise FormatError(f"{self.path}: incomplete session (no {SUCCESS_NAME} marker); "
                               "re-run `uscenes-tools build-targets` to resume it")
+        return marker
 
     def _open_group(self) -> zarr.Group:
         try:
@@ -492,6 +612,78 @@ class TargetsReader:
         if missing:
             raise FormatError(f"{self.path / ZARR_NAME}: array(s) {', '.join(missing)} missing")
         return {name: self._root[name] for name in names}
+
+    def _check_files(self) -> None:
+        """Refuse a store whose files are not what the build wrote: arrays whose length
+        disagrees with ``num_frames``, a shard file missing (zarr would return zeros for it),
+        a file missing or resized since the build (the manifest in ``_SUCCESS``, when present;
+        contents are verified by the crc32c of every chunk as it is read)."""
+        zarr_path = self.path / ZARR_NAME
+        n = int(self.attrs["num_frames"])
+        shapes = {**{name: (n, *self.grid.shape) for name in _GRID_ARRAYS},
+                  **{name: (n,) for name in ("stamp_ns", "scene_index", "frame_index")},
+                  "T_world_ref": (n, 4, 4), "rgb_offsets": (n + 1,), "sector": self.grid.shape}
+        wrong = [f"{name} {self._arrays[name].shape}, expected {shape}" for name, shape in shapes.items()
+                 if self._arrays[name].shape != shape]
+        if wrong:
+            raise FormatError(f"{zarr_path}: array shapes disagree with num_frames {n} and the grid: "
+                              + "; ".join(wrong) + "; the session is inconsistent, rebuild it")
+        missing = missing_shards(zarr_path, self._arrays)
+        if missing:
+            listed = ", ".join(f"{f.array}/{f.key} ({self._rows(f.array, f.start, f.stop)})" for f in missing[:5])
+            more = f" and {len(missing) - 5} more" if len(missing) > 5 else ""
+            raise FormatError(f"{zarr_path}: {len(missing)} shard file(s) missing: {listed}{more}; zarr would "
+                              "read them as zeros; the store is damaged: re-run `uscenes-tools build-targets` "
+                              "to rebuild it")
+        if "manifest" in self._marker:
+            problems = manifest_problems(self.path, self._marker["manifest"], content="none")
+            if problems:
+                raise FormatError(f"{self.path}: the store differs from what the build wrote: "
+                                  + "; ".join(problems[:5]) + "; re-run `uscenes-tools build-targets` to repair it")
+
+    def _rows(self, name: str, start: int, stop: int) -> str:
+        """What rows ``[start, stop)`` of array ``name`` are, in frames."""
+        if name == "sector":
+            return "the sector mask"
+        if name == "rgb_bytes":
+            where = f"image bytes {start}..{stop - 1}"
+            if self.rgb_offsets is None:
+                return where
+            first = int(np.searchsorted(self.rgb_offsets, start, side="right")) - 1
+            last = int(np.searchsorted(self.rgb_offsets, stop, side="left")) - 1
+            return f"{where}, frames {max(first, 0)}..{min(last, len(self.rgb_offsets) - 2)}"
+        if name == "rgb_offsets":
+            return f"image offsets of frames {start}..{stop - 1}"
+        return f"frames {start}..{stop - 1}"
+
+    def _read(self, name: str, start: int, stop: int) -> np.ndarray:
+        """Rows ``[start, stop)`` of array ``name``; a chunk that fails its checksum (or does
+        not decode) raises a ``FormatError`` naming the array, the shard file and its frames."""
+        array = self._arrays[name]
+        try:
+            with zarr.config.set(_ZARR_IO):
+                return array[start:stop]
+        except Exception as exc:  # the codec pipeline raises ValueError, RuntimeError, ...
+            raise self._damaged(name, start, stop, exc) from exc
+
+    def _damaged(self, name: str, start: int, stop: int, exc: Exception) -> FormatError:
+        array = self._arrays[name]
+        shards = [f for f in shard_files(name, array) if f.start < stop and f.stop > start]
+        bad = [f for f in shards if not self._readable(array, f)] or shards
+        path = self.path / ZARR_NAME / name / bad[0].key if bad else self.path / ZARR_NAME / name
+        rows = self._rows(name, bad[0].start, bad[0].stop) if bad else f"rows {start}..{stop - 1}"
+        return FormatError(f"{self.path / ZARR_NAME}: array {name!r}: shard {path} ({rows}) cannot be read "
+                           f"({type(exc).__name__}: {exc}); the store is damaged: re-run "
+                           "`uscenes-tools build-targets` to rebuild it")
+
+    @staticmethod
+    def _readable(array: zarr.Array, shard: ShardFile) -> bool:
+        try:
+            with zarr.config.set(_ZARR_IO):
+                array[shard.start:shard.stop]
+        except Exception:  # the same failure as the caller's, located
+            return False
+        return True
 
     def _read_index(self) -> pa.Table:
         path = self.path / INDEX_NAME
@@ -515,12 +707,18 @@ class TargetsReader:
         return written
 
     def _load_metadata(self) -> None:
-        self.stamp_ns: np.ndarray = self._arrays["stamp_ns"][...]  # (N,) int64
-        self.T_world_ref: np.ndarray = self._arrays["T_world_ref"][...]  # (N, 4, 4) float64
-        self.scene_index: np.ndarray = self._arrays["scene_index"][...]  # (N,) int32
-        self.frame_index: np.ndarray = self._arrays["frame_index"][...]  # (N,) int32
-        self.rgb_offsets: np.ndarray = self._arrays["rgb_offsets"][...]  # (N + 1,) int64
-        self.sector: np.ndarray = self._arrays["sector"][...]  # (X, Y) bool
+        n = int(self.attrs["num_frames"])
+        self.stamp_ns: np.ndarray = self._read("stamp_ns", 0, n)  # (N,) int64
+        self.T_world_ref: np.ndarray = self._read("T_world_ref", 0, n)  # (N, 4, 4) float64
+        self.scene_index: np.ndarray = self._read("scene_index", 0, n)  # (N,) int32
+        self.frame_index: np.ndarray = self._read("frame_index", 0, n)  # (N,) int32
+        self.rgb_offsets = self._read("rgb_offsets", 0, n + 1)  # (N + 1,) int64
+        self.sector: np.ndarray = self._read("sector", 0, self.grid.shape[0])  # (X, Y) bool
+        total = self._arrays["rgb_bytes"].shape[0]
+        if self.rgb_offsets[0] != 0 or self.rgb_offsets[-1] != total:
+            raise FormatError(f"{self.path / ZARR_NAME}: rgb_offsets run {self.rgb_offsets[0]}.."
+                              f"{self.rgb_offsets[-1]}, rgb_bytes holds {total} bytes; the session is "
+                              "inconsistent, rebuild it")
         self.rgb_encoding: tuple[str, ...] = tuple(self.index.column("rgb_encoding").to_pylist())
         self.rgb_width = self.index.column("rgb_width").to_numpy()
         self.rgb_height = self.index.column("rgb_height").to_numpy()
@@ -557,8 +755,7 @@ class TargetsReader:
         if block is not None:
             return block.rgb(i - block.start), self.rgb_encoding[i]
         lo, hi = int(self.rgb_offsets[i]), int(self.rgb_offsets[i + 1])
-        with zarr.config.set(_ZARR_IO):
-            return self._arrays["rgb_bytes"][lo:hi].tobytes(), self.rgb_encoding[i]
+        return self._read("rgb_bytes", lo, hi).tobytes(), self.rgb_encoding[i]
 
     def image(self, i: int) -> np.ndarray:
         """Frame ``i`` decoded to (H, W, 3) uint8 RGB (mono images are repeated to 3 channels)."""
@@ -572,17 +769,15 @@ class TargetsReader:
         if block is not None:
             k = i - block.start
             return block.grid[k], block.observed[k], block.visible[k]
-        with zarr.config.set(_ZARR_IO):
-            return tuple(self._arrays[name][i] for name in _GRID_ARRAYS)  # type: ignore[return-value]
+        return tuple(self._read(name, i, i + 1)[0] for name in _GRID_ARRAYS)  # type: ignore[return-value]
 
     def read_block(self, start: int, stop: int) -> TargetsBlock:
         """Frames ``[start, stop)`` in one read per array (fastest when shard-aligned)."""
         if not 0 <= start <= stop <= len(self):
             raise IndexError(f"{self.path}: block [{start}, {stop}) out of range [0, {len(self)}]")
         lo, hi = int(self.rgb_offsets[start]), int(self.rgb_offsets[stop])
-        with zarr.config.set(_ZARR_IO):
-            arrays = {name: self._arrays[name][start:stop] for name in _GRID_ARRAYS}
-            rgb_bytes = self._arrays["rgb_bytes"][lo:hi]
+        arrays = {name: self._read(name, start, stop) for name in _GRID_ARRAYS}
+        rgb_bytes = self._read("rgb_bytes", lo, hi)
         return TargetsBlock(
             start=start, **arrays, rgb_bytes=rgb_bytes,
             rgb_offsets=self.rgb_offsets[start:stop + 1] - lo, stamp_ns=self.stamp_ns[start:stop],
