@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import errno
 import hashlib
 import json
 import logging
@@ -46,7 +47,8 @@ from .accumulate import accumulate, frame_seed
 from .align import AlignedFrame, DropReason, SceneAlignment, align_scene
 from .clocks import MS
 from .config import PipelineConfig, StoreConfig, load_pipeline
-from .errors import ConfigError, LogReadError
+from .errors import ConfigError, LogReadError, OutputError, UScenesError
+from .locks import LOCK_NAME, exclusive_lock
 from .masks import camera_visible_mask, sector_mask
 from .raycast import raycast_bev_indexed
 from .records import CameraInfo
@@ -61,6 +63,8 @@ from .store import (
     TargetsBlock,
     TargetsWriter,
     make_attrs,
+    make_manifest,
+    manifest_problems,
     write_index,
 )
 
@@ -442,21 +446,43 @@ ProgressFn = Callable[[str, int], None]  # (scene name, frames of that scene) af
 
 def build_session(session: int, raw_root: Path = DEFAULT_RAW_ROOT, out_root: Path = DEFAULT_TARGETS_ROOT,
                   cfg: PipelineConfig | None = None, workers: int = 1,
-                  progress: ProgressFn | None = None, command: str = "") -> BuildSummary:
+                  progress: ProgressFn | None = None, command: str = "", *, wait: bool = True,
+                  notify: Callable[[str], None] | None = None) -> BuildSummary:
     """Build ``out_root/session_NN`` from ``raw_root/session_NN``; resumable, atomic.
 
-    Returns at once (``up_to_date``) when ``_SUCCESS`` records the same inputs, definition and
-    code version. Raises ``ConfigError`` for a missing session and ``LogReadError`` (naming
-    the file) for an unreadable log; in both cases no complete-looking session is left.
+    The whole build holds the session's lock (``session_NN/.lock``): a second build of the
+    same output waits for it (``notify`` says so; ``wait=False`` raises ``BuildLockedError``
+    instead), then finds the session up to date. Returns at once (``up_to_date``) when
+    ``_SUCCESS`` records the same inputs, definition and code version and the store matches
+    its manifest; a store that does not (a file missing, resized or changed) is rebuilt.
+    Raises ``ConfigError`` for a missing session, ``LogReadError`` (naming the file) for an
+    unreadable log and ``OutputError`` for an output that cannot be written (full disk, a
+    file where a directory belongs); in every case no complete-looking session and no
+    temporary file is left, and finished scene parts are kept for the next run.
     """
     cfg = cfg or load_pipeline()
+    notify = notify or log.warning
     start = time.perf_counter()
     scenes = discover_scenes(raw_root, session)
     out_dir = Path(out_root) / session_dirname(session)
     build_key = _build_key(scenes, cfg)
-    done = _up_to_date(out_dir, build_key, session, start)
-    if done is not None:
-        return done
+    with _output_errors(out_dir):
+        _make_out_dir(out_dir)
+        with exclusive_lock(out_dir / LOCK_NAME, wait=wait, on_wait=lambda m: notify(f"{out_dir.name}: {m}")):
+            done = _up_to_date(out_dir, build_key, session, start, notify)
+            if done is not None:
+                return done
+            try:
+                return _build_locked(session, scenes, out_dir, cfg, workers, progress, command, build_key, start)
+            except BaseException:
+                _remove_leftovers(out_dir)  # still under the lock: nobody else's files
+                raise
+
+
+def _build_locked(session: int, scenes: Sequence[SceneInput], out_dir: Path, cfg: PipelineConfig,
+                  workers: int, progress: ProgressFn | None, command: str, build_key: dict[str, Any],
+                  start: float) -> BuildSummary:
+    """The build proper; the caller holds the session's lock."""
     parts_dir = _prepare(out_dir)
     jobs = [SceneJob(session, s, cfg, parts_dir) for s in scenes]
     with _scene_results(jobs, workers) as results:
@@ -479,13 +505,57 @@ def _build_key(scenes: Sequence[SceneInput], cfg: PipelineConfig) -> dict[str, A
             "inputs": [{"name": s.path.name, **input_fingerprint(s.path)} for s in scenes]}
 
 
-def _up_to_date(out_dir: Path, build_key: dict[str, Any], session: int, start: float) -> BuildSummary | None:
+@contextlib.contextmanager
+def _output_errors(out_dir: Path) -> Iterator[None]:
+    """An ``OSError`` writing the output (ENOSPC, EACCES, EROFS, ...) -> one ``OutputError``
+    line naming the path and what to do; a worker's error arrives here re-raised by the pool.
+    Errors reading the logs are ``LogReadError`` already and pass through."""
+    try:
+        yield
+    except UScenesError:
+        raise
+    except OSError as exc:
+        where = exc.filename or out_dir
+        code = errno.errorcode.get(exc.errno, "") if exc.errno else ""
+        hint = ("free space (or pass another --out) and re-run build-targets" if exc.errno in _FULL
+                else "check the permissions of --out (or pass another) and re-run build-targets")
+        raise OutputError(f"cannot write {where}: {exc.strerror or exc}{f' ({code})' if code else ''}; {hint}; "
+                          f"scenes already finished are kept in {out_dir / PARTS_DIR} and reused") from exc
+
+
+_FULL = (errno.ENOSPC, errno.EDQUOT, errno.EFBIG)
+
+
+def _make_out_dir(out_dir: Path) -> None:
+    """Create ``out_dir`` (and parents), refusing a path through a regular file by name."""
+    for path in (out_dir, *out_dir.parents):
+        if path.exists():
+            if not path.is_dir():
+                raise OutputError(f"cannot write {out_dir}: {path} is a file, not a directory; "
+                                  "pass --out a directory (it is created if missing)")
+            break
+    out_dir.mkdir(parents=True, exist_ok=True)
+
+
+def _up_to_date(out_dir: Path, build_key: dict[str, Any], session: int, start: float,
+                notify: Callable[[str], None]) -> BuildSummary | None:
+    """The summary of a complete build of ``build_key`` whose store is what the build wrote
+    (its manifest), or None. Under the lock: stale parts and temporary files of a build killed
+    after ``_SUCCESS`` are removed here."""
     try:
         marker = json.loads((out_dir / SUCCESS_NAME).read_text())
     except (OSError, json.JSONDecodeError):
         return None
-    if marker.get("key") != build_key:
+    if not isinstance(marker, dict) or marker.get("key") != build_key:
         return None
+    problems = manifest_problems(out_dir, marker.get("manifest"))
+    if problems:
+        notify(f"{out_dir.name}: the complete store differs from what the build wrote ("
+               + "; ".join(problems[:3]) + (f"; {len(problems) - 3} more" if len(problems) > 3 else "")
+               + "); rebuilding it")
+        return None
+    _remove_leftovers(out_dir)
+    shutil.rmtree(out_dir / PARTS_DIR, ignore_errors=True)
     s = marker["summary"]
     return BuildSummary(session, out_dir, s["scenes"], s["scenes"], s["frames_total"], s["frames_written"],
                         s["dropped"], time.perf_counter() - start, True,
@@ -493,21 +563,25 @@ def _up_to_date(out_dir: Path, build_key: dict[str, Any], session: int, start: f
 
 
 def _prepare(out_dir: Path) -> Path:
-    """Make the session visibly incomplete before changing anything, and clear leftovers."""
-    out_dir.mkdir(parents=True, exist_ok=True)
+    """Make the session visibly incomplete before changing anything, and clear leftovers
+    (the caller holds the lock, so no running build owns them)."""
     (out_dir / SUCCESS_NAME).unlink(missing_ok=True)
-    for leftover in out_dir.glob(".*.tmp*"):
-        _remove(leftover)
+    _remove_leftovers(out_dir)
     parts_dir = out_dir / PARTS_DIR
     parts_dir.mkdir(exist_ok=True)
-    for leftover in parts_dir.glob(".*.tmp-*"):
-        _remove(leftover)
     return parts_dir
+
+
+def _remove_leftovers(out_dir: Path) -> None:
+    """Temporary files of this or an earlier, killed build: the store and index being
+    written, the store moved aside, part files not yet renamed. Finished parts are kept."""
+    for leftover in (*out_dir.glob(".*.tmp*"), *(out_dir / PARTS_DIR).glob(".*.tmp-*")):
+        _remove(leftover)
 
 
 def _remove(path: Path) -> None:
     if path.is_dir():
-        shutil.rmtree(path)
+        shutil.rmtree(path, ignore_errors=True)
     else:
         path.unlink(missing_ok=True)
 
@@ -544,8 +618,10 @@ class _Merger:
         write_index(self.index_tmp, rows)
         _swap_in(self.zarr_tmp, self.out_dir / ZARR_NAME)
         os.replace(self.index_tmp, self.out_dir / INDEX_NAME)
+        # The manifest lets the next run verify the store instead of trusting _SUCCESS.
+        manifest = make_manifest(self.out_dir, attrs)
         _write_json_atomic(self.out_dir / SUCCESS_NAME, {"key": build_key, "num_frames": summary.frames_written,
-                                                         "summary": summary.to_dict()})
+                                                         "summary": summary.to_dict(), "manifest": manifest})
         return summary
 
     def abort(self) -> None:
@@ -601,6 +677,8 @@ def _swap_in(new: Path, target: Path) -> None:
 
 
 def _finish(out_dir: Path, summary: BuildSummary, start: float, reused: int) -> BuildSummary:
+    """Remove the parts of a complete build (a kill before this leaves them; the next run's
+    ``_up_to_date`` removes them then)."""
     shutil.rmtree(out_dir / PARTS_DIR, ignore_errors=True)
     return dataclasses.replace(summary, seconds=time.perf_counter() - start, scenes_reused=reused)
 
@@ -636,8 +714,10 @@ def _print_summary(summary: BuildSummary) -> None:
               help="Override a definition value, e.g. --set time.sonar_tolerance_ms=80.")
 @click.option("--workers", type=click.IntRange(min=1), default=min(2, os.cpu_count() or 1),
               show_default=True, help="Scenes built in parallel.")
+@click.option("--no-wait", is_flag=True,
+              help="Fail at once if another build holds the session's lock, instead of waiting for it.")
 def build_targets_command(session_spec: str, raw_root: Path, out_root: Path, pipeline: str,
-                          overrides: tuple[str, ...], workers: int) -> None:
+                          overrides: tuple[str, ...], workers: int, no_wait: bool) -> None:
     """Build BEV occupancy targets (Zarr v3 shards + Parquet index) for sessions."""
     from tqdm import tqdm
 
@@ -655,5 +735,6 @@ def build_targets_command(session_spec: str, raw_root: Path, out_root: Path, pip
                 bar.set_postfix(scene=scene, frames=frames)
                 bar.update(1)
 
-            summary = build_session(session, raw_root, out_root, cfg, workers, progress, command)
+            summary = build_session(session, raw_root, out_root, cfg, workers, progress, command,
+                                    wait=not no_wait, notify=lambda m: tqdm.write(m, file=sys.stderr))
         _print_summary(summary)
