@@ -564,6 +564,7 @@ class TargetsReader:
 
     def __init__(self, session_dir: Path, cache_shards: int = 2) -> None:
         self.path = Path(session_dir)
+        self.rgb_offsets: np.ndarray | None = None  # (N + 1,) int64 once open; None names no frames
         self._marker = self._check_complete()
         self._root = self._open_group()
         self.attrs: dict[str, Any] = dict(self._root.attrs)
@@ -582,7 +583,6 @@ class TargetsReader:
         self.frames_per_shard = int(self._arrays["grid"].shards[0])
         self.index_all = self._read_index()
         self.index = self._written_rows(self.index_all)
-        self.rgb_offsets: np.ndarray | None = None
         self._load_metadata()
         self._cache = _ShardCache(cache_shards)
         self._last_index = -2

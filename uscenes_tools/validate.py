@@ -2,10 +2,14 @@
 
 Checks (each failing check reports up to ``MAX_EXAMPLES`` examples and a count):
 
-- completeness: ``_SUCCESS``, ``targets.zarr``, ``frames.parquet`` present and readable;
+- completeness: the directory, ``_SUCCESS``, ``targets.zarr``, ``frames.parquet`` present and
+  readable;
+- manifest (when ``_SUCCESS`` holds one, as every build writes): every file the build wrote is
+  there with its size and sha256, and the group attributes are the ones written;
 - attributes: format name and version, ``schemas/targets.schema.json``;
 - arrays: present, dtypes and shapes consistent with ``num_frames`` and the grid, every shard
-  readable (chunks carry crc32c, so a corrupted shard is caught here);
+  file the shape implies present (zarr would read a missing one as zeros), every shard
+  readable (chunks carry crc32c, so a corrupted shard is caught here, with its path);
 - index: ``schemas/frames.schema.json``, written rows == ``num_frames`` == ``_SUCCESS``, rows
   0..N-1 once each, drop reasons known and present exactly for dropped frames, scene names and
   stamps equal to the arrays;
@@ -44,6 +48,9 @@ from .store import (
     attrs_problems,
     check_format,
     index_problems,
+    manifest_problems,
+    missing_shards,
+    shard_files,
 )
 
 log = logging.getLogger(__name__)
@@ -109,6 +116,10 @@ class _Checker:
 
     def run(self) -> list[str]:
         ran = ["completeness"]
+        if not self.dir.exists():
+            self.p.add("completeness", f"{self.dir} does not exist; pass the session directory that "
+                                       "build-targets wrote (OUT/session_NN)")
+            return ran
         marker = self._completeness()
         root = self._open_root()
         if root is None:
@@ -118,7 +129,12 @@ class _Checker:
             return ran
         ran += ["arrays", "index"]
         arrays_ok = self._arrays(root)
+        self._shard_files()
         index_ok = self._index(marker)
+        if marker is not None and "manifest" in marker:
+            ran.append("manifest")
+            for message in manifest_problems(self.dir, marker["manifest"], content="all"):
+                self.p.add("manifest", message)
         if arrays_ok:
             ran += ["targets", "images", "poses"]
             self._frames(index_ok)
@@ -175,6 +191,20 @@ class _Checker:
                 self.p.add("arrays", f"{name}: shape {array.shape}, expected {shapes[name]}")
                 ok = False
         return ok
+
+    def _shard_files(self) -> None:
+        """Every shard the shapes imply must exist: zarr reads a missing one as zeros."""
+        for shard in missing_shards(self.dir / ZARR_NAME, self.arrays):
+            self.p.add("arrays", f"{shard.array}: shard file {self.dir / ZARR_NAME / shard.array / shard.key} "
+                                 f"missing ({self._rows(shard.array, shard.start, shard.stop)}); zarr would "
+                                 "read it as zeros")
+
+    def _rows(self, name: str, start: int, stop: int) -> str:
+        if name == "sector":
+            return "the sector mask"
+        if name == "rgb_bytes":
+            return f"image bytes {start}..{stop - 1}"
+        return f"frames {start}..{stop - 1}"
 
     # -- index ----------------------------------------------------------------------------
     def _index(self, marker: dict[str, Any] | None) -> bool:
@@ -256,10 +286,14 @@ class _Checker:
             yield start, min(start + step, self.num_frames)
 
     def _read(self, name: str, start: int, stop: int) -> np.ndarray | None:
+        array = self.arrays[name]
         try:
-            return self.arrays[name][start:stop]
+            return array[start:stop]
         except Exception as exc:  # the codec pipeline raises ValueError, RuntimeError, ...
-            self.p.add("arrays", f"{name}[{start}:{stop}] cannot be read (corrupted shard?): {exc}")
+            shards = [f for f in shard_files(name, array) if f.start < stop and f.stop > start]
+            where = "; ".join(f"shard {self.dir / ZARR_NAME / name / f.key} ({self._rows(name, f.start, f.stop)})"
+                              for f in shards[:3])
+            self.p.add("arrays", f"{name}[{start}:{stop}] cannot be read (corrupted shard?): {where}: {exc}")
             return None
 
     def _sector(self) -> np.ndarray | None:
