@@ -13,6 +13,9 @@ Atomicity and resume (``docs/targets_format.md``):
 - ``targets.zarr`` and ``frames.parquet`` are written under temporary names and renamed into
   place; ``_SUCCESS`` is written last. The build removes an old ``_SUCCESS`` before touching
   anything, so a session is only ever visible as complete when it is.
+- One build per session output at a time: ``session_NN/.lock`` (``flock``, released by the
+  kernel if the build dies) is held for the whole build; clean-up of temporary files happens
+  only under it. ``_SUCCESS`` holds a manifest of the store, which "up to date" verifies.
 - Same input + definition -> identical arrays: nothing depends on scheduling, wall clock or
   unseeded randomness (subsampling seeds derive from the frame identity).
 

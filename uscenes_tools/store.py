@@ -23,8 +23,10 @@ Layout (``docs/targets_format.md`` is the prose version, ``schemas/`` the machin
 
 - ``frames.parquet``: one row per RGB frame of the session, written (``row`` >= 0) or dropped
   (``row`` = -1, ``drop_reason`` set), columns as in ``schemas/frames.schema.json``.
-- ``_SUCCESS``: JSON written last by the build; a session directory without it is incomplete
-  and ``TargetsReader`` refuses it.
+- ``_SUCCESS``: JSON written last by the build, holding the manifest (``make_manifest``); a
+  session directory without it is incomplete and ``TargetsReader`` refuses it. Every shard
+  file is written (even one of fill values only), so the reader and ``validate`` treat a
+  missing one as damage instead of reading zeros (``missing_shards``).
 
 Writing streams shard-aligned blocks (``TargetsWriter``), so memory does not grow with the
 number of frames. Reading whole shards (``TargetsReader.read_block``) is an order of magnitude
