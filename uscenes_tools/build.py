@@ -531,13 +531,18 @@ _FULL = (errno.ENOSPC, errno.EDQUOT, errno.EFBIG)
 
 def _make_out_dir(out_dir: Path) -> None:
     """Create ``out_dir`` (and parents), refusing a path through a regular file by name."""
+    check_out_dir(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+
+
+def check_out_dir(out_dir: Path) -> None:
+    """Raise ``OutputError`` when ``out_dir`` or its nearest existing parent is not a directory."""
     for path in (out_dir, *out_dir.parents):
         if path.exists():
             if not path.is_dir():
                 raise OutputError(f"cannot write {out_dir}: {path} is a file, not a directory; "
                                   "pass --out a directory (it is created if missing)")
-            break
-    out_dir.mkdir(parents=True, exist_ok=True)
+            return
 
 
 def _up_to_date(out_dir: Path, build_key: dict[str, Any], session: int, start: float,
@@ -728,6 +733,8 @@ def build_targets_command(session_spec: str, raw_root: Path, out_root: Path, pip
     command = " ".join(["uscenes-tools", *sys.argv[1:]])
     sessions = parse_sessions(session_spec)
     scene_counts = {s: len(discover_scenes(raw_root, s)) for s in sessions}  # fail before building
+    for session in sessions:
+        check_out_dir(Path(out_root) / session_dirname(session))
     for session in sessions:
         with tqdm(total=scene_counts[session], unit="scene", desc=session_dirname(session)) as bar:
             frames = 0
