@@ -518,12 +518,16 @@ def _output_errors(out_dir: Path) -> Iterator[None]:
     except UScenesError:
         raise
     except OSError as exc:
-        where = exc.filename or out_dir
+        where = Path(exc.filename) if exc.filename else out_dir
         code = errno.errorcode.get(exc.errno, "") if exc.errno else ""
+        reason = f"{exc.strerror or exc}{f' ({code})' if code else ''}"
+        kept = f"scenes already finished are kept in {out_dir / PARTS_DIR} and reused"
+        if not where.is_relative_to(out_dir):  # e.g. a log removed while the build ran
+            raise OutputError(f"cannot access {where}: {reason}; re-run build-targets when it is "
+                              f"readable; {kept}") from exc
         hint = ("free space (or pass another --out) and re-run build-targets" if exc.errno in _FULL
                 else "check the permissions of --out (or pass another) and re-run build-targets")
-        raise OutputError(f"cannot write {where}: {exc.strerror or exc}{f' ({code})' if code else ''}; {hint}; "
-                          f"scenes already finished are kept in {out_dir / PARTS_DIR} and reused") from exc
+        raise OutputError(f"cannot write {where}: {reason}; {hint}; {kept}") from exc
 
 
 _FULL = (errno.ENOSPC, errno.EDQUOT, errno.EFBIG)
