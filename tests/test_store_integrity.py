@@ -84,7 +84,12 @@ def test_complete_build_has_every_shard_and_a_manifest(complete: Path) -> None:
 def test_deleted_shard_is_an_error_not_zeros(complete: Path, tmp_path: Path, array: str, key: str,
                                              frames: str) -> None:
     session_dir = _copy(complete, tmp_path)
+    opened = store.TargetsReader(session_dir)
     (session_dir / "targets.zarr" / array / key).unlink()
+    if array != "scene_index":  # read at open: the others are read on demand
+        with pytest.raises(FormatError, match=rf"array '{array}': shard file {key} \({frames}.*\) missing; "
+                                              "zarr would read it as zeros"):
+            opened.read_block(0, 80)  # deleted after open: still not zeros
     report = validate_session(session_dir)
     shard = f"{session_dir / 'targets.zarr' / array / key}"
     assert any(f"{array}: shard file {shard} missing ({frames}" in p for p in report.problems), report.problems

@@ -414,15 +414,19 @@ class ShardFile:
     stop: int
 
 
-def shard_files(name: str, array: zarr.Array) -> list[ShardFile]:
-    """Every shard file that ``array``'s shape implies, in row order (none for 0 rows)."""
+def shard_files(name: str, array: zarr.Array, start: int = 0, stop: int | None = None) -> list[ShardFile]:
+    """The shard files that ``array``'s shape implies holding rows ``[start, stop)`` (default
+    all), in row order (none for 0 rows)."""
     step = array.shards or array.chunks
     counts = [-(-size // s) for size, s in zip(array.shape, step, strict=True)]
+    stop = array.shape[0] if stop is None else stop
+    first, last = start // step[0], -(-stop // step[0])
     files = []
-    for coords in np.ndindex(*counts):
-        start = coords[0] * step[0] if coords else 0
-        stop = min(start + step[0], array.shape[0]) if coords else 1
-        files.append(ShardFile(name, array.metadata.encode_chunk_key(coords), start, stop))
+    for row in range(first, min(last, counts[0])):
+        for rest in np.ndindex(*counts[1:]):
+            lo = row * step[0]
+            key = array.metadata.encode_chunk_key((row, *rest))
+            files.append(ShardFile(name, key, lo, min(lo + step[0], array.shape[0])))
     return files
 
 
@@ -662,6 +666,11 @@ class TargetsReader:
         """Rows ``[start, stop)`` of array ``name``; a chunk that fails its checksum (or does
         not decode) raises a ``FormatError`` naming the array, the shard file and its frames."""
         array = self._arrays[name]
+        for shard in shard_files(name, array, start, stop):  # also deleted after open: not zeros
+            if not (self.path / ZARR_NAME / name / shard.key).is_file():
+                raise FormatError(f"{self.path / ZARR_NAME}: array {name!r}: shard file {shard.key} "
+                                  f"({self._rows(name, shard.start, shard.stop)}) missing; zarr would read it "
+                                  "as zeros; the store is damaged: re-run `uscenes-tools build-targets` to rebuild it")
         try:
             with zarr.config.set(_ZARR_IO):
                 return array[start:stop]
@@ -670,7 +679,7 @@ class TargetsReader:
 
     def _damaged(self, name: str, start: int, stop: int, exc: Exception) -> FormatError:
         array = self._arrays[name]
-        shards = [f for f in shard_files(name, array) if f.start < stop and f.stop > start]
+        shards = shard_files(name, array, start, stop)
         bad = [f for f in shards if not self._readable(array, f)] or shards
         path = self.path / ZARR_NAME / name / bad[0].key if bad else self.path / ZARR_NAME / name
         rows = self._rows(name, bad[0].start, bad[0].stop) if bad else f"rows {start}..{stop - 1}"

@@ -290,7 +290,7 @@ class _Checker:
         try:
             return array[start:stop]
         except Exception as exc:  # the codec pipeline raises ValueError, RuntimeError, ...
-            shards = [f for f in shard_files(name, array) if f.start < stop and f.stop > start]
+            shards = shard_files(name, array, start, stop)
             where = "; ".join(f"shard {self.dir / ZARR_NAME / name / f.key} ({self._rows(name, f.start, f.stop)})"
                               for f in shards[:3])
             self.p.add("arrays", f"{name}[{start}:{stop}] cannot be read (corrupted shard?): {where}: {exc}")
