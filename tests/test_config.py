@@ -33,7 +33,7 @@ def test_override_changes_derived_shape():
     ("override", "message"),
     [
         ("grid.cell_size=0.1", "grid: unknown key(s) 'cell_size'"),
-        ("grid.resolution='fine'", "grid.resolution: expected float"),
+        ("grid.resolution='fine'", "grid.resolution: expected a number"),
         ("time.stamp_source='gps'", "stamp_source must be 'header' or 'log'"),
         ("grid.resolution=-1.0", "grid.resolution must be > 0"),
         ("nonsense", "expected section.key=value"),

@@ -10,11 +10,16 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
+import itertools
 import json
+import math
 import tomllib
 from dataclasses import dataclass, field
+from functools import cache
 from pathlib import Path
 from typing import Any, Self
+
+import jsonschema
 
 from .errors import ConfigError
 
@@ -174,7 +179,10 @@ class PolarConfig:
 @dataclass(frozen=True)
 class StoreConfig:
     frames_per_shard: int = 64
-    compression_level: int = 3
+    compression_level: int = 3  # zstd: -131072 (fastest) .. 22
+    # A session writing fewer of its RGB frames than this is warned about in its summary
+    # line (none at all is an error: no _SUCCESS is written).
+    min_written_fraction: float = 0.5
 
 
 @dataclass(frozen=True)
@@ -210,6 +218,13 @@ class PipelineConfig:
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> Self:
+        """A definition (sections optional) checked in full, then built; ``ConfigError``
+        lists every problem."""
+        check_definition(data, "pipeline definition")
+        return cls._build(data)
+
+    @classmethod
+    def _build(cls, data: dict[str, Any]) -> Self:
         data = dict(data)
         statics = data.pop("static_transforms", [])
         if not isinstance(statics, list):
@@ -262,7 +277,7 @@ def apply_overrides(data: dict[str, Any], overrides: list[str]) -> dict[str, Any
     for item in overrides:
         key, sep, raw = item.partition("=")
         if not sep or not key:
-            raise ConfigError(f"override {item!r}: expected section.key=value")
+            raise ConfigError(f"--set {item}: expected section.key=value")
         try:
             value = tomllib.loads(f"v = {raw}")["v"]
         except tomllib.TOMLDecodeError:
@@ -272,20 +287,208 @@ def apply_overrides(data: dict[str, Any], overrides: list[str]) -> dict[str, Any
         for part in parents:
             node = node.setdefault(part, {})
             if not isinstance(node, dict):
-                raise ConfigError(f"override {item!r}: {part!r} is not a table")
+                raise ConfigError(f"--set {item}: {part!r} is not a table")
         node[leaf] = value
     return out
 
 
 def load_pipeline(name_or_path: str | Path = "uscenes", overrides: list[str] | None = None) -> PipelineConfig:
-    """Load, override and validate a pipeline definition."""
+    """Load, override and validate a pipeline definition.
+
+    Every problem of the result is listed in one ``ConfigError`` (before any log is read);
+    a problem a ``--set`` override introduced names the override, the others the file.
+    """
     path = resolve_pipeline_path(name_or_path)
     try:
         data = tomllib.loads(path.read_text())
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"{path}: not valid TOML: {exc}") from exc
     data = apply_overrides(data, overrides or [])
-    try:
-        return PipelineConfig.from_dict(data)
-    except ConfigError as exc:
-        raise ConfigError(f"{path}: {exc}") from exc
+    check_definition(data, str(path), _override_keys(overrides or []))
+    return PipelineConfig._build(data)
+
+
+# ---------------------------------------------------------------------------------------------
+# Checking a definition: every problem at once, each naming its key
+
+
+@dataclass(frozen=True)
+class Problem:
+    """One violation in a definition: the dotted keys it concerns and what is wrong."""
+
+    keys: tuple[str, ...]
+    text: str
+
+
+def check_definition(data: dict[str, Any], source: str, overrides: dict[str, str] | None = None) -> None:
+    """Raise one ``ConfigError`` listing every problem of raw definition ``data``.
+
+    ``source`` names the definition (a file); ``overrides`` maps dotted keys to the
+    ``--set`` items that set them, which are named instead of the file for their keys.
+    """
+    problems = definition_problems(data)
+    if problems:
+        raise ConfigError(_message(problems, source, overrides or {}))
+
+
+def definition_problems(data: dict[str, Any]) -> list[Problem]:
+    """Every violation of ``schemas/pipeline.schema.json`` and of the invariants it cannot
+    express, in a raw definition (sections optional: defaults fill the rest)."""
+    resolved = _with_defaults(data)
+    problems = _schema_problems(resolved)
+    seen = {k for p in problems for k in p.keys}
+    problems += [p for p in _non_finite(resolved, "") if p.keys[0] not in seen]
+    return sorted(problems + _invariant_problems(resolved), key=lambda p: p.keys[0])
+
+
+def _with_defaults(data: dict[str, Any]) -> dict[str, Any]:
+    """``data`` over the defaults, section by section (unknown keys kept: the schema names them)."""
+    out = PipelineConfig().to_dict()
+    for key, value in data.items():
+        out[key] = {**out[key], **value} if isinstance(value, dict) and isinstance(out.get(key), dict) else value
+    statics = out.get("static_transforms")
+    if isinstance(statics, list):
+        default = json.loads(json.dumps(dataclasses.asdict(StaticTransformConfig())))
+        out["static_transforms"] = [{**default, **s} if isinstance(s, dict) else s for s in statics]
+    return out
+
+
+def _strict_integer(_checker: Any, value: Any) -> bool:
+    # JSON Schema calls 3.0 an integer; a definition that writes 3.0 for a count is a mistake.
+    return isinstance(value, int) and not isinstance(value, bool)
+
+
+@cache
+def _validator() -> Any:
+    from .store import load_schema  # lazily: store imports this module
+
+    cls = jsonschema.validators.extend(
+        jsonschema.Draft202012Validator,
+        type_checker=jsonschema.Draft202012Validator.TYPE_CHECKER.redefine("integer", _strict_integer))
+    return cls(load_schema("pipeline"))
+
+
+def _schema_problems(resolved: dict[str, Any]) -> list[Problem]:
+    errors = sorted(_validator().iter_errors(resolved), key=lambda e: _dotted(e.absolute_path))
+    return [_schema_problem(e) for e in errors]
+
+
+def _dotted(path: Any) -> str:
+    out = ""
+    for part in path:
+        out += f"[{part}]" if isinstance(part, int) else (f".{part}" if out else str(part))
+    return out
+
+
+_TYPE_NAMES = {"number": "a number", "integer": "an integer", "string": "a string", "boolean": "true/false",
+               "array": "a list", "object": "a table"}
+_BOUNDS = {"minimum": ">=", "exclusiveMinimum": ">", "maximum": "<=", "exclusiveMaximum": "<"}
+
+
+def _schema_problem(error: jsonschema.ValidationError) -> Problem:
+    key, value, rule, bound = _dotted(error.absolute_path), error.instance, error.validator, error.validator_value
+    if rule == "additionalProperties":
+        unknown = sorted(set(value) - set(error.schema.get("properties", {})))
+        where = f"{key}: unknown key(s)" if key else "unknown key(s)"
+        return Problem(tuple(f"{key}.{k}" if key else k for k in unknown),
+                       f"{where} {', '.join(map(repr, unknown))}; expected some of "
+                       f"{', '.join(sorted(error.schema.get('properties', {})))}")
+    if rule == "type":
+        names = [bound] if isinstance(bound, str) else list(bound)
+        return Problem((key,), f"{key}: expected {' or '.join(_TYPE_NAMES.get(n, n) for n in names)}, "
+                               f"got {type(value).__name__} {value!r}")
+    if rule == "enum":
+        return Problem((key,), f"{key} must be {' or '.join(map(repr, bound))}, got {value!r}")
+    if rule in _BOUNDS:
+        return Problem((key,), f"{key} must be {_BOUNDS[rule]} {bound}, got {value!r}")
+    if rule in ("minItems", "maxItems"):
+        return Problem((key,), f"{key}: expected {'at least' if rule == 'minItems' else 'at most'} {bound} "
+                               f"values, got {len(value)}")
+    if rule == "minLength":
+        return Problem((key,), f"{key} must not be empty")
+    return Problem((key,), f"{key or 'pipeline'}: {error.message}")
+
+
+def _non_finite(node: Any, key: str) -> list[Problem]:
+    """NaN and infinity anywhere: the schema's bounds do not catch NaN (it compares False)."""
+    if isinstance(node, dict):
+        return [p for k, v in node.items() for p in _non_finite(v, f"{key}.{k}" if key else str(k))]
+    if isinstance(node, list):
+        return [p for i, v in enumerate(node) for p in _non_finite(v, f"{key}[{i}]")]
+    if isinstance(node, float) and not math.isfinite(node):
+        return [Problem((key,), f"{key} must be a finite number, got {node}")]
+    return []
+
+
+def _number(resolved: dict[str, Any], key: str) -> float | None:
+    """The finite number at dotted ``key``, or None (missing, wrong type: reported elsewhere)."""
+    section, name = key.split(".")
+    value = resolved.get(section, {}).get(name) if isinstance(resolved.get(section), dict) else None
+    if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value):
+        return None
+    return float(value)
+
+
+def _less(resolved: dict[str, Any], low: str, high: str, why: str = "",
+          strict: bool = True) -> list[Problem]:
+    a, b = _number(resolved, low), _number(resolved, high)
+    if a is None or b is None or (a < b if strict else a <= b):
+        return []
+    op = "<" if strict else "<="
+    return [Problem((low, high), f"{low} ({a:g}) must be {op} {high} ({b:g}){why}")]
+
+
+def _invariant_problems(resolved: dict[str, Any]) -> list[Problem]:
+    """What the schema cannot say: relations between keys."""
+    out = [*_less(resolved, "polar.range_min", "polar.range_max"),
+           *_less(resolved, "grid.x_min", "grid.x_max"),
+           *_less(resolved, "grid.y_min", "grid.y_max"),
+           *_less(resolved, "accumulate.z_min", "accumulate.z_max"),
+           *_less(resolved, "accumulate.min_points", "accumulate.num_points",
+                  ": a frame keeps at most num_points points, so every frame would be dropped", strict=False),
+           *_less(resolved, "qa.max_drop_fraction_warn", "qa.max_drop_fraction_fail", strict=False)]
+    out += _grid_cells(resolved)
+    before, after = _number(resolved, "time.window_before_ms"), _number(resolved, "time.window_after_ms")
+    if before is not None and after is not None and before + after <= 0:
+        out.append(Problem(("time.window_before_ms", "time.window_after_ms"),
+                           "time.window_before_ms + time.window_after_ms must be > 0: the accumulation "
+                           "window [t - before, t + after) would be empty"))
+    bands = resolved.get("qa", {}).get("bands_m") if isinstance(resolved.get("qa"), dict) else None
+    if isinstance(bands, list) and all(isinstance(b, int | float) for b in bands) and \
+            any(b >= c for b, c in itertools.pairwise(bands)):
+        out.append(Problem(("qa.bands_m",), f"qa.bands_m must increase, got {bands}"))
+    return out
+
+
+def _grid_cells(resolved: dict[str, Any]) -> list[Problem]:
+    """At least one cell along each axis (``GridConfig.shape`` rounds the extent / resolution)."""
+    res = _number(resolved, "grid.resolution")
+    if res is None or res <= 0:
+        return []
+    out = []
+    for axis in ("x", "y"):
+        lo, hi = _number(resolved, f"grid.{axis}_min"), _number(resolved, f"grid.{axis}_max")
+        if lo is not None and hi is not None and hi > lo and round((hi - lo) / res) < 1:
+            out.append(Problem(("grid.resolution", f"grid.{axis}_min", f"grid.{axis}_max"),
+                               f"grid.resolution ({res:g}) is larger than the grid's {axis} extent "
+                               f"({hi - lo:g} m): no cell along {axis}"))
+    return out
+
+
+def _override_keys(overrides: list[str]) -> dict[str, str]:
+    """Dotted key -> the ``--set`` item that set it (the last one wins, as when applied)."""
+    return {item.partition("=")[0].strip(): item for item in overrides}
+
+
+def _touches(set_key: str, key: str) -> bool:
+    return any(a == b or a.startswith(b + ".") or a.startswith(b + "[")
+               for a, b in ((set_key, key), (key, set_key)))
+
+
+def _message(problems: list[Problem], source: str, overrides: dict[str, str]) -> str:
+    parts = []
+    for p in problems:
+        blamed = dict.fromkeys(item for key, item in overrides.items() if any(_touches(key, k) for k in p.keys))
+        parts.append(f"{', '.join(f'--set {item}' for item in blamed) or source}: {p.text}")
+    head = "" if len(parts) == 1 else f"{len(parts)} problems in the pipeline definition: "
+    return head + "; ".join(parts)
