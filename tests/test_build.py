@@ -20,7 +20,7 @@ import zarr
 from scipy.spatial.transform import Rotation
 
 from uscenes_tools import store
-from uscenes_tools.build import build_session, discover_scenes
+from uscenes_tools.build import EmptySessionError, build_session, discover_scenes
 from uscenes_tools.config import load_pipeline
 from uscenes_tools.errors import ConfigError, FormatError
 from uscenes_tools.geometry import make_transform, rpy_to_quat
@@ -240,9 +240,10 @@ def test_parts_are_reused_across_store_settings_not_definitions(tmp_path: Path) 
 def test_changed_definition_rebuilds(built: tuple[Path, Path], tmp_path: Path) -> None:
     root, _ = built
     cfg = load_pipeline("uscenes", [*OVERRIDES, "time.sonar_tolerance_ms=20"])
-    summary = build_session(4, root / "raw", tmp_path, cfg, workers=1)
-    assert summary.dropped == {"no_sonar_in_tolerance": 80} and summary.frames_written == 0
-    assert validate_session(tmp_path / "session_04").ok  # an empty session is still valid
+    with pytest.raises(EmptySessionError) as info:  # nothing written: never marked complete
+        build_session(4, root / "raw", tmp_path, cfg, workers=1)
+    assert info.value.summary.dropped == {"no_sonar_in_tolerance": 80}
+    assert not (tmp_path / "session_04" / store.SUCCESS_NAME).exists()
 
 
 @pytest.mark.parametrize("fmt", ["bag", "db3"])

@@ -10,7 +10,7 @@ import pytest
 from test_build import CFG, Faults, write_session
 
 from uscenes_tools import store
-from uscenes_tools.build import BuildSummary, build_session
+from uscenes_tools.build import BuildSummary, EmptySessionError, build_session
 from uscenes_tools.cli import main
 from uscenes_tools.config import load_pipeline
 from uscenes_tools.errors import ConfigError, FormatError, LogReadError
@@ -96,11 +96,13 @@ def _reasons(session_dir: Path) -> list[str | None]:
 @pytest.mark.parametrize("faults", [Faults(nan_scans=tuple(range(40))), Faults(empty_scans=tuple(range(40)))],
                          ids=["nan_only", "empty"])
 def test_clouds_without_points_drop_frames_as_too_few_points(tmp_path: Path, faults: Faults) -> None:
-    session_dir, summary = _build_one(tmp_path, faults)
-    assert set(_reasons(session_dir)) == {"too_few_points"}
-    reader = store.TargetsReader(session_dir)
-    assert len(reader) == 0 and reader.index_all.column("points_after").to_pylist() == [0] * 40
+    write_session(tmp_path / "raw", scenes=1, faults=faults)
+    with pytest.raises(EmptySessionError) as info:  # nothing written: not made complete
+        build_session(4, tmp_path / "raw", tmp_path / "out", CFG, workers=1)
+    summary = info.value.summary
+    assert summary.dropped == {"too_few_points": 40} and summary.frames_written == 0
     assert any("40 scans on /sonar_node/point_cloud with no finite points" in p for p in summary.problems)
+    _assert_not_complete(tmp_path / "out")
 
 
 def test_some_nan_scans_only_thin_the_window(tmp_path: Path) -> None:
@@ -130,7 +132,9 @@ def test_non_monotonic_stamps_are_sorted_and_reported(tmp_path: Path) -> None:
 
 def test_missing_tf_static_drops_every_frame_with_the_reason(tmp_path: Path) -> None:
     write_session(tmp_path / "raw", scenes=1, faults=Faults(no_tf_static=True))
-    summary = build_session(4, tmp_path / "raw", tmp_path / "out", CFG, workers=1)
+    with pytest.raises(EmptySessionError) as info:
+        build_session(4, tmp_path / "raw", tmp_path / "out", CFG, workers=1)
+    summary = info.value.summary
     assert summary.dropped == {"missing_extrinsics": 40}
     assert any("no static transform base_link -> sonar_link in /tf_static" in p for p in summary.problems)
 

@@ -46,7 +46,7 @@ from .accumulate import accumulate, frame_seed
 from .align import AlignedFrame, DropReason, SceneAlignment, align_scene
 from .clocks import MS
 from .config import PipelineConfig, StoreConfig, load_pipeline
-from .errors import ConfigError, LogReadError
+from .errors import ConfigError, LogReadError, StageError, format_stamp
 from .masks import camera_visible_mask, sector_mask
 from .raycast import raycast_bev_indexed
 from .records import CameraInfo
@@ -90,22 +90,58 @@ def session_raw_dir(raw_root: Path, session: int) -> Path:
 
 def discover_scenes(raw_root: Path, session: int) -> list[SceneInput]:
     """Logs of ``raw_root/session_NN`` sorted by name: files ``*.mcap|*.bag|*.sonar`` and
-    rosbag2 directories (holding ``metadata.yaml``)."""
+    rosbag2 directories (holding ``metadata.yaml``). What is not a log is reported by
+    ``skipped_inputs``."""
     directory = session_raw_dir(raw_root, session)
     if not directory.is_dir():
         raise ConfigError(
             f"no raw logs for session {session}: {directory} does not exist; write sample data "
             f"with `uscenes-tools synth --out {raw_root} --sessions {session}` or pass --raw-root")
-    logs = sorted(p for p in directory.iterdir() if not p.name.startswith(".") and _is_log(p))
+    logs = sorted(p for p in _entries(directory) if _is_log(p))
     if not logs:
-        raise ConfigError(f"no logs (*.mcap, *.bag, *.sonar, rosbag2 directories) in {directory}")
+        skipped = "".join(f"; skipped {s}" for s in skipped_inputs(raw_root, session))
+        raise ConfigError(f"no logs (*.mcap, *.bag, *.sonar, rosbag2 directories) in {directory}{skipped}")
     return [SceneInput(_scene_name(p), p, i) for i, p in enumerate(logs)]
 
 
+def skipped_inputs(raw_root: Path, session: int) -> tuple[str, ...]:
+    """``"<name>: <why>"`` for every entry of the session's directory that is not built
+    (hidden entries, such as ``.DS_Store``, are ignored)."""
+    directory = session_raw_dir(raw_root, session)
+    if not directory.is_dir():
+        return ()
+    out = []
+    for path in sorted(_entries(directory)):
+        reason = _skip_reason(path)
+        if reason is not None:
+            out.append(f"{path.name}{'/' if path.is_dir() else ''}: {reason}")
+    return tuple(out)
+
+
+def _entries(directory: Path) -> list[Path]:
+    return [p for p in directory.iterdir() if not p.name.startswith(".")]
+
+
 def _is_log(path: Path) -> bool:
+    return _skip_reason(path) is None
+
+
+def _skip_reason(path: Path) -> str | None:
+    """Why ``path`` is not built as a scene, or None for a log."""
     if path.is_dir():
-        return (path / "metadata.yaml").is_file()
-    return path.suffix in LOG_SUFFIXES
+        if (path / "metadata.yaml").is_file():
+            return None
+        why = "a directory without metadata.yaml is not a rosbag2 log"
+        if any(path.glob("*.db3")) or any(path.glob("*.mcap")):
+            why += " (`ros2 bag reindex` can recreate metadata.yaml from its storage files)"
+        return why
+    if path.suffix in LOG_SUFFIXES:
+        return None
+    if path.suffix == ".db3":
+        return "a .db3 file outside a rosbag2 directory (put it in a directory with its metadata.yaml)"
+    if not path.is_file():
+        return "not a regular file"
+    return "not a log (expected *.mcap, *.bag, *.sonar or a rosbag2 directory)"
 
 
 def _scene_name(path: Path) -> str:
@@ -426,15 +462,39 @@ class BuildSummary:
     up_to_date: bool = False
     clock_corrections: tuple[str, ...] = ()
     problems: tuple[str, ...] = ()
+    skipped: tuple[str, ...] = ()  # "<entry>: <why>" for what in the session's folder is not a log
+    clock_jumps: tuple[str, ...] = ()  # "<scene> <topic>: <step> at t=<stamp>; <n> frames dropped"
 
     @property
     def frames_per_s(self) -> float:
         return self.frames_total / self.seconds if self.seconds > 0 else 0.0
 
+    @property
+    def written_fraction(self) -> float:
+        return self.frames_written / self.frames_total if self.frames_total else 0.0
+
     def to_dict(self) -> dict[str, Any]:
         return {"session": self.session, "scenes": self.scenes, "frames_total": self.frames_total,
                 "frames_written": self.frames_written, "dropped": dict(self.dropped),
-                "clock_corrections": list(self.clock_corrections), "problems": list(self.problems)}
+                "clock_corrections": list(self.clock_corrections), "problems": list(self.problems),
+                "skipped": list(self.skipped), "clock_jumps": list(self.clock_jumps)}
+
+
+class EmptySessionError(StageError):
+    """A session in which no frame could be written: its store is not made complete."""
+
+    def __init__(self, summary: BuildSummary) -> None:
+        self.summary = summary
+        name = session_dirname(summary.session)
+        if summary.frames_total == 0:
+            why = "its logs hold no RGB frame"
+        else:
+            why = ", ".join(f"{n} {reason}" for reason, n in summary.dropped.items())
+        problems = list(dict.fromkeys(summary.problems))
+        more = f" (and {len(problems) - 3} more)" if len(problems) > 3 else ""
+        hints = f"; {'; '.join(problems[:3])}{more}" if problems else ""
+        super().__init__(f"{name}: no frame written of {summary.frames_total} ({why}){hints}; "
+                         f"no {SUCCESS_NAME} written")
 
 
 ProgressFn = Callable[[str, int], None]  # (scene name, frames of that scene) after each scene
@@ -455,8 +515,9 @@ def build_session(session: int, raw_root: Path = DEFAULT_RAW_ROOT, out_root: Pat
     out_dir = Path(out_root) / session_dirname(session)
     build_key = _build_key(scenes, cfg)
     done = _up_to_date(out_dir, build_key, session, start)
+    skipped = skipped_inputs(raw_root, session)
     if done is not None:
-        return done
+        return dataclasses.replace(done, skipped=skipped)
     parts_dir = _prepare(out_dir)
     jobs = [SceneJob(session, s, cfg, parts_dir) for s in scenes]
     with _scene_results(jobs, workers) as results:
@@ -470,7 +531,8 @@ def build_session(session: int, raw_root: Path = DEFAULT_RAW_ROOT, out_root: Pat
         except BaseException:
             merger.abort()
             raise
-    return _finish(out_dir, summary, start, sum(o.reused for o in merger.outcomes))
+    return dataclasses.replace(_finish(out_dir, summary, start, sum(o.reused for o in merger.outcomes)),
+                               skipped=skipped)
 
 
 def _build_key(scenes: Sequence[SceneInput], cfg: PipelineConfig) -> dict[str, Any]:
@@ -584,8 +646,18 @@ def _summary(session: int, out_dir: Path, scenes: Sequence[SceneInput], rows: Se
                         for m in metas for c in m["clocks"] if c["corrected"])
     problems = tuple(f"{m['scene']}: {p}" for m in metas for p in m["problems"])
     written = sum(r.row >= 0 for r in rows)
-    return BuildSummary(session, out_dir, len(scenes), 0, len(rows), written, dict(sorted(dropped.items())),
-                        0.0, False, corrections, problems)
+    summary = BuildSummary(session, out_dir, len(scenes), 0, len(rows), written, dict(sorted(dropped.items())),
+                           0.0, False, corrections, problems, clock_jumps=_jump_lines(metas))
+    if written == 0:  # before _SUCCESS: a session of nothing must not look complete
+        raise EmptySessionError(summary)
+    return summary
+
+
+def _jump_lines(metas: Sequence[dict[str, Any]]) -> tuple[str, ...]:
+    """One line per clock jump alignment found (``ClockReport.jump_list``)."""
+    return tuple(f"{m['scene']} {c['topic']}: {j['step_ns'] / MS:+.1f} ms at t={format_stamp(j['stamp_ns'])}; "
+                 f"{j['frames_dropped']} frame(s) around it dropped (clock_jump)"
+                 for m in metas for c in m["clocks"] for j in c.get("jump_list", ()))
 
 
 def _swap_in(new: Path, target: Path) -> None:
@@ -609,18 +681,32 @@ def _finish(out_dir: Path, summary: BuildSummary, start: float, reused: int) -> 
 # CLI
 
 
-def _print_summary(summary: BuildSummary) -> None:
+def _print_summary(summary: BuildSummary, min_written_fraction: float = 0.0) -> None:
     name = session_dirname(summary.session)
+    low = ""
+    if summary.frames_total and summary.written_fraction < min_written_fraction:
+        low = (f"; warning: only {100 * summary.written_fraction:.0f} % written, under "
+               f"store.min_written_fraction = {min_written_fraction:g} (see the drops below)")
     if summary.up_to_date:
-        click.echo(f"{name}: up to date ({summary.frames_written} frames in {summary.out_dir})")
+        click.echo(f"{name}: up to date ({summary.frames_written} frames in {summary.out_dir}){low}")
+    else:
+        click.echo(f"{name}: {summary.frames_written} of {summary.frames_total} frames written to "
+                   f"{summary.out_dir} in {summary.seconds:.1f} s ({summary.frames_per_s:.0f} frames/s; "
+                   f"{summary.scenes} scenes, {summary.scenes_reused} reused){low}")
+    _print_details(summary)
+
+
+def _print_details(summary: BuildSummary) -> None:
+    for line in summary.skipped:
+        click.echo(f"  skipped {line}")
+    if summary.up_to_date:
         return
-    click.echo(f"{name}: {summary.frames_written} of {summary.frames_total} frames written to "
-               f"{summary.out_dir} in {summary.seconds:.1f} s ({summary.frames_per_s:.0f} frames/s; "
-               f"{summary.scenes} scenes, {summary.scenes_reused} reused)")
     for reason, count in summary.dropped.items():
         click.echo(f"  dropped {count:6d}  {reason}")
     for line in summary.clock_corrections:
         click.echo(f"  clock offset corrected: {line}")
+    for line in summary.clock_jumps:
+        click.echo(f"  clock jump: {line}")
     for line in summary.problems:
         click.echo(f"  warning: {line}")
 
@@ -645,6 +731,7 @@ def build_targets_command(session_spec: str, raw_root: Path, out_root: Path, pip
     command = " ".join(["uscenes-tools", *sys.argv[1:]])
     sessions = parse_sessions(session_spec)
     scene_counts = {s: len(discover_scenes(raw_root, s)) for s in sessions}  # fail before building
+    failed: list[str] = []
     for session in sessions:
         with tqdm(total=scene_counts[session], unit="scene", desc=session_dirname(session)) as bar:
             frames = 0
@@ -655,5 +742,14 @@ def build_targets_command(session_spec: str, raw_root: Path, out_root: Path, pip
                 bar.set_postfix(scene=scene, frames=frames)
                 bar.update(1)
 
-            summary = build_session(session, raw_root, out_root, cfg, workers, progress, command)
-        _print_summary(summary)
+            try:
+                summary = build_session(session, raw_root, out_root, cfg, workers, progress, command)
+            except EmptySessionError as exc:
+                bar.close()
+                _print_details(dataclasses.replace(exc.summary, skipped=skipped_inputs(raw_root, session)))
+                click.secho(f"error: {exc}", fg="red", err=True)
+                failed.append(session_dirname(session))
+                continue
+        _print_summary(summary, cfg.store.min_written_fraction)
+    if failed:
+        raise StageError(f"no frame written in {', '.join(failed)} (reasons above); nothing marked complete")
