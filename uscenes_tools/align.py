@@ -26,7 +26,7 @@ import enum
 import logging
 import struct
 from collections import deque
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import cv2
@@ -35,6 +35,7 @@ from scipy.spatial.transform import Rotation, Slerp
 
 from .clocks import MS, ClockReport, aligned_stamps, clock_report
 from .config import PipelineConfig, StaticTransformConfig
+from .errors import format_stamp
 from .geometry import flu_reference_rotation, invert_transform, make_transform, rpy_to_quat
 from .records import CameraInfo, ImageFrame, PoseSample, SonarScan, Transform
 
@@ -51,6 +52,7 @@ class DropReason(enum.StrEnum):
     NO_SONAR_IN_TOLERANCE = "no_sonar_in_tolerance"
     POSE_OUT_OF_RANGE = "pose_out_of_range"
     POSE_GAP = "pose_gap"
+    CLOCK_JUMP = "clock_jump"  # its window holds a jump of a topic's clock (``clocks``)
     TOO_FEW_POINTS = "too_few_points"  # decided after accumulation (build)
 
 
@@ -328,12 +330,56 @@ class SceneAlignment:
         return out
 
 
+@dataclass(frozen=True)
+class _JumpSpan:
+    """Where a clock jump lies on the aligned timeline: between the corrected stamps of the
+    last message before it and the first after it (``lo`` <= ``hi``)."""
+
+    clock: int  # index into SceneAlignment.clocks
+    step: int  # index into that ClockReport's steps
+    lo_ns: int
+    hi_ns: int
+
+
 def _clock(topic: str, records: Sequence[ImageFrame | SonarScan | PoseSample],
            cfg: PipelineConfig) -> tuple[ClockReport, np.ndarray]:
     stamps = np.fromiter((r.stamp_ns for r in records), dtype=np.int64, count=len(records))
     logs = np.fromiter((r.log_time_ns for r in records), dtype=np.int64, count=len(records))
     report = clock_report(topic, stamps, logs, cfg.time, cfg.qa.clock_jump_ms * MS)
     return report, aligned_stamps(stamps, logs, report, cfg.time)
+
+
+def _jump_spans(clocks: Sequence[tuple[ClockReport, np.ndarray, Sequence[ImageFrame | SonarScan | PoseSample]]],
+                cfg: PipelineConfig) -> list[_JumpSpan]:
+    """The jumps of every topic on the aligned timeline. With ``stamp_source = "log"`` a jump
+    of a header clock does not touch the stamps alignment uses: none."""
+    if cfg.time.stamp_source != "header":
+        return []
+    spans = []
+    for c, (report, aligned, records) in enumerate(clocks):
+        if not report.steps:
+            continue
+        logs = np.fromiter((r.log_time_ns for r in records), dtype=np.int64, count=len(records))
+        arrival = np.argsort(logs, kind="stable")
+        logs, aligned = logs[arrival], aligned[arrival]
+        for k, step in enumerate(report.steps):
+            after = int(np.searchsorted(logs, step.log_time_ns, side="left"))
+            around = aligned[max(after - 1, 0): after + 1]
+            spans.append(_JumpSpan(c, k, int(around.min()), int(around.max())))
+    return spans
+
+
+def _with_dropped(clocks: tuple[ClockReport, ...], spans: Sequence[_JumpSpan],
+                  frames: Sequence[AlignedFrame], near: Callable[[int, _JumpSpan], bool]) -> tuple[ClockReport, ...]:
+    """The clock reports with each step's count of frames dropped as ``clock_jump``."""
+    out = list(clocks)
+    for span in spans:
+        n = sum(f.drop_reason is DropReason.CLOCK_JUMP and near(f.stamp_ns, span) for f in frames)
+        report = out[span.clock]
+        steps = list(report.steps)
+        steps[span.step] = dataclasses.replace(steps[span.step], frames_dropped=n)
+        out[span.clock] = dataclasses.replace(report, steps=tuple(steps))
+    return tuple(out)
 
 
 def _sorted_unique(stamps: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -351,19 +397,21 @@ def align_scene(images: Sequence[ImageFrame], scans: Sequence[SonarScan],
     image_clock, image_stamps = _clock(cfg.topics.image, images, cfg)
     scan_clock, scan_stamps = _clock(cfg.topics.sonar, scans, cfg)
     pose_clock, pose_stamps = _clock(cfg.topics.pose, poses, cfg)
+    spans = _jump_spans([(image_clock, image_stamps, images), (scan_clock, scan_stamps, scans),
+                         (pose_clock, pose_stamps, poses)], cfg)
     scan_order, scan_repeat = _sorted_unique(scan_stamps)
     kept_scans = scan_order[~scan_repeat]
     sorted_scans = tuple(scans[i] for i in kept_scans)
     scan_stamps = scan_stamps[kept_scans]
     track = PoseTrack(pose_stamps, poses, cfg.time.max_pose_gap_ms * MS)
     extrinsics = find_extrinsics(static_transforms, cfg)
-    context = _Context(cfg, track, scan_stamps, extrinsics, camera_info)
+    context = _Context(cfg, track, scan_stamps, extrinsics, camera_info, spans)
     order, repeat = _sorted_unique(image_stamps)
     frames = tuple(context.align(k, images[i], int(image_stamps[i]), bool(repeat[k]))
                    for k, i in enumerate(order))
     problems = _problems(extrinsics, camera_info, track, cfg)
-    return SceneAlignment(frames, sorted_scans, scan_stamps, (image_clock, scan_clock, pose_clock),
-                          extrinsics, problems)
+    clocks = _with_dropped((image_clock, scan_clock, pose_clock), spans, frames, context.near_jump)
+    return SceneAlignment(frames, sorted_scans, scan_stamps, clocks, extrinsics, problems)
 
 
 def _problems(extrinsics: Extrinsics, camera_info: CameraInfo | None, track: PoseTrack,
@@ -385,8 +433,10 @@ class _Context:
     """What aligning one frame needs from its scene; scan poses are interpolated once."""
 
     def __init__(self, cfg: PipelineConfig, track: PoseTrack, scan_stamps: np.ndarray,
-                 extrinsics: Extrinsics, camera_info: CameraInfo | None) -> None:
+                 extrinsics: Extrinsics, camera_info: CameraInfo | None,
+                 jump_spans: Sequence[_JumpSpan] = ()) -> None:
         self.cfg = cfg
+        self.jump_spans = tuple(jump_spans)
         self.track = track
         self.scan_stamps = scan_stamps
         self.extrinsics = extrinsics
@@ -395,6 +445,12 @@ class _Context:
         self.before_ns = cfg.time.window_before_ms * MS
         self.after_ns = cfg.time.window_after_ms * MS
         self.T_world_sonar, self.scan_pose_ok = self._scan_poses()
+
+    def near_jump(self, stamp_ns: int, span: _JumpSpan) -> bool:
+        """Whether a frame at ``stamp_ns`` may use data from both sides of a clock jump: its
+        window (or its sonar pairing, if wider) reaches the jump."""
+        before, after = max(self.before_ns, self.tolerance_ns), max(self.after_ns, self.tolerance_ns)
+        return stamp_ns - before <= span.hi_ns and span.lo_ns < stamp_ns + after
 
     def _scan_poses(self) -> tuple[np.ndarray, np.ndarray]:
         """(S, 4, 4) ``T_world_sonar`` of every scan, and (S,) whether it has a pose."""
@@ -409,6 +465,8 @@ class _Context:
                             window_start_ns=stamp_ns - self.before_ns,
                             window_stop_ns=stamp_ns + self.after_ns)
         reason, detail = self._static_reason(repeat, check)
+        if reason is None:
+            reason, detail = self._jump_reason(stamp_ns)
         if reason is not None:
             return _replace(base, drop_reason=reason, detail=detail)
         return self._pair(base)
@@ -422,6 +480,12 @@ class _Context:
             return DropReason.MISSING_EXTRINSICS, "sonar or camera extrinsics not found"
         if self.camera_info is None:
             return DropReason.MISSING_CAMERA_INFO, f"nothing on {self.cfg.topics.camera_info}"
+        return None, ""
+
+    def _jump_reason(self, stamp_ns: int) -> tuple[DropReason | None, str]:
+        for span in self.jump_spans:
+            if self.near_jump(stamp_ns, span):
+                return DropReason.CLOCK_JUMP, f"its window reaches a clock jump near t={format_stamp(span.lo_ns)}"
         return None, ""
 
     def _pair(self, base: AlignedFrame) -> AlignedFrame:

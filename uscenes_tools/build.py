@@ -654,10 +654,19 @@ def _summary(session: int, out_dir: Path, scenes: Sequence[SceneInput], rows: Se
 
 
 def _jump_lines(metas: Sequence[dict[str, Any]]) -> tuple[str, ...]:
-    """One line per clock jump alignment found (``ClockReport.jump_list``)."""
-    return tuple(f"{m['scene']} {c['topic']}: {j['step_ns'] / MS:+.1f} ms at t={format_stamp(j['stamp_ns'])}; "
-                 f"{j['frames_dropped']} frame(s) around it dropped (clock_jump)"
-                 for m in metas for c in m["clocks"] for j in c.get("jump_list", ()))
+    """One line per clock jump alignment found (``ClockReport.steps``): the step of the header
+    clock (the latency steps the other way), the correction after it, the frames dropped."""
+    lines = []
+    for m in metas:
+        for c in m["clocks"]:
+            segments = c.get("segments", [])
+            for k, j in enumerate(c.get("steps", ())):
+                after = segments[k + 1]["offset_ns"] if k + 1 < len(segments) else 0
+                shift = f"; stamps after it shifted by {after / MS:+.1f} ms" if after else ""
+                lines.append(f"{m['scene']} {c['topic']}: header clock stepped {-j['step_ns'] / MS:+.1f} ms at "
+                             f"log time {format_stamp(j['log_time_ns'])}{shift}; {j['frames_dropped']} frame(s) "
+                             f"around it dropped (clock_jump)")
+    return tuple(lines)
 
 
 def _swap_in(new: Path, target: Path) -> None:

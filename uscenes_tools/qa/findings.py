@@ -15,6 +15,7 @@ from typing import Any
 
 import numpy as np
 
+from ..clocks import JUMP_WINDOW, latency_steps
 from ..errors import format_stamp
 
 VERDICTS = ("info", "pass", "warn", "fail")  # in increasing severity (info: not applicable)
@@ -240,40 +241,12 @@ class TopicClock(Record):
 
 
 def clock_jumps(stamps_ns: np.ndarray, latency_ns: np.ndarray, jump_ns: int,
-                window: int = 5) -> tuple[ClockJump, ...]:
-    """Steps in a latency series larger than ``jump_ns``.
-
-    Compares the median of ``window`` messages before each index with the median of
-    ``window`` messages from it on: medians ignore single late messages, which are latency
-    spikes rather than clock changes. One jump is reported per step (the largest change in a
-    run of indices above the threshold), at the first message after the step.
-    """
-    order = np.argsort(stamps_ns, kind="stable")
-    stamps = np.asarray(stamps_ns, dtype=np.int64)[order]
-    lat = np.asarray(latency_ns, dtype=np.int64)[order]
-    if lat.size < 2 * window:
-        return ()
-    windows = np.lib.stride_tricks.sliding_window_view(lat, window)
-    medians = np.median(windows, axis=1)  # medians[k] = median of lat[k : k + window]
-    steps = medians[window:] - medians[: medians.size - window]  # at index k + window
-    above = np.abs(steps) > jump_ns
-    jumps = []
-    for run in _runs(above):
-        # A clean step gives the same change at `window` indices either side of it: the middle
-        # of the indices with the largest change is the first message after the step.
-        size = np.abs(steps[run])
-        top = run[size >= size.max()]
-        best = top[top.size // 2]
-        jumps.append(ClockJump(int(stamps[best + window]), round(float(steps[best]))))
-    return tuple(jumps)
-
-
-def _runs(mask: np.ndarray) -> list[np.ndarray]:
-    """Index arrays of the runs of consecutive True values."""
-    idx = np.flatnonzero(mask)
-    if idx.size == 0:
-        return []
-    return np.split(idx, np.flatnonzero(np.diff(idx) > 1) + 1)
+                window: int = JUMP_WINDOW) -> tuple[ClockJump, ...]:
+    """Steps larger than ``jump_ns`` in a latency series in arrival order, each at the header
+    stamp of the first message after it: ``clocks.latency_steps``, the definition alignment
+    segments a topic's clock with."""
+    stamps = np.asarray(stamps_ns, dtype=np.int64)
+    return tuple(ClockJump(int(stamps[s.index]), s.step_ns) for s in latency_steps(latency_ns, jump_ns, window))
 
 
 def topic_clock(scene: str, topic: str, stamps_ns: np.ndarray, log_times_ns: np.ndarray,
@@ -284,8 +257,9 @@ def topic_clock(scene: str, topic: str, stamps_ns: np.ndarray, log_times_ns: np.
     """
     stamps = np.asarray(stamps_ns, dtype=np.int64)
     latency = np.asarray(log_times_ns, dtype=np.int64) - stamps
+    arrival = np.argsort(np.asarray(log_times_ns, dtype=np.int64), kind="stable")
     return TopicClock(scene, topic, Distribution.of(latency), offset_ns != 0, int(offset_ns),
-                      clock_jumps(stamps, latency, jump_ns),
+                      clock_jumps(stamps[arrival], latency[arrival], jump_ns),
                       int(np.count_nonzero(np.diff(stamps) < 0)),
                       int(stamps.size - np.unique(stamps).size))
 
