@@ -88,8 +88,8 @@ def main(argv: list[str] | None = None) -> None:
 
 def run_cli(group: click.Command, prog_name: str, argv: list[str] | None = None) -> None:
     """Run a click group with the project's error contract (shared by both console scripts):
-    a ``UScenesError`` is one red line and exit status 2, Ctrl-C is 130, usage errors are
-    click's own message and status."""
+    a ``UScenesError`` is one red line and exit status 2 (or the error's ``exit_code``: 1 for
+    a QA verdict FAIL), Ctrl-C is 130, usage errors are click's own message and status."""
     try:
         group.main(args=argv, prog_name=prog_name, standalone_mode=False)
     except click.exceptions.Abort:
@@ -100,7 +100,7 @@ def run_cli(group: click.Command, prog_name: str, argv: list[str] | None = None)
         sys.exit(exc.exit_code)
     except UScenesError as exc:
         click.secho(f"error: {exc}", fg="red", err=True)
-        sys.exit(2)
+        sys.exit(getattr(exc, "exit_code", 2))
     except click.exceptions.Exit as exc:
         sys.exit(exc.exit_code)
 

@@ -303,8 +303,14 @@ def load_pipeline(name_or_path: str | Path = "uscenes", overrides: list[str] | N
         data = tomllib.loads(path.read_text())
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"{path}: not valid TOML: {exc}") from exc
+    return definition_from_dict(data, str(path), overrides)
+
+
+def definition_from_dict(data: dict[str, Any], source: str, overrides: list[str] | None = None) -> PipelineConfig:
+    """``data`` (a definition read from ``source``) with ``overrides`` applied, checked in
+    full and built; problems an override introduced name the override."""
     data = apply_overrides(data, overrides or [])
-    check_definition(data, str(path), _override_keys(overrides or []))
+    check_definition(data, source, _override_keys(overrides or []))
     return PipelineConfig._build(data)
 
 

@@ -211,20 +211,40 @@ def checks(flags: Sequence[Flag], inputs: Sequence[FileInputs], alignment: Align
     return (
         _inputs_check(flags, inputs, cfg),
         _clocks_check(flags),
-        Check("alignment", _severity(flags, ["pose_gap"]),
-              f"median |t_sonar − t_rgb| {alignment.abs_sonar_residual_ns.median * MS_PER_NS:.1f} ms "
-              f"(tolerance {cfg.time.sonar_tolerance_ms} ms); median pose gap "
-              f"{alignment.pose_gap_ns.median * MS_PER_NS:.1f} ms", "alignment"),
+        _alignment_check(flags, alignment, cfg),
         _drops_check(flags, drops),
-        Check("accumulation", "warn" if accumulation.frames_below_warn else "pass",
-              f"median {accumulation.points_after.median:,.0f} points from "
-              f"{accumulation.scans_used.median:.0f} scans; {accumulation.frames_below_warn} "
-              f"target(s) below {accumulation.min_points_warn:,}", "accumulation"),
+        _accumulation_check(accumulation),
         _targets_check(flags, targets),
         Check("invariants", "pass" if invariants.ok else "fail",
               f"{len(invariants.checked)} check(s), {len(invariants.problems)} violation(s)", "invariants"),
         _simulation_check(flags, sim),
     )
+
+
+# A statistic of no frame is NaN; a check with nothing to measure says so and does not pass.
+_NOTHING_WRITTEN = "no written frame to measure"
+
+
+def _alignment_check(flags: Sequence[Flag], alignment: AlignmentFindings, cfg: PipelineConfig) -> Check:
+    if alignment.abs_sonar_residual_ns.count == 0:
+        return Check("alignment", "fail", _NOTHING_WRITTEN, "alignment")
+    return Check("alignment", _severity(flags, ["pose_gap"]),
+                 f"median |t_sonar − t_rgb| {alignment.abs_sonar_residual_ns.median * MS_PER_NS:.1f} ms "
+                 f"(tolerance {cfg.time.sonar_tolerance_ms} ms); median pose gap "
+                 f"{_or_none(alignment.pose_gap_ns.median * MS_PER_NS, '.1f')} ms", "alignment")
+
+
+def _accumulation_check(accumulation: AccumulationFindings) -> Check:
+    if accumulation.points_after.count == 0:
+        return Check("accumulation", "fail", _NOTHING_WRITTEN, "accumulation")
+    return Check("accumulation", "warn" if accumulation.frames_below_warn else "pass",
+                 f"median {accumulation.points_after.median:,.0f} points from "
+                 f"{_or_none(accumulation.scans_used.median, '.0f')} scans; {accumulation.frames_below_warn} "
+                 f"target(s) below {accumulation.min_points_warn:,}", "accumulation")
+
+
+def _or_none(value: float, spec: str) -> str:
+    return format(value, spec) if np.isfinite(value) else "none"
 
 
 def _inputs_check(flags: Sequence[Flag], inputs: Sequence[FileInputs], cfg: PipelineConfig) -> Check:
@@ -252,6 +272,8 @@ def _clocks_check(flags: Sequence[Flag]) -> Check:
 
 def _drops_check(flags: Sequence[Flag], drops: DropFindings) -> Check:
     verdict = "fail" if drops.written == 0 else _severity(flags, ["dropped_frames"])
+    if drops.frames == 0:
+        return Check("dropped frames", verdict, "no RGB frame in the index", "drops")
     top = ", ".join(f"{r} {n}" for r, n in sorted(drops.by_reason.items(), key=lambda kv: -kv[1]))
     return Check("dropped frames", verdict,
                  f"{drops.dropped} of {drops.frames} RGB frames dropped"
@@ -260,6 +282,8 @@ def _drops_check(flags: Sequence[Flag], drops: DropFindings) -> Check:
 
 def _targets_check(flags: Sequence[Flag], targets: TargetFindings) -> Check:
     s = targets.session
+    if targets.frames == 0:
+        return Check("targets", "fail", "no written frame", "targets")
     summary = (f"occupied {100 * s.occupied:.1f} %, free {100 * s.free:.1f} %, unknown "
                f"{100 * s.unknown:.1f} % of the sector; {len(targets.unknown_outliers)} outlier scene(s)")
     mismatch = abs(targets.recomputed.unknown - s.unknown) > 1e-3 if targets.frames else False
@@ -273,8 +297,8 @@ def _simulation_check(flags: Sequence[Flag], sim: SimulationFindings | None) -> 
     if sim is None:
         return Check("simulator truth", "info", "not a simulated session", "simulation")
     found = sum(f.found_ok for f in sim.faults)
-    ious = [a.iou_occupied for a in sim.agreement]
+    ious = [a.iou_occupied for a in sim.agreement if np.isfinite(a.iou_occupied)]
     verdict = _severity(flags, ["fault_not_found", "oracle_disagreement"])
+    iou = f"{100 * float(np.mean(ious)):.1f} %" if ious else "not measured (no frame compared)"
     return Check("simulator truth", verdict,
-                 f"{found} of {len(sim.faults)} injected fault(s) found; IoU with the oracle "
-                 f"{100 * float(np.nanmean(ious)) if ious else float('nan'):.1f} %", "simulation")
+                 f"{found} of {len(sim.faults)} injected fault(s) found; IoU with the oracle {iou}", "simulation")

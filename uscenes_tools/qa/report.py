@@ -27,9 +27,10 @@ import numpy as np
 
 from .. import __version__
 from ..clocks import MS, clock_report
-from ..config import PipelineConfig, apply_overrides
+from ..config import PipelineConfig, definition_from_dict
+from ..errors import UScenesError
 from ..sessions import DEFAULT_TARGETS_ROOT, parse_sessions, session_dirname
-from ..store import TargetsReader
+from ..store import ZARR_NAME, TargetsReader
 from . import figures as fig
 from . import flags as rules
 from .findings import (
@@ -94,8 +95,8 @@ class SceneEvidence:
 
 def session_pipeline(reader: TargetsReader, overrides: Sequence[str] = ()) -> PipelineConfig:
     """The definition the targets were built with (from the shard), with ``overrides``."""
-    data = apply_overrides(reader.attrs["pipeline"], list(overrides))
-    return PipelineConfig.from_dict(data)
+    return definition_from_dict(reader.attrs["pipeline"], f"{reader.path / ZARR_NAME} attrs.pipeline",
+                                list(overrides))
 
 
 # --------------------------------------------------------------------------------------------
@@ -407,10 +408,25 @@ def print_result(result: QAResult) -> None:
 @click.option("--set", "overrides", multiple=True, metavar="KEY=VALUE",
               help="Override a threshold of the session's definition, e.g. --set qa.min_points_warn=4096.")
 def qa_command(session_spec: str, raw_root: Path | None, out_root: Path, overrides: tuple[str, ...]) -> None:
-    """Write a dataset QA report (HTML + JSON) for built sessions."""
+    """Write a dataset QA report (HTML + JSON) for built sessions; exit status 1 when a
+    session's verdict is FAIL (after every report is written)."""
+    failed = []
     for session in parse_sessions(session_spec):
         name = session_dirname(session)
         raw_dir = raw_root / name if raw_root is not None else None
         result = run_qa(out_root / name, raw_dir, overrides)
         print_result(result)
+        if result.report.verdict == "fail":
+            failed.append(f"{name} ({', '.join(c.name for c in result.report.checks if c.verdict == 'fail')})")
+    if failed:
+        raise QAFailed(failed)
+
+
+class QAFailed(UScenesError):
+    """A QA verdict is FAIL: the CLI exits with status 1 (2 is for errors)."""
+
+    exit_code = 1
+
+    def __init__(self, sessions: Sequence[str]) -> None:
+        super().__init__(f"QA verdict FAIL for {'; '.join(sessions)}: see the failing checks above")
 
