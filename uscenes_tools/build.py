@@ -740,7 +740,7 @@ def build_targets_command(session_spec: str, raw_root: Path, out_root: Path, pip
     command = " ".join(["uscenes-tools", *sys.argv[1:]])
     sessions = parse_sessions(session_spec)
     scene_counts = {s: len(discover_scenes(raw_root, s)) for s in sessions}  # fail before building
-    failed: list[str] = []
+    failed: list[EmptySessionError] = []
     for session in sessions:
         with tqdm(total=scene_counts[session], unit="scene", desc=session_dirname(session)) as bar:
             frames = 0
@@ -753,12 +753,14 @@ def build_targets_command(session_spec: str, raw_root: Path, out_root: Path, pip
 
             try:
                 summary = build_session(session, raw_root, out_root, cfg, workers, progress, command)
-            except EmptySessionError as exc:
+            except EmptySessionError as exc:  # the other sessions are still built
                 bar.close()
+                click.echo(f"{session_dirname(session)}: no frame written")
                 _print_details(dataclasses.replace(exc.summary, skipped=skipped_inputs(raw_root, session)))
-                click.secho(f"error: {exc}", fg="red", err=True)
-                failed.append(session_dirname(session))
+                failed.append(exc)
                 continue
         _print_summary(summary, cfg.store.min_written_fraction)
+    if len(failed) == 1:
+        raise failed[0]
     if failed:
-        raise StageError(f"no frame written in {', '.join(failed)} (reasons above); nothing marked complete")
+        raise StageError(" | ".join(str(exc) for exc in failed))
