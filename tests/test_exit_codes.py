@@ -118,6 +118,7 @@ def test_every_entry_of_the_session_is_built_or_reported(tmp_path: Path, capsys:
     (session / "notes.txt").write_text("dive log")
     shutil.copy(next((session / "scene_03").glob("*.db3")), session / "loose.db3")
     (session / ".DS_Store").write_bytes(b"")  # hidden: ignored
+    (session / "scene_000.truth.npz").write_bytes(b"")  # a log's companion: ignored
     summary = build_session(4, tmp_path / "raw", tmp_path / "out", CFG, workers=1)
     assert summary.scenes == 2 and summary.frames_written == 80
     assert summary.skipped == (

@@ -108,15 +108,21 @@ def discover_scenes(raw_root: Path, session: int) -> list[SceneInput]:
 
 
 def skipped_inputs(raw_root: Path, session: int) -> tuple[str, ...]:
-    """``"<name>: <why>"`` for every entry of the session's directory that is not built
-    (hidden entries, such as ``.DS_Store``, are ignored)."""
+    """``"<name>: <why>"`` for every entry of the session's directory that is not built.
+
+    Ignored, as not meant to be logs: hidden entries (``.DS_Store``) and a log's companion
+    files, named after it (the simulator's ``scene_000.truth.npz`` beside ``scene_000.mcap``).
+    """
     directory = session_raw_dir(raw_root, session)
     if not directory.is_dir():
         return ()
+    entries = sorted(_entries(directory))
+    stems = {p.stem for p in entries if p.is_file() and _is_log(p)}
     out = []
-    for path in sorted(_entries(directory)):
+    for path in entries:
         reason = _skip_reason(path)
-        if reason is not None:
+        companion = path.is_file() and path.name.split(".")[0] in stems and path.suffix not in (".db3", *LOG_SUFFIXES)
+        if reason is not None and not companion:
             out.append(f"{path.name}{'/' if path.is_dir() else ''}: {reason}")
     return tuple(out)
 
