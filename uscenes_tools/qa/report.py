@@ -26,7 +26,7 @@ import click
 import numpy as np
 
 from .. import __version__
-from ..clocks import MS, clock_report
+from ..clocks import MS, aligned_stamps, clock_report
 from ..config import PipelineConfig, definition_from_dict
 from ..errors import UScenesError
 from ..sessions import DEFAULT_TARGETS_ROOT, parse_sessions, session_dirname
@@ -141,9 +141,10 @@ def corrected_scan_stamps(evidence: SceneEvidence, cfg: PipelineConfig) -> np.nd
     samples = evidence.samples.get(cfg.topics.sonar)
     if samples is None:
         return np.zeros(0, np.int64)
-    offset = sum(c.offset_ns for c in evidence.clocks if c.topic == cfg.topics.sonar)
-    stamps = samples.log_times_ns if cfg.time.stamp_source == "log" else samples.stamps_ns + offset
-    return np.unique(stamps)
+    # The same per-segment correction alignment applies (a clock jump splits the topic).
+    report = clock_report(cfg.topics.sonar, samples.stamps_ns, samples.log_times_ns, cfg.time,
+                          cfg.qa.clock_jump_ms * MS)
+    return np.unique(aligned_stamps(samples.stamps_ns, samples.log_times_ns, report, cfg.time))
 
 
 # --------------------------------------------------------------------------------------------
