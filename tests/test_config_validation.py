@@ -98,3 +98,16 @@ def test_cli_refuses_before_reading_any_log(tmp_path: Path, override: str, capsy
     lines = [line for line in capsys.readouterr().err.splitlines() if line.strip()]
     assert len(lines) == 1 and lines[0].startswith("error: ") and f"--set {override}: " in lines[0]
     assert not (tmp_path / "out").exists()
+
+
+def test_qa_overrides_of_a_stored_definition_name_the_override(tmp_path: Path) -> None:
+    from types import SimpleNamespace
+
+    from uscenes_tools.qa.report import session_pipeline
+
+    reader = SimpleNamespace(attrs={"pipeline": load_pipeline("uscenes").to_dict()}, path=tmp_path / "session_04")
+    assert session_pipeline(reader, ["qa.min_points_warn=10"]).qa.min_points_warn == 10  # type: ignore[arg-type]
+    with pytest.raises(ConfigError) as info:
+        session_pipeline(reader, ["qa.max_drop_fraction_fail=2.0"])  # type: ignore[arg-type]
+    assert str(info.value) == ("--set qa.max_drop_fraction_fail=2.0: qa.max_drop_fraction_fail must be <= 1, "
+                               "got 2.0")

@@ -72,3 +72,47 @@ def test_sigkill_of_the_build_leaves_no_worker(tmp_path: Path) -> None:
             if _alive(pid):
                 os.kill(pid, signal.SIGKILL)
         build.wait(timeout=30)
+
+
+# A "parent" that starts a "worker" running the initializer where prctl is not available (the
+# fallback: a thread polling the parent's pid), prints the worker's pid and waits. The parent's
+# pid is passed down, as the pool passes it to its initializer.
+_PARENT = """
+import os, subprocess, sys
+child = subprocess.Popen([sys.executable, "-c", sys.argv[1], str(os.getpid()), sys.argv[2]])
+print(child.pid, flush=True)
+child.wait()
+"""
+_WORKER = """
+import pathlib, sys, time, types
+from uscenes_tools import build
+
+def no_prctl(*args, **kwargs):
+    raise OSError("no prctl here")
+
+build.ctypes = types.SimpleNamespace(CDLL=no_prctl)  # as where prctl is missing
+build._die_with_parent(int(sys.argv[1]))
+pathlib.Path(sys.argv[2]).write_text("watching")
+time.sleep(120)
+"""
+
+
+def test_the_portable_fallback_also_ends_an_orphaned_worker(tmp_path: Path) -> None:
+    root = Path(uscenes_tools.__file__).resolve().parent.parent
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join(filter(None, [str(root), os.environ.get("PYTHONPATH")]))}
+    ready = tmp_path / "ready"
+    parent = subprocess.Popen([sys.executable, "-c", _PARENT, _WORKER, str(ready)], env=env,
+                              stdout=subprocess.PIPE, text=True)
+    worker = -1
+    try:
+        assert parent.stdout is not None
+        worker = int(parent.stdout.readline())
+        assert _wait_for(ready.exists, 60), "the worker did not start watching"
+        os.kill(parent.pid, signal.SIGKILL)
+        parent.wait(timeout=30)
+        assert _wait_for(lambda: not _alive(worker), 10), "the worker outlived its parent"
+    finally:
+        for pid in (parent.pid, worker):
+            if pid > 0 and _alive(pid):
+                os.kill(pid, signal.SIGKILL)
+        parent.wait(timeout=30)
