@@ -504,7 +504,7 @@ class BuildSummary:
     clock_corrections: tuple[str, ...] = ()
     problems: tuple[str, ...] = ()
     skipped: tuple[str, ...] = ()  # "<entry>: <why>" for what in the session's folder is not a log
-    clock_jumps: tuple[str, ...] = ()  # "<scene> <topic>: <step> at t=<stamp>; <n> frames dropped"
+    clock_jumps: tuple[str, ...] = ()  # one line per clock jump: where, the step, the frames dropped
 
     @property
     def frames_per_s(self) -> float:
