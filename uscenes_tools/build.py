@@ -26,6 +26,7 @@ shard of pending rows per array.
 from __future__ import annotations
 
 import contextlib
+import ctypes
 import dataclasses
 import errno
 import hashlib
@@ -34,7 +35,9 @@ import logging
 import multiprocessing
 import os
 import shutil
+import signal
 import sys
+import threading
 import time
 from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import ProcessPoolExecutor
@@ -51,7 +54,7 @@ from .align import AlignedFrame, DropReason, SceneAlignment, align_scene
 from .clocks import MS
 from .config import PipelineConfig, StoreConfig, load_pipeline
 from .diagnose import Diagnosis, diagnose_scene
-from .errors import ConfigError, LogReadError, OutputError, UScenesError
+from .errors import ConfigError, LogReadError, OutputError, StageError, UScenesError, format_stamp
 from .locks import LOCK_NAME, exclusive_lock
 from .masks import camera_visible_mask, sector_mask
 from .raycast import raycast_bev_indexed
@@ -98,22 +101,64 @@ def session_raw_dir(raw_root: Path, session: int) -> Path:
 
 def discover_scenes(raw_root: Path, session: int) -> list[SceneInput]:
     """Logs of ``raw_root/session_NN`` sorted by name: files ``*.mcap|*.bag|*.sonar`` and
-    rosbag2 directories (holding ``metadata.yaml``)."""
+    rosbag2 directories (holding ``metadata.yaml``). What is not a log is reported by
+    ``skipped_inputs``."""
     directory = session_raw_dir(raw_root, session)
     if not directory.is_dir():
         raise ConfigError(
             f"no raw logs for session {session}: {directory} does not exist; write sample data "
             f"with `uscenes-tools synth --out {raw_root} --sessions {session}` or pass --raw-root")
-    logs = sorted(p for p in directory.iterdir() if not p.name.startswith(".") and _is_log(p))
+    logs = sorted(p for p in _entries(directory) if _is_log(p))
     if not logs:
-        raise ConfigError(f"no logs (*.mcap, *.bag, *.sonar, rosbag2 directories) in {directory}")
+        skipped = "".join(f"; skipped {s}" for s in skipped_inputs(raw_root, session))
+        raise ConfigError(f"no logs (*.mcap, *.bag, *.sonar, rosbag2 directories) in {directory}{skipped}")
     return [SceneInput(_scene_name(p), p, i) for i, p in enumerate(logs)]
 
 
+def skipped_inputs(raw_root: Path, session: int) -> tuple[str, ...]:
+    """``"<name>: <why>"`` for every entry of the session's directory that is not built.
+
+    Ignored, as not meant to be logs: hidden entries (``.DS_Store``) and a log's companion
+    files, named after it (the simulator's ``scene_000.truth.npz`` beside ``scene_000.mcap``).
+    """
+    directory = session_raw_dir(raw_root, session)
+    if not directory.is_dir():
+        return ()
+    entries = sorted(_entries(directory))
+    stems = {p.stem for p in entries if p.is_file() and _is_log(p)}
+    out = []
+    for path in entries:
+        reason = _skip_reason(path)
+        companion = path.is_file() and path.name.split(".")[0] in stems and path.suffix not in (".db3", *LOG_SUFFIXES)
+        if reason is not None and not companion:
+            out.append(f"{path.name}{'/' if path.is_dir() else ''}: {reason}")
+    return tuple(out)
+
+
+def _entries(directory: Path) -> list[Path]:
+    return [p for p in directory.iterdir() if not p.name.startswith(".")]
+
+
 def _is_log(path: Path) -> bool:
+    return _skip_reason(path) is None
+
+
+def _skip_reason(path: Path) -> str | None:
+    """Why ``path`` is not built as a scene, or None for a log."""
     if path.is_dir():
-        return (path / "metadata.yaml").is_file()
-    return path.suffix in LOG_SUFFIXES
+        if (path / "metadata.yaml").is_file():
+            return None
+        why = "a directory without metadata.yaml is not a rosbag2 log"
+        if any(path.glob("*.db3")) or any(path.glob("*.mcap")):
+            why += " (`ros2 bag reindex` can recreate metadata.yaml from its storage files)"
+        return why
+    if path.suffix in LOG_SUFFIXES:
+        return None
+    if path.suffix == ".db3":
+        return "a .db3 file outside a rosbag2 directory (put it in a directory with its metadata.yaml)"
+    if not path.is_file():
+        return "not a regular file"
+    return "not a log (expected *.mcap, *.bag, *.sonar or a rosbag2 directory)"
 
 
 def _scene_name(path: Path) -> str:
@@ -410,12 +455,44 @@ def _scene_results(jobs: Sequence[SceneJob], workers: int) -> Iterator[Iterator[
         return
     method = "fork" if "fork" in multiprocessing.get_all_start_methods() else "spawn"
     context = multiprocessing.get_context(method)
-    with ProcessPoolExecutor(max_workers=min(workers, len(jobs)), mp_context=context) as pool:
+    with ProcessPoolExecutor(max_workers=min(workers, len(jobs)), mp_context=context,
+                             initializer=_die_with_parent, initargs=(os.getpid(),)) as pool:
         try:
             yield pool.map(build_scene, jobs)
         except BaseException:
             pool.shutdown(wait=True, cancel_futures=True)  # scenes not started are not built
             raise
+
+
+_PR_SET_PDEATHSIG = 1  # linux/prctl.h
+_PARENT_POLL_S = 0.5
+
+
+def _die_with_parent(parent_pid: int) -> None:
+    """Pool worker initializer: end this worker when the build process dies, even by SIGKILL,
+    which the parent cannot forward (a killed build must not leave workers running).
+
+    On Linux the kernel does it (``prctl(PR_SET_PDEATHSIG, SIGKILL)``; the pool's processes
+    are started by the thread that runs the build, which lives as long as the pool); elsewhere,
+    or if prctl fails, a daemon thread polls the parent's pid.
+    """
+    if sys.platform.startswith("linux"):
+        try:
+            libc = ctypes.CDLL(None, use_errno=True)
+            armed = libc.prctl(_PR_SET_PDEATHSIG, signal.SIGKILL, 0, 0, 0) == 0
+        except (OSError, AttributeError):
+            armed = False
+        if armed:
+            if os.getppid() != parent_pid:  # the parent died before prctl took effect
+                os._exit(1)
+            return
+    threading.Thread(target=_watch_parent, args=(parent_pid,), name="watch-parent", daemon=True).start()
+
+
+def _watch_parent(parent_pid: int) -> None:
+    while os.getppid() == parent_pid:
+        time.sleep(_PARENT_POLL_S)
+    os._exit(1)  # the build is gone: nobody will read this worker's result
 
 
 # ---------------------------------------------------------------------------------------------
@@ -438,15 +515,39 @@ class BuildSummary:
     clock_corrections: tuple[str, ...] = ()
     problems: tuple[str, ...] = ()
     diagnoses: tuple[Diagnosis, ...] = ()
+    skipped: tuple[str, ...] = ()  # "<entry>: <why>" for what in the session's folder is not a log
+    clock_jumps: tuple[str, ...] = ()  # one line per clock jump: where, the step, the frames dropped
 
     @property
     def frames_per_s(self) -> float:
         return self.frames_total / self.seconds if self.seconds > 0 else 0.0
 
+    @property
+    def written_fraction(self) -> float:
+        return self.frames_written / self.frames_total if self.frames_total else 0.0
+
     def to_dict(self) -> dict[str, Any]:
         return {"session": self.session, "scenes": self.scenes, "frames_total": self.frames_total,
                 "frames_written": self.frames_written, "dropped": dict(self.dropped),
-                "clock_corrections": list(self.clock_corrections), "problems": list(self.problems)}
+                "clock_corrections": list(self.clock_corrections), "problems": list(self.problems),
+                "skipped": list(self.skipped), "clock_jumps": list(self.clock_jumps)}
+
+
+class EmptySessionError(StageError):
+    """A session in which no frame could be written: its store is not made complete."""
+
+    def __init__(self, summary: BuildSummary) -> None:
+        self.summary = summary
+        name = session_dirname(summary.session)
+        if summary.frames_total == 0:
+            why = "its logs hold no RGB frame"
+        else:
+            why = ", ".join(f"{n} {reason}" for reason, n in summary.dropped.items())
+        problems = list(dict.fromkeys(summary.problems))
+        more = f" (and {len(problems) - 3} more)" if len(problems) > 3 else ""
+        hints = f"; {'; '.join(problems[:3])}{more}" if problems else ""
+        super().__init__(f"{name}: no frame written of {summary.frames_total} ({why}){hints}; "
+                         f"no {SUCCESS_NAME} written")
 
 
 ProgressFn = Callable[[str, int], None]  # (scene name, frames of that scene) after each scene
@@ -474,17 +575,19 @@ def build_session(session: int, raw_root: Path = DEFAULT_RAW_ROOT, out_root: Pat
     scenes = discover_scenes(raw_root, session)
     out_dir = Path(out_root) / session_dirname(session)
     build_key = _build_key(scenes, cfg)
+    skipped = skipped_inputs(raw_root, session)
     with _output_errors(out_dir):
         _make_out_dir(out_dir)
         with exclusive_lock(out_dir / LOCK_NAME, wait=wait, on_wait=lambda m: notify(f"{out_dir.name}: {m}")):
             done = _up_to_date(out_dir, build_key, session, start, notify)
-            if done is not None:
-                return done
-            try:
-                return _build_locked(session, scenes, out_dir, cfg, workers, progress, command, build_key, start)
-            except BaseException:
-                _remove_leftovers(out_dir)  # still under the lock: nobody else's files
-                raise
+            if done is None:
+                try:
+                    done = _build_locked(session, scenes, out_dir, cfg, workers, progress, command,
+                                         build_key, start)
+                except BaseException:
+                    _remove_leftovers(out_dir)  # still under the lock: nobody else's files
+                    raise
+    return dataclasses.replace(done, skipped=skipped)
 
 
 def _build_locked(session: int, scenes: Sequence[SceneInput], out_dir: Path, cfg: PipelineConfig,
@@ -679,8 +782,27 @@ def _summary(session: int, out_dir: Path, scenes: Sequence[SceneInput], rows: Se
     problems = tuple(f"{m['scene']}: {p}" for m in metas for p in m["problems"])
     written = sum(r.row >= 0 for r in rows)
     diagnoses = tuple(Diagnosis.from_dict(d) for m in metas for d in m.get("diagnoses", ()))
-    return BuildSummary(session, out_dir, len(scenes), 0, len(rows), written, dict(sorted(dropped.items())),
-                        0.0, False, corrections, problems, diagnoses)
+    summary = BuildSummary(session, out_dir, len(scenes), 0, len(rows), written, dict(sorted(dropped.items())),
+                           0.0, False, corrections, problems, diagnoses, clock_jumps=_jump_lines(metas))
+    if written == 0:  # before _SUCCESS: a session of nothing must not look complete
+        raise EmptySessionError(summary)
+    return summary
+
+
+def _jump_lines(metas: Sequence[dict[str, Any]]) -> tuple[str, ...]:
+    """One line per clock jump alignment found (``ClockReport.steps``): the step of the header
+    clock (the latency steps the other way), the correction after it, the frames dropped."""
+    lines = []
+    for m in metas:
+        for c in m["clocks"]:
+            segments = c.get("segments", [])
+            for k, j in enumerate(c.get("steps", ())):
+                after = segments[k + 1]["offset_ns"] if k + 1 < len(segments) else 0
+                shift = f"; stamps after it shifted by {after / MS:+.1f} ms" if after else ""
+                lines.append(f"{m['scene']} {c['topic']}: header clock stepped {-j['step_ns'] / MS:+.1f} ms at "
+                             f"log time {format_stamp(j['log_time_ns'])}{shift}; {j['frames_dropped']} frame(s) "
+                             f"around it dropped (clock_jump)")
+    return tuple(lines)
 
 
 def _swap_in(new: Path, target: Path) -> None:
@@ -706,20 +828,34 @@ def _finish(out_dir: Path, summary: BuildSummary, start: float, reused: int) -> 
 # CLI
 
 
-def _print_summary(summary: BuildSummary) -> None:
+def _print_summary(summary: BuildSummary, min_written_fraction: float = 0.0) -> None:
     name = session_dirname(summary.session)
+    low = ""
+    if summary.frames_total and summary.written_fraction < min_written_fraction:
+        low = (f"; warning: only {100 * summary.written_fraction:.0f} % written, under "
+               f"store.min_written_fraction = {min_written_fraction:g} (see the drops below)")
     if summary.up_to_date:
-        click.echo(f"{name}: up to date ({summary.frames_written} frames in {summary.out_dir})")
+        click.echo(f"{name}: up to date ({summary.frames_written} frames in {summary.out_dir}){low}")
+    else:
+        click.echo(f"{name}: {summary.frames_written} of {summary.frames_total} frames written to "
+                   f"{summary.out_dir} in {summary.seconds:.1f} s ({summary.frames_per_s:.0f} frames/s; "
+                   f"{summary.scenes} scenes, {summary.scenes_reused} reused){low}")
+    _print_details(summary)
+
+
+def _print_details(summary: BuildSummary) -> None:
+    for line in summary.skipped:
+        click.echo(f"  skipped {line}")
+    if summary.up_to_date:
         return
-    click.echo(f"{name}: {summary.frames_written} of {summary.frames_total} frames written to "
-               f"{summary.out_dir} in {summary.seconds:.1f} s ({summary.frames_per_s:.0f} frames/s; "
-               f"{summary.scenes} scenes, {summary.scenes_reused} reused)")
     for diagnosis in summary.diagnoses:  # the one line that says what to change, first
         click.echo(f"  {diagnosis.line()}")
     for reason, count in summary.dropped.items():
         click.echo(f"  dropped {count:6d}  {reason}")
     for line in summary.clock_corrections:
         click.echo(f"  clock offset corrected: {line}")
+    for line in summary.clock_jumps:
+        click.echo(f"  clock jump: {line}")
     for line in summary.problems:
         click.echo(f"  warning: {line}")
 
@@ -746,6 +882,7 @@ def build_targets_command(session_spec: str, raw_root: Path, out_root: Path, pip
     command = " ".join(["uscenes-tools", *sys.argv[1:]])
     sessions = parse_sessions(session_spec)
     scene_counts = {s: len(discover_scenes(raw_root, s)) for s in sessions}  # fail before building
+    failed: list[EmptySessionError] = []
     for session in sessions:
         check_out_dir(Path(out_root) / session_dirname(session))
     for session in sessions:
@@ -758,6 +895,17 @@ def build_targets_command(session_spec: str, raw_root: Path, out_root: Path, pip
                 bar.set_postfix(scene=scene, frames=frames)
                 bar.update(1)
 
-            summary = build_session(session, raw_root, out_root, cfg, workers, progress, command,
-                                    wait=not no_wait, notify=lambda m: tqdm.write(m, file=sys.stderr))
-        _print_summary(summary)
+            try:
+                summary = build_session(session, raw_root, out_root, cfg, workers, progress, command,
+                                        wait=not no_wait, notify=lambda m: tqdm.write(m, file=sys.stderr))
+            except EmptySessionError as exc:  # the other sessions are still built
+                bar.close()
+                click.echo(f"{session_dirname(session)}: no frame written")
+                _print_details(dataclasses.replace(exc.summary, skipped=skipped_inputs(raw_root, session)))
+                failed.append(exc)
+                continue
+        _print_summary(summary, cfg.store.min_written_fraction)
+    if len(failed) == 1:
+        raise failed[0]
+    if failed:
+        raise StageError(" | ".join(str(exc) for exc in failed))

@@ -26,11 +26,12 @@ import click
 import numpy as np
 
 from .. import __version__
-from ..clocks import MS, clock_report
-from ..config import PipelineConfig, apply_overrides
+from ..clocks import MS, aligned_stamps, clock_report
+from ..config import PipelineConfig, definition_from_dict
 from ..diagnose import Diagnosis
+from ..errors import UScenesError
 from ..sessions import DEFAULT_TARGETS_ROOT, parse_sessions, session_dirname
-from ..store import TargetsReader
+from ..store import ZARR_NAME, TargetsReader
 from . import figures as fig
 from . import flags as rules
 from .findings import (
@@ -96,8 +97,8 @@ class SceneEvidence:
 
 def session_pipeline(reader: TargetsReader, overrides: Sequence[str] = ()) -> PipelineConfig:
     """The definition the targets were built with (from the shard), with ``overrides``."""
-    data = apply_overrides(reader.attrs["pipeline"], list(overrides))
-    return PipelineConfig.from_dict(data)
+    return definition_from_dict(reader.attrs["pipeline"], f"{reader.path / ZARR_NAME} attrs.pipeline",
+                                list(overrides))
 
 
 # --------------------------------------------------------------------------------------------
@@ -142,9 +143,10 @@ def corrected_scan_stamps(evidence: SceneEvidence, cfg: PipelineConfig) -> np.nd
     samples = evidence.samples.get(cfg.topics.sonar)
     if samples is None:
         return np.zeros(0, np.int64)
-    offset = sum(c.offset_ns for c in evidence.clocks if c.topic == cfg.topics.sonar)
-    stamps = samples.log_times_ns if cfg.time.stamp_source == "log" else samples.stamps_ns + offset
-    return np.unique(stamps)
+    # The same per-segment correction alignment applies (a clock jump splits the topic).
+    report = clock_report(cfg.topics.sonar, samples.stamps_ns, samples.log_times_ns, cfg.time,
+                          cfg.qa.clock_jump_ms * MS)
+    return np.unique(aligned_stamps(samples.stamps_ns, samples.log_times_ns, report, cfg.time))
 
 
 # --------------------------------------------------------------------------------------------
@@ -411,10 +413,25 @@ def print_result(result: QAResult) -> None:
 @click.option("--set", "overrides", multiple=True, metavar="KEY=VALUE",
               help="Override a threshold of the session's definition, e.g. --set qa.min_points_warn=4096.")
 def qa_command(session_spec: str, raw_root: Path | None, out_root: Path, overrides: tuple[str, ...]) -> None:
-    """Write a dataset QA report (HTML + JSON) for built sessions."""
+    """Write a dataset QA report (HTML + JSON) for built sessions; exit status 1 when a
+    session's verdict is FAIL (after every report is written)."""
+    failed = []
     for session in parse_sessions(session_spec):
         name = session_dirname(session)
         raw_dir = raw_root / name if raw_root is not None else None
         result = run_qa(out_root / name, raw_dir, overrides)
         print_result(result)
+        if result.report.verdict == "fail":
+            failed.append(f"{name} ({', '.join(c.name for c in result.report.checks if c.verdict == 'fail')})")
+    if failed:
+        raise QAFailed(failed)
+
+
+class QAFailed(UScenesError):
+    """A QA verdict is FAIL: the CLI exits with status 1 (2 is for errors)."""
+
+    exit_code = 1
+
+    def __init__(self, sessions: Sequence[str]) -> None:
+        super().__init__(f"QA verdict FAIL for {'; '.join(sessions)}: see the failing checks above")
 
