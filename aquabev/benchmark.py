@@ -23,15 +23,12 @@ from typing import Any
 
 from .checkpoint import load_model
 from .config import load_config
-from .evaluate import evaluate, json_safe
+from .evaluate import EvalReport, evaluate, json_safe
 from .model.aquabev import VARIANTS
 from .tables import ENCODER_COLUMNS, METRIC_COLUMNS, results_table
 from .train import train
 
 log = logging.getLogger(__name__)
-
-ABLATION_CONFIGS = ("cartesian", "polar", "polar_survival", "polar_metric_angular", "polar_full_context", "aquabev")
-
 
 @dataclass(frozen=True)
 class BenchEntry:
@@ -65,10 +62,10 @@ def run_entry(entry: BenchEntry, seed: int, shards: Path, out: Path, device: str
         cfg = load_config(entry.config, [*entry.overrides, f"train.seed={seed}"])
         best = train(cfg, shards, where / "run", device=device, resume=True, progress=progress)
         evaluate(best, shards, sessions, where / "eval", device=device, num_workers=cfg.data.num_workers)
-    report = json.loads(metrics_path.read_text())
+    report = EvalReport.from_dict(json.loads(metrics_path.read_text()))
     model, _, payload = load_model(where / "run" / "best.pt")
     val = payload.get("val_metrics") or {}
-    return {"entry": entry.name, "label": entry.label, "seed": seed, **report["metrics"],
+    return {"entry": entry.name, "label": entry.label, "seed": seed, **report.metrics,
             "val_visible_iou": val.get("visible_iou"),
             "params_m": sum(p.numel() for p in model.parameters()) / 1e6}
 

@@ -81,8 +81,8 @@ def eval_command(checkpoint: Path, shards: Path, session_spec: str | None, out: 
 
     sessions = parse_sessions(session_spec) if session_spec else None
     report = evaluate(checkpoint, shards, sessions, out, device, batch_size, workers, figure_frames)
-    m = report["metrics"]
-    click.echo(f"{report['label']} on session(s) {report['sessions']}, {m['frames']} frames:")
+    m = report.metrics
+    click.echo(f"{report.label} on session(s) {report.sessions}, {m['frames']} frames:")
     for key in ("visible_iou", "observed_iou", "near_iou", "mid_iou", "far_iou", "range_macro", "bf1"):
         click.echo(f"  {key:13s} {100 * m[key]:6.2f}")
     click.echo(f"  {'chamfer_m':13s} {m['chamfer_m']:6.3f}")

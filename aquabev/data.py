@@ -35,11 +35,11 @@ from torch.utils.data import Dataset, Sampler
 from uscenes_tools.config import GridConfig, PolarConfig
 from uscenes_tools.errors import ConfigError, FormatError
 from uscenes_tools.sessions import session_dirname
-from uscenes_tools.store import CODES, TargetsBlock, TargetsReader, decode_image
+from uscenes_tools.store import TargetsBlock, TargetsReader, decode_image
+from uscenes_tools.targets_format import OCCUPIED
 
 log = logging.getLogger(__name__)
 
-OCCUPIED = CODES["occupied"]
 _REDUCED_FLAGS = ((8, cv2.IMREAD_REDUCED_COLOR_8), (4, cv2.IMREAD_REDUCED_COLOR_4),
                   (2, cv2.IMREAD_REDUCED_COLOR_2))
 

@@ -17,7 +17,7 @@ import logging
 import math
 from collections.abc import Iterator, Sequence
 from contextlib import nullcontext
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
@@ -26,6 +26,8 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import torch
 from torch.utils.data import DataLoader
+
+from uscenes_tools.targets_format import encode_cells
 
 from . import metrics as metrics_mod
 from .checkpoint import load_model
@@ -96,7 +98,7 @@ def evaluate_model(model: BevModel, dataset: ShardDataset, indices: Sequence[int
         spread.update(probs)
         for b in range(len(probs)):
             occupied = batch["occupied"][b].numpy()
-            target = np.where(occupied, metrics_mod.OCCUPIED, batch["observed"][b].numpy().astype(np.uint8))
+            target = encode_cells(occupied, batch["observed"][b].numpy())
             row = acc.update(probs[b] > THRESHOLD, target, batch["observed"][b].numpy(),
                              batch["visible"][b].numpy(), valid)
             rows.append({"session": int(batch["session"][b]), "row": int(batch["row"][b]), **row})
@@ -154,9 +156,32 @@ def json_safe(value: Any) -> Any:
     return value
 
 
+@dataclass(frozen=True, kw_only=True)
+class EvalReport:
+    """What ``aquabev eval`` writes to ``metrics.json`` (and what the benchmark reads back)."""
+
+    checkpoint: str
+    config: str
+    variant: str
+    label: str
+    sessions: list[int]
+    threshold: float
+    epoch: int | None
+    metrics: dict[str, float]  # MetricAccumulator.summary() plus logit_spread
+    definitions: str  # the metric definitions (aquabev.metrics' docstring)
+
+    def to_dict(self) -> dict[str, Any]:
+        return json_safe(asdict(self))
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> EvalReport:
+        metrics = {k: float("nan") if v is None else v for k, v in data["metrics"].items()}
+        return cls(**{**data, "metrics": metrics})
+
+
 def evaluate(checkpoint: Path, shards: Path, sessions: Sequence[int] | None, out: Path,
              device: str | None = None, batch_size: int | None = None, num_workers: int = 2,
-             figure_frames: int = 6) -> dict[str, Any]:
+             figure_frames: int = 6) -> EvalReport:
     """Evaluate a checkpoint on ``sessions`` (default: the config's test sessions); write
     ``out/metrics.json``, ``frames.parquet``, ``table.md``, ``table.tex``, ``qualitative.png``."""
     dev = pick_device(device)
@@ -170,11 +195,11 @@ def evaluate(checkpoint: Path, shards: Path, sessions: Sequence[int] | None, out
     _identity_columns(dataset, result.rows)
     pq.write_table(pa.Table.from_pylist(result.rows), out / "frames.parquet", compression="zstd")
     label = VARIANTS[cfg.model.variant].label
-    report = {"checkpoint": str(checkpoint), "config": cfg.name, "variant": cfg.model.variant,
-              "label": label, "sessions": list(sessions), "threshold": THRESHOLD,
-              "epoch": payload.get("epoch"), "metrics": result.summary,
-              "definitions": metrics_mod.__doc__}
-    (out / "metrics.json").write_text(json.dumps(json_safe(report), indent=2) + "\n")
+    report = EvalReport(checkpoint=str(checkpoint), config=cfg.name, variant=cfg.model.variant,
+                        label=label, sessions=list(sessions), threshold=THRESHOLD,
+                        epoch=payload.get("epoch"), metrics=result.summary,
+                        definitions=metrics_mod.__doc__ or "")
+    (out / "metrics.json").write_text(json.dumps(report.to_dict(), indent=2) + "\n")
     markdown, latex = results_table([(label, {k: [v] for k, v in result.summary.items()})])
     (out / "table.md").write_text(markdown)
     (out / "table.tex").write_text(latex)

@@ -32,8 +32,8 @@ import numpy as np
 from scipy import ndimage
 
 from uscenes_tools.config import GridConfig
+from uscenes_tools.targets_format import OCCUPIED
 
-OCCUPIED = 2
 FORWARD_BANDS: dict[str, tuple[float, float]] = {"near": (0.5, 3.0), "mid": (3.0, 6.0), "far": (6.0, 10.0)}
 REGIONS = ("visible", "observed", "near", "mid", "far")
 BOUNDARY_TOLERANCE_CELLS = 2.0

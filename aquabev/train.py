@@ -1,6 +1,7 @@
 """Training: one straight loop (nanoGPT-style) over the shards of the training sessions.
 
-- AdamW (weight decay on matrices only), linear warm-up then cosine decay, per step.
+- AdamW (weight decay on every tensor of two or more dimensions), linear warm-up then cosine
+  decay, per step.
 - BEV flip in the dataset, MixUp per batch in the loop (``aquabev.data.mixup``).
 - bfloat16 autocast on CUDA only; CPU runs in float32.
 - DDP when launched by ``torchrun`` (``RANK`` / ``WORLD_SIZE`` / ``LOCAL_RANK`` in the
@@ -91,7 +92,13 @@ def cosine_lr(step: int, total: int, warmup: int) -> float:
 
 
 def make_optimizer(model: BevModel, cfg: ExperimentConfig) -> torch.optim.AdamW:
-    """AdamW; matrices and conv kernels decay, biases, norms and scalars do not (nanoGPT)."""
+    """AdamW; every parameter of two or more dimensions decays, 1-D ones and scalars do not.
+
+    nanoGPT's rule by dimension: matrices and conv kernels decay, but so do the per-cell bias
+    maps (``cell_bias``, ``cartesian_bias``), the level embeddings and the ``(dim, 1, 1)``
+    angular mixing weights. Changing the rule would change every trained model and the
+    published CPU proof, so the docs say what the code does.
+    """
     params = [p for p in model.parameters() if p.requires_grad]
     groups = [{"params": [p for p in params if p.dim() >= 2], "weight_decay": cfg.train.weight_decay},
               {"params": [p for p in params if p.dim() < 2], "weight_decay": 0.0}]

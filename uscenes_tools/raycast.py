@@ -51,10 +51,10 @@ from numba import njit
 
 from .config import GridConfig
 from .errors import StageError
+from .targets_format import FREE, OCCUPIED, UNKNOWN
 
 logger = logging.getLogger(__name__)
 
-UNKNOWN, FREE, OCCUPIED = 0, 1, 2
 
 # Cell coordinates closer than this to an integer are snapped onto the face (see module doc).
 FACE_SNAP_CELLS = 1e-4

@@ -51,13 +51,13 @@ from zarr.codecs import Crc32cCodec, ZstdCodec
 
 from .config import GridConfig, PipelineConfig, PolarConfig, StoreConfig
 from .errors import FormatError
+from .targets_format import CODES
 
 log = logging.getLogger(__name__)
 
 FORMAT_NAME = "uscenes-targets"
 FORMAT_VERSION = 1
 INDEX_FORMAT_NAME = "uscenes-frames"
-CODES = {"unknown": 0, "free": 1, "occupied": 2}
 ZARR_NAME = "targets.zarr"
 INDEX_NAME = "frames.parquet"
 SUCCESS_NAME = "_SUCCESS"

@@ -5,8 +5,8 @@ Polar logits ``(B, A, R)``: azimuth bin a covers ``[-az_max + a * dtheta, ... + 
 Cartesian cell (i, j) has centre ``x = x_min + (i + 0.5) res`` (forward),
 ``y = y_min + (j + 0.5) res`` (left, so larger j is further left). Each cell samples the polar
 map bilinearly at ``(theta, r) = (atan2(y, x), hypot(x, y))``. Cells whose centre lies outside
-the sector (``r`` outside ``[r_min, r_max)`` or ``|theta| > az_max``) are flagged in ``valid``
-and must be masked out of loss and metrics.
+the sector are flagged in ``valid`` and must be masked out of loss and metrics; the sector is
+the store's (``uscenes_tools.masks.sector_mask``, one definition for targets, model and metrics).
 """
 
 from __future__ import annotations
@@ -17,24 +17,19 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from uscenes_tools import masks
 from uscenes_tools.config import GridConfig, PolarConfig
 
 
 def cell_centres(grid: GridConfig) -> tuple[torch.Tensor, torch.Tensor]:
     """``x`` ``(X, Y)`` and ``y`` ``(X, Y)`` float64 metres of every Cartesian cell centre."""
-    nx, ny = grid.shape
-    x = grid.x_min + (torch.arange(nx, dtype=torch.float64) + 0.5) * grid.resolution
-    y = grid.y_min + (torch.arange(ny, dtype=torch.float64) + 0.5) * grid.resolution
-    return torch.meshgrid(x, y, indexing="ij")
+    x, y = masks.cell_centres(grid)
+    return torch.from_numpy(x), torch.from_numpy(y)
 
 
 def sector_mask(grid: GridConfig, polar: PolarConfig) -> torch.Tensor:
-    """``(X, Y)`` bool: cell centre inside the polar sector."""
-    x, y = cell_centres(grid)
-    r = torch.hypot(x, y)
-    theta = torch.atan2(y, x)
-    half = math.radians(polar.azimuth_max_deg)
-    return (r >= polar.range_min) & (r < polar.range_max) & (theta.abs() <= half)
+    """``(X, Y)`` bool: cell centre inside the polar sector, as the targets define it."""
+    return torch.from_numpy(masks.sector_mask(grid, polar))
 
 
 def sampling_grid(grid: GridConfig, polar: PolarConfig) -> torch.Tensor:

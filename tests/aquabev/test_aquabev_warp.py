@@ -5,11 +5,13 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import pytest
 import torch
 
 from aquabev.model.polar import polar_bin_centres
 from aquabev.model.warp import PolarToCartesian, cell_centres
+from uscenes_tools import masks
 from uscenes_tools.config import GridConfig, PolarConfig
 
 GRID = GridConfig()
@@ -68,3 +70,13 @@ def test_gradients_reach_the_polar_logits() -> None:
     polar = torch.zeros(1, 24, 24, requires_grad=True)
     (warp(polar)[0][warp.valid]).sum().backward()
     assert (polar.grad > 0).float().mean() > 0.9  # nearly every bin feeds some valid cell
+
+
+def test_model_sector_is_the_targets_sector_on_the_outer_edge() -> None:
+    # A grid with one cell centre exactly at range_max: the targets include it (r <= r_max), so
+    # the model's valid mask must too (one definition, uscenes_tools.masks.sector_mask).
+    grid, polar = GridConfig(resolution=0.5, y_min=-7.25, y_max=7.25), PolarConfig(range_max=9.75)
+    expected = masks.sector_mask(grid, polar)
+    x, y = masks.cell_centres(grid)
+    assert expected[np.isclose(np.hypot(x, y), polar.range_max)].sum() == 1
+    assert np.array_equal(PolarToCartesian(grid, polar).valid.numpy(), expected)

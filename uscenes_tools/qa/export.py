@@ -43,7 +43,7 @@ from ..rosio._ros import MessageBuilder, stamp_parts
 from ..rosio.pointcloud2 import encode_pointcloud2
 from ..sessions import DEFAULT_TARGETS_ROOT, parse_sessions, session_dirname
 from ..store import TargetsReader
-from .findings import FREE, OCCUPIED, UNKNOWN
+from ..targets_format import FREE, OCCUPIED, UNKNOWN
 from .inputs import scene_logs
 from .render import SceneReplay, replay_scene
 

@@ -16,11 +16,10 @@ from typing import Any
 import numpy as np
 
 from ..errors import format_stamp
+from ..targets_format import FREE, OCCUPIED, UNKNOWN
 
 VERDICTS = ("info", "pass", "warn", "fail")  # in increasing severity (info: not applicable)
 
-# Grid cell states of the targets (contract of the "uscenes-targets" format).
-UNKNOWN, FREE, OCCUPIED = 0, 1, 2
 
 MS_PER_NS = 1e-6
 

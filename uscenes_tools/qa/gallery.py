@@ -22,8 +22,8 @@ from matplotlib.patches import Patch
 from ..config import GridConfig
 from ..geometry import transform_points
 from ..records import CameraInfo
+from ..targets_format import FREE, OCCUPIED, UNKNOWN
 from . import figures
-from .findings import FREE, OCCUPIED, UNKNOWN
 
 MIN_DEPTH_M = 0.05  # points closer to (or behind) the camera plane are not projected
 TARGET_CMAP = ListedColormap([figures.STATE_COLOURS["unknown"], figures.STATE_COLOURS["free"],
