@@ -33,7 +33,7 @@ from uscenes_tools.qa.findings import FrameColumns
 from uscenes_tools.qa.inputs import scene_logs
 from uscenes_tools.sim.params import SynthParams
 from uscenes_tools.sim.synth import synthesize
-from uscenes_tools.store import TargetsReader
+from uscenes_tools.store import TargetsReader, session_pipeline
 from uscenes_tools.validate import validate_session
 
 
@@ -57,7 +57,7 @@ def prepare(data: Path, scenes: int, seconds: float) -> Path:
 
 def bench(session_dir: Path, screenshot: Path | None) -> None:
     reader = TargetsReader(session_dir)
-    cfg = qa.session_pipeline(reader)
+    cfg = session_pipeline(reader)
     cols = FrameColumns.from_table(reader.index_all)
     logs = scene_logs(reader.attrs, None)
     size_mb = sum(s.path.stat().st_size for s in logs) / 1e6

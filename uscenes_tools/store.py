@@ -49,7 +49,7 @@ import pyarrow.parquet as pq
 import zarr
 from zarr.codecs import Crc32cCodec, ZstdCodec
 
-from .config import GridConfig, PipelineConfig, PolarConfig, StoreConfig
+from .config import GridConfig, PipelineConfig, PolarConfig, StoreConfig, apply_overrides
 from .errors import FormatError
 from .targets_format import CODES
 
@@ -57,7 +57,6 @@ log = logging.getLogger(__name__)
 
 FORMAT_NAME = "uscenes-targets"
 FORMAT_VERSION = 1
-INDEX_FORMAT_NAME = "uscenes-frames"
 ZARR_NAME = "targets.zarr"
 INDEX_NAME = "frames.parquet"
 SUCCESS_NAME = "_SUCCESS"
@@ -589,6 +588,11 @@ class TargetsReader:
             T_world_ref=self.T_world_ref[start:stop], scene_index=self.scene_index[start:stop],
             frame_index=self.frame_index[start:stop], rgb_encoding=self.rgb_encoding[start:stop],
             rgb_width=self.rgb_width[start:stop], rgb_height=self.rgb_height[start:stop])
+
+
+def session_pipeline(reader: TargetsReader, overrides: Sequence[str] = ()) -> PipelineConfig:
+    """The definition the targets were built with (from the store's attributes), with ``overrides``."""
+    return PipelineConfig.from_dict(apply_overrides(reader.attrs["pipeline"], list(overrides)))
 
 
 def decode_image(data: bytes, encoding: str, width: int = 0, height: int = 0) -> np.ndarray:

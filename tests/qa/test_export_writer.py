@@ -20,8 +20,8 @@ from uscenes_tools.qa.export import (
     grid_from_occupancy,
     occupancy_values,
 )
-from uscenes_tools.qa.findings import FREE, OCCUPIED, UNKNOWN
 from uscenes_tools.records import ImageFrame
+from uscenes_tools.targets_format import FREE, OCCUPIED, UNKNOWN
 
 T0 = 1_716_815_835_840_639_990
 

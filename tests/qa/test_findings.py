@@ -8,9 +8,6 @@ import numpy as np
 import pytest
 
 from uscenes_tools.qa.findings import (
-    FREE,
-    OCCUPIED,
-    CellFractions,
     Distribution,
     Flag,
     FrameRef,
@@ -23,6 +20,7 @@ from uscenes_tools.qa.findings import (
     used_window,
     worst,
 )
+from uscenes_tools.targets_format import FREE, OCCUPIED
 
 MS = 1_000_000
 T0 = 1_716_815_835_000_000_000
@@ -72,15 +70,11 @@ def test_topic_clock_statistics():
     assert clock.non_monotonic == 1 and clock.duplicates == 0 and clock.jumps == ()
 
 
-def test_cell_fractions_and_oracle_agreement():
+def test_oracle_agreement():
     grids = np.zeros((2, 4, 5), dtype=np.uint8)
     grids[:, 0, :] = FREE
     grids[0, 1, 1] = OCCUPIED
     grids[1, 1, 1:3] = OCCUPIED
-    f = CellFractions.of(grids)
-    assert f.free == pytest.approx(10 / 40) and f.occupied == pytest.approx(3 / 40)
-    assert f.unknown == pytest.approx(27 / 40)
-    assert f.occupied + f.free + f.unknown == pytest.approx(1.0)
 
     truth = np.zeros((2, 4, 5), dtype=bool)
     truth[:, 1, 1] = True  # frame 1's second occupied cell is wrong

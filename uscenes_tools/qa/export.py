@@ -42,7 +42,7 @@ from ..records import CameraInfo, ImageFrame, Transform
 from ..rosio._ros import MessageBuilder, stamp_parts
 from ..rosio.pointcloud2 import encode_pointcloud2
 from ..sessions import DEFAULT_TARGETS_ROOT, parse_sessions, session_dirname
-from ..store import TargetsReader
+from ..store import TargetsReader, session_pipeline
 from ..targets_format import FREE, OCCUPIED, UNKNOWN
 from .inputs import scene_logs
 from .render import SceneReplay, replay_scene
@@ -251,8 +251,6 @@ def export_frames(reader: TargetsReader, replay: SceneReplay, cfg: PipelineConfi
 def export_scene(session_dir: Path, scene: str, out_path: Path, raw_session_dir: Path | None = None,
                  with_points: bool = True, overrides: Sequence[str] = ()) -> ExportSummary:
     """Write the MCAP of one scene of the built session at ``session_dir``."""
-    from .report import session_pipeline
-
     reader = TargetsReader(session_dir)
     cfg = session_pipeline(reader, overrides)
     logs = [s for s in scene_logs(reader.attrs, raw_session_dir) if s.scene == scene]

@@ -15,8 +15,7 @@ from typing import Any
 
 import numpy as np
 
-from ..errors import format_stamp
-from ..targets_format import FREE, OCCUPIED, UNKNOWN
+from ..targets_format import FREE, OCCUPIED
 
 VERDICTS = ("info", "pass", "warn", "fail")  # in increasing severity (info: not applicable)
 
@@ -300,33 +299,6 @@ class CellFractions(Record):
     occupied: float
     free: float
     unknown: float
-
-    @classmethod
-    def of(cls, grids: np.ndarray) -> CellFractions:
-        """``grids`` (N, H, W) uint8 in {UNKNOWN, FREE, OCCUPIED}."""
-        if grids.shape[0] == 0:
-            return cls(float("nan"), float("nan"), float("nan"))
-        cells = grids[0].size * grids.shape[0]
-        return cls(float(np.count_nonzero(grids == OCCUPIED) / cells),
-                   float(np.count_nonzero(grids == FREE) / cells),
-                   float(np.count_nonzero(grids == UNKNOWN) / cells))
-
-
-@dataclass(frozen=True)
-class GridFrequencies:
-    """Per-cell frequencies over the frames of a session (for heatmaps; not in qa.json)."""
-
-    occupied: np.ndarray  # (H, W) float32 in [0, 1]: fraction of frames with the cell occupied
-    observed: np.ndarray  # (H, W) float32: fraction of frames with the cell occupied or free
-    visible: np.ndarray  # (H, W) float32: fraction of frames with the cell camera-visible
-    num_frames: int
-
-
-def accumulate_frequencies(grids: np.ndarray, visible: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Counts (H, W) int64 of occupied, observed and visible cells in (N, H, W) arrays."""
-    return (np.count_nonzero(grids == OCCUPIED, axis=0),
-            np.count_nonzero(grids != UNKNOWN, axis=0),
-            np.count_nonzero(visible, axis=0))
 
 
 def unknown_fraction_outliers(unknown_by_scene: dict[str, float], z_max: float) -> dict[str, float]:
@@ -623,10 +595,6 @@ class SimulationFindings(Record):
     agreement: tuple[OracleAgreement, ...]
     faults: tuple[FaultCheck, ...]
 
-    @property
-    def all_faults_found(self) -> bool:
-        return all(f.found_ok for f in self.faults)
-
 
 # --------------------------------------------------------------------------------------------
 # The whole report
@@ -656,8 +624,3 @@ class QAReport(Record):
     invariants: InvariantFindings
     simulation: SimulationFindings | None
     gallery: tuple[GalleryPick, ...]
-
-
-def describe_frame(ref: FrameRef) -> str:
-    """``scene_000 #12 (t=1716815835.840639990)`` for messages and tables."""
-    return f"{ref.scene} #{ref.frame} (t={format_stamp(ref.stamp_ns)})"

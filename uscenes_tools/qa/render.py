@@ -25,7 +25,7 @@ from ..geometry import invert_transform
 from ..records import CameraInfo, Transform
 from ..rosio import read_streams
 from ..sessions import DEFAULT_TARGETS_ROOT, parse_sessions, session_dirname
-from ..store import FrameRow, TargetsReader, decode_image
+from ..store import FrameRow, TargetsReader, decode_image, session_pipeline
 from .findings import FrameRef, frame_anchor
 from .gallery import Projection, project_points, render_frame
 from .inputs import SceneLog, scene_logs
@@ -149,8 +149,6 @@ def render_scene_frames(reader: TargetsReader, scene_log: SceneLog, frame_indice
 def render_one(session_dir: Path, scene: str, frame_index: int, raw_session_dir: Path | None,
                overrides: Sequence[str] = ()) -> bytes:
     """The gallery PNG of one frame of a built session."""
-    from .report import session_pipeline
-
     reader = TargetsReader(session_dir)
     cfg = session_pipeline(reader, overrides)
     frame_row(reader, scene, frame_index)  # fail early, naming what exists

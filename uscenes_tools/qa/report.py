@@ -27,9 +27,9 @@ import numpy as np
 
 from .. import __version__
 from ..clocks import MS, clock_report
-from ..config import PipelineConfig, apply_overrides
+from ..config import PipelineConfig
 from ..sessions import DEFAULT_TARGETS_ROOT, parse_sessions, session_dirname
-from ..store import TargetsReader
+from ..store import TargetsReader, session_pipeline
 from . import figures as fig
 from . import flags as rules
 from .findings import (
@@ -60,6 +60,7 @@ from .inputs import (
     scene_logs,
 )
 from .page import GalleryEntry, report_page
+from .render import render_scene_frames
 
 log = logging.getLogger(__name__)
 
@@ -90,12 +91,6 @@ class SceneEvidence:
 
 # --------------------------------------------------------------------------------------------
 # Configuration
-
-
-def session_pipeline(reader: TargetsReader, overrides: Sequence[str] = ()) -> PipelineConfig:
-    """The definition the targets were built with (from the shard), with ``overrides``."""
-    data = apply_overrides(reader.attrs["pipeline"], list(overrides))
-    return PipelineConfig.from_dict(data)
 
 
 # --------------------------------------------------------------------------------------------
@@ -354,8 +349,6 @@ def gallery_entries(reader: TargetsReader, logs: Sequence[SceneLog], picks: Sequ
     """The gallery pictures, re-accumulating the points of each scene's chosen frames."""
     if not picks:
         return []
-    from .render import render_scene_frames
-
     entries = []
     for scene_log in logs:
         wanted = [p for p in picks if p.frame.scene == scene_log.scene]

@@ -44,7 +44,6 @@ __all__ = ["LogSource", "LogStreams", "RawMessage", "TopicInfo", "open_log", "re
 POINTCLOUD2 = "sensor_msgs/msg/PointCloud2"
 CAMERA_INFO = "sensor_msgs/msg/CameraInfo"
 TFMESSAGE = "tf2_msgs/msg/TFMessage"
-POSE_TYPES = ("nav_msgs/msg/Odometry", "geometry_msgs/msg/PoseStamped")
 SUPPORTED = ".mcap file, rosbag2 directory (metadata.yaml), ROS 1 .bag or native .sonar file"
 
 
