@@ -9,7 +9,6 @@ files the targets were built from, and checks that they did not change since.
 
 from __future__ import annotations
 
-import hashlib
 import logging
 from dataclasses import dataclass
 from pathlib import Path
@@ -18,12 +17,12 @@ from typing import Any
 import numpy as np
 
 from ..errors import FormatError, LogReadError
+from ..files import scene_name, sha256_of
 from ..rosio import open_log
 from .findings import FileInputs, topic_timing
 
 log = logging.getLogger(__name__)
 
-HASH_BLOCK = 8 * 1024 * 1024
 
 
 @dataclass(frozen=True)
@@ -100,15 +99,14 @@ def scene_logs(attrs: dict[str, Any], raw_session_dir: Path | None) -> list[Scen
     when its log is not where the provenance (or ``raw_session_dir``) says.
     """
     inputs = attrs["provenance"]["inputs"]
-    by_stem = {_scene_name(Path(item["path"])): item for item in inputs}
+    located = [_located(Path(item["path"]), raw_session_dir) for item in inputs]
+    by_scene = {scene_name(path): (path, item) for path, item in zip(located, inputs, strict=True)}
     logs = []
     for scene in attrs["scenes"]:
-        item = by_stem.get(scene)
-        if item is None:
+        if scene not in by_scene:
             raise FormatError(f"targets provenance lists no input for scene {scene!r} "
-                              f"(inputs: {', '.join(sorted(by_stem)) or 'none'})")
-        recorded = Path(item["path"])
-        path = raw_session_dir / recorded.name if raw_session_dir is not None else recorded
+                              f"(inputs: {', '.join(sorted(by_scene)) or 'none'})")
+        path, item = by_scene[scene]
         if not path.exists():
             raise LogReadError(f"raw log of scene {scene!r} not found at {path}; pass --raw-root "
                                "with the directory that holds session_NN/ of the raw logs")
@@ -116,11 +114,9 @@ def scene_logs(attrs: dict[str, Any], raw_session_dir: Path | None) -> list[Scen
     return logs
 
 
-def _scene_name(path: Path) -> str:
-    """Scene name of a log: the file stem (``scene_000.mcap``) or a rosbag2 directory's name."""
-    if path.name in ("metadata.yaml",) or path.suffix == ".db3":
-        return path.parent.name
-    return path.stem if path.suffix in (".mcap", ".bag", ".sonar") else path.name
+def _located(recorded: Path, raw_session_dir: Path | None) -> Path:
+    """Where a recorded input is now: in ``raw_session_dir`` when given, else where it was."""
+    return raw_session_dir / recorded.name if raw_session_dir is not None else recorded
 
 
 def changed_since_build(scene_log: SceneLog) -> str:
@@ -135,13 +131,5 @@ def changed_since_build(scene_log: SceneLog) -> str:
 
 
 def log_sha256(path: Path) -> str:
-    """sha256 of a log file; a rosbag2 directory is hashed the way the build does it."""
-    if path.is_dir():
-        from ..build import sha256_of
-
-        return sha256_of(path)
-    digest = hashlib.sha256()
-    with path.open("rb") as f:
-        while block := f.read(HASH_BLOCK):
-            digest.update(block)
-    return digest.hexdigest()
+    """sha256 of a log, a rosbag2 directory's hashed the way the build does it."""
+    return sha256_of(path)

@@ -17,7 +17,6 @@ from __future__ import annotations
 import html
 import json
 import logging
-import os
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -28,6 +27,7 @@ import numpy as np
 from .. import __version__
 from ..clocks import MS, clock_report
 from ..config import PipelineConfig
+from ..files import write_text_atomic
 from ..sessions import DEFAULT_TARGETS_ROOT, parse_sessions, session_dirname
 from ..store import TargetsReader, session_pipeline
 from . import figures as fig
@@ -365,15 +365,9 @@ def write_outputs(report: QAReport, html: str, out_dir: Path) -> QAResult:
     """``qa.json`` and ``report.html``, each written to a temporary name and renamed."""
     out_dir.mkdir(parents=True, exist_ok=True)
     json_path, html_path = out_dir / JSON_NAME, out_dir / REPORT_NAME
-    _write_atomic(json_path, json.dumps(report.to_dict(), indent=1, allow_nan=False) + "\n")
-    _write_atomic(html_path, html)
+    write_text_atomic(json_path, json.dumps(report.to_dict(), indent=1, allow_nan=False) + "\n")
+    write_text_atomic(html_path, html)
     return QAResult(report, html_path, json_path)
-
-
-def _write_atomic(path: Path, text: str) -> None:
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    tmp.write_text(text, encoding="utf-8")
-    os.replace(tmp, path)
 
 
 # --------------------------------------------------------------------------------------------

@@ -16,12 +16,12 @@ wall clock or the output directory, so the same parameters give the same bytes.
 from __future__ import annotations
 
 import json
-import os
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any, Self
 
 from ..errors import FormatError
+from ..files import write_json_atomic
 from ..sessions import session_dirname
 
 MANIFEST_FORMAT = "uscenes-sim-manifest"
@@ -97,13 +97,6 @@ def scene_paths(out: Path, session: int, scene: str, fmt: str) -> dict[str, Path
     return {"log": folder / f"{scene}{LOG_SUFFIX[fmt]}",
             "truth": folder / f"{scene}.truth.npz",
             "record": folder / f"{scene}.scene.json"}
-
-
-def write_json_atomic(path: Path, data: dict[str, Any]) -> None:
-    """``data`` as sorted, indented JSON, via a temporary file and a rename."""
-    tmp = path.with_name(f".{path.name}.partial-{os.getpid()}")
-    tmp.write_text(json.dumps(data, sort_keys=True, indent=1) + "\n")
-    os.replace(tmp, path)
 
 
 def read_scene_record(path: Path) -> SceneEntry | None:

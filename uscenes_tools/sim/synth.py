@@ -24,13 +24,13 @@ from tqdm import tqdm
 from .. import __version__
 from ..config import PipelineConfig, load_pipeline
 from ..errors import ConfigError, LogWriteError
+from ..files import write_json_atomic
 from ..sessions import parse_sessions
 from .manifest import (
     Manifest,
     SceneEntry,
     read_scene_record,
     scene_paths,
-    write_json_atomic,
     write_manifest,
 )
 from .params import LOG_FORMATS, SIM_MODEL_VERSION, SynthParams

@@ -24,7 +24,6 @@ from __future__ import annotations
 
 import io
 import json
-import os
 import zipfile
 from dataclasses import dataclass
 from pathlib import Path
@@ -34,6 +33,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation, Slerp
 
 from ..errors import FormatError, format_stamp
+from ..files import atomic_output
 from .faults import StreamTiming
 
 TRUTH_FORMAT = "uscenes-sim-truth"
@@ -115,17 +115,14 @@ class SceneTruth:
 
 def save_truth(path: Path, truth: SceneTruth) -> None:
     """Write ``truth`` to ``path`` atomically, byte-stable (fixed zip timestamps)."""
-    path = Path(path)
-    tmp = path.with_name(f".{path.name}.partial-{os.getpid()}")
     meta = {"format": TRUTH_FORMAT, "version": TRUTH_VERSION, **truth.meta}
-    with zipfile.ZipFile(tmp, "w", compression=zipfile.ZIP_DEFLATED) as zf:
+    with atomic_output(path) as tmp, zipfile.ZipFile(tmp, "w", compression=zipfile.ZIP_DEFLATED) as zf:
         for name in sorted(truth.arrays):
             buffer = io.BytesIO()
             np.lib.format.write_array(buffer, np.ascontiguousarray(truth.arrays[name]),
                                       allow_pickle=False)
             zf.writestr(_entry(f"{name}.npy"), buffer.getvalue())
         zf.writestr(_entry("meta.json"), json.dumps(meta, sort_keys=True, indent=1))
-    os.replace(tmp, path)
 
 
 def _entry(name: str) -> zipfile.ZipInfo:
