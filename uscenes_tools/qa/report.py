@@ -17,7 +17,6 @@ from __future__ import annotations
 import html
 import json
 import logging
-import os
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -27,11 +26,12 @@ import numpy as np
 
 from .. import __version__
 from ..clocks import MS, aligned_stamps, clock_report
-from ..config import PipelineConfig, definition_from_dict
+from ..config import PipelineConfig
 from ..diagnose import Diagnosis
 from ..errors import UScenesError
+from ..files import write_text_atomic
 from ..sessions import DEFAULT_TARGETS_ROOT, parse_sessions, session_dirname
-from ..store import ZARR_NAME, TargetsReader
+from ..store import TargetsReader, session_pipeline
 from . import figures as fig
 from . import flags as rules
 from .findings import (
@@ -63,6 +63,7 @@ from .inputs import (
     scene_logs,
 )
 from .page import GalleryEntry, report_page
+from .render import render_scene_frames
 
 log = logging.getLogger(__name__)
 
@@ -93,12 +94,6 @@ class SceneEvidence:
 
 # --------------------------------------------------------------------------------------------
 # Configuration
-
-
-def session_pipeline(reader: TargetsReader, overrides: Sequence[str] = ()) -> PipelineConfig:
-    """The definition the targets were built with (from the shard), with ``overrides``."""
-    return definition_from_dict(reader.attrs["pipeline"], f"{reader.path / ZARR_NAME} attrs.pipeline",
-                                list(overrides))
 
 
 # --------------------------------------------------------------------------------------------
@@ -360,8 +355,6 @@ def gallery_entries(reader: TargetsReader, logs: Sequence[SceneLog], picks: Sequ
     """The gallery pictures, re-accumulating the points of each scene's chosen frames."""
     if not picks:
         return []
-    from .render import render_scene_frames
-
     entries = []
     for scene_log in logs:
         wanted = [p for p in picks if p.frame.scene == scene_log.scene]
@@ -378,15 +371,9 @@ def write_outputs(report: QAReport, html: str, out_dir: Path) -> QAResult:
     """``qa.json`` and ``report.html``, each written to a temporary name and renamed."""
     out_dir.mkdir(parents=True, exist_ok=True)
     json_path, html_path = out_dir / JSON_NAME, out_dir / REPORT_NAME
-    _write_atomic(json_path, json.dumps(report.to_dict(), indent=1, allow_nan=False) + "\n")
-    _write_atomic(html_path, html)
+    write_text_atomic(json_path, json.dumps(report.to_dict(), indent=1, allow_nan=False) + "\n")
+    write_text_atomic(html_path, html)
     return QAResult(report, html_path, json_path)
-
-
-def _write_atomic(path: Path, text: str) -> None:
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    tmp.write_text(text, encoding="utf-8")
-    os.replace(tmp, path)
 
 
 # --------------------------------------------------------------------------------------------
