@@ -15,12 +15,13 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Self
 
+from uscenes_tools._package_data import data_dir
 from uscenes_tools.config import _parse_section as parse_section
 from uscenes_tools.config import apply_overrides
 from uscenes_tools.errors import ConfigError
 from uscenes_tools.sessions import DEFAULT_SPLIT
 
-CONFIGS_DIR = Path(__file__).resolve().parent / "configs"
+CONFIGS_PACKAGE, CONFIGS_SUBDIR = "aquabev", "configs"  # aquabev/configs/, as package data
 
 ENCODER_ALIASES: dict[str, str] = {
     "dinov2_small": "vit_small_patch14_dinov2",
@@ -161,7 +162,7 @@ class ExperimentConfig:
 
 
 def bundled_configs() -> list[str]:
-    return sorted(p.stem for p in CONFIGS_DIR.glob("*.toml"))
+    return sorted(p.stem for p in data_dir(CONFIGS_PACKAGE, CONFIGS_SUBDIR).glob("*.toml"))
 
 
 def resolve_config_path(name_or_path: str | Path) -> Path:
@@ -171,7 +172,7 @@ def resolve_config_path(name_or_path: str | Path) -> Path:
         if not p.is_file():
             raise ConfigError(f"config file {p} does not exist")
         return p
-    bundled = CONFIGS_DIR / f"{name_or_path}.toml"
+    bundled = data_dir(CONFIGS_PACKAGE, CONFIGS_SUBDIR) / f"{name_or_path}.toml"
     if not bundled.is_file():
         raise ConfigError(f"unknown config {str(name_or_path)!r}; bundled: {', '.join(bundled_configs())}")
     return bundled

@@ -16,9 +16,10 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Self
 
+from ._package_data import data_dir
 from .errors import ConfigError
 
-PIPELINES_DIR = Path(__file__).resolve().parent.parent / "pipelines"
+PIPELINES_PACKAGE = "uscenes_tools.pipelines"  # pipelines/ of the repository, as package data
 
 
 def _parse_section(cls: type, data: Any, where: str) -> Any:
@@ -249,9 +250,10 @@ def resolve_pipeline_path(name_or_path: str | Path) -> Path:
         if not p.is_file():
             raise ConfigError(f"pipeline definition {p} does not exist")
         return p
-    bundled = PIPELINES_DIR / f"{name_or_path}.toml"
+    bundled_dir = data_dir(PIPELINES_PACKAGE)
+    bundled = bundled_dir / f"{name_or_path}.toml"
     if not bundled.is_file():
-        known = sorted(q.stem for q in PIPELINES_DIR.glob("*.toml"))
+        known = sorted(q.stem for q in bundled_dir.glob("*.toml"))
         raise ConfigError(f"unknown pipeline {name_or_path!r}; bundled: {', '.join(known)}")
     return bundled
 

@@ -49,6 +49,7 @@ import pyarrow.parquet as pq
 import zarr
 from zarr.codecs import Crc32cCodec, ZstdCodec
 
+from ._package_data import data_dir
 from .config import GridConfig, PipelineConfig, PolarConfig, StoreConfig
 from .errors import FormatError
 
@@ -61,7 +62,7 @@ CODES = {"unknown": 0, "free": 1, "occupied": 2}
 ZARR_NAME = "targets.zarr"
 INDEX_NAME = "frames.parquet"
 SUCCESS_NAME = "_SUCCESS"
-SCHEMAS_DIR = Path(__file__).resolve().parent.parent / "schemas"
+SCHEMAS_PACKAGE = "uscenes_tools.schemas"  # schemas/ of the repository, as package data
 
 # 1-D per-frame arrays and the image bytes are tiny per frame: bigger chunks keep the number
 # of chunk files and index entries small.
@@ -83,7 +84,7 @@ _SMALL_ARRAYS = ("stamp_ns", "T_world_ref", "scene_index", "frame_index")
 @cache
 def load_schema(name: str) -> dict[str, Any]:
     """A JSON file of ``schemas/`` (``targets``, ``frames`` or ``pipeline``), parsed."""
-    path = SCHEMAS_DIR / f"{name}.schema.json"
+    path = data_dir(SCHEMAS_PACKAGE) / f"{name}.schema.json"
     try:
         return json.loads(path.read_text())
     except (OSError, json.JSONDecodeError) as exc:
