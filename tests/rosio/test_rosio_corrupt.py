@@ -9,13 +9,16 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from mcap.reader import SeekingReader
+from rosbags.highlevel import AnyReader
 from rosbags.rosbag2 import Writer as Bag2Writer
-from rosbags.typesys import Stores, get_typestore
+from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 
 from uscenes_tools.config import PipelineConfig, TopicsConfig
 from uscenes_tools.errors import LogReadError, LogWriteError
 from uscenes_tools.records import SonarScan
-from uscenes_tools.rosio import LogWriter, open_log, read_streams
+from uscenes_tools.rosio import LogWriter, convert, open_log, read_streams
+from uscenes_tools.rosio.mcap_source import McapSource
 
 from .conftest import REAL_DATA, T0, log_path, make_rig_log, write_rig_log
 
@@ -40,7 +43,27 @@ def test_truncated_mcap(tmp_path: Path, fraction: float) -> None:
     path = _big_log(tmp_path, "mcap")
     data = path.read_bytes()
     path.write_bytes(data[: int(len(data) * fraction)])
-    with pytest.raises(LogReadError, match=str(path)):
+    with pytest.raises(LogReadError, match=str(path)) as info:
+        _read_all(path)
+    message = str(info.value)  # not mcap's "RecordLengthLimitExceeded" of the cut-off bytes
+    assert "truncated MCAP file" in message and "RecordLengthLimitExceeded" not in message
+    assert f"`mcap recover {path} -o recovered.mcap` salvages its complete chunks" in message
+
+
+def test_mcap_file_named_bag_says_it_is_an_mcap_file(tmp_path: Path) -> None:
+    mcap = write_rig_log(tmp_path / "scene.mcap", "mcap", make_rig_log(2))
+    path = mcap.rename(tmp_path / "scene.bag")
+    with pytest.raises(LogReadError) as info:
+        _read_all(path)
+    assert str(info.value) == (f"{path}: this is an MCAP file (its first bytes are "
+                               "b'\\x89MCAP0\\r\\n'), not a ROS 1 bag: rename it to scene.mcap")
+
+
+def test_bag_named_mcap_says_it_is_a_bag(tmp_path: Path) -> None:
+    bag = write_rig_log(tmp_path / "scene.bag", "bag", make_rig_log(2))
+    path = bag.rename(tmp_path / "scene.mcap")
+    with pytest.raises(LogReadError, match=r"scene\.mcap: this is a ROS 1 bag .*, not an MCAP "
+                       r"file: rename it to scene\.bag"):
         _read_all(path)
 
 
@@ -172,8 +195,112 @@ def test_undecodable_message_is_skipped_and_reported(tmp_path: Path) -> None:
     path = _hand_written_db3(tmp_path / "bad", good, width=2, garbage=b"\x00\x01\x00\x00\xff")
     streams = read_streams(path, CFG)
     assert [s.num_points for s in streams.scans] == [2]
-    assert any("skipped a message on /sonar_node/point_cloud at log time 0.000000003" in p
-               for p in streams.problems)
+    (problem,) = [p for p in streams.problems if "skipped a message" in p]
+    assert "on /sonar_node/point_cloud at log time 0.000000003" in problem
+    assert "(AnyReaderError: " in problem  # the exception's type is in the skip record
+
+
+def test_undecodable_mcap_message_is_skipped_with_its_error_type(tmp_path: Path) -> None:
+    """The first cloud's bytes cut in half on their way to rosbags' decoder: SerdeError."""
+    path = write_rig_log(tmp_path / "x.mcap", "mcap", make_rig_log(3))
+    real = McapSource._deserializer
+    cut: list[bytes] = []
+
+    def first_cloud_cut(self: McapSource, index: int, schema, encoding: str):
+        decode = real(self, index, schema, encoding)
+
+        def decode_cut(data: bytes) -> object:
+            if not cut and schema.name == "sensor_msgs/msg/PointCloud2":
+                cut.append(data)
+                data = data[: len(data) // 2]
+            return decode(data)
+        return decode_cut
+
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(McapSource, "_deserializer", first_cloud_cut)
+        streams = read_streams(path, CFG)
+    assert len(streams.scans) == 2
+    (problem,) = [p for p in streams.problems if "skipped a message" in p]
+    assert "on /sonar_node/point_cloud" in problem and "(SerdeError: " in problem
+
+
+# -- programming errors surface: they are never reported as a damaged log or a skipped message
+@pytest.mark.parametrize("fmt", ["mcap", "db3", "bag"])
+def test_bug_in_a_decoder_surfaces(tmp_path: Path, fmt: str,
+                                   monkeypatch: pytest.MonkeyPatch) -> None:
+    path = write_rig_log(log_path(tmp_path, fmt), fmt, make_rig_log(2))
+
+    def buggy(*args: object) -> object:
+        return undefined_name  # type: ignore[name-defined]  # noqa: F821 - the bug
+
+    if fmt == "mcap":
+        monkeypatch.setattr(McapSource, "_deserializer", lambda *args: buggy)
+    else:
+        monkeypatch.setattr(AnyReader, "deserialize", buggy)
+    with pytest.raises(NameError, match="undefined_name"):
+        _read_all(path)
+
+
+@pytest.mark.parametrize("fmt", ["mcap", "db3", "bag"])
+def test_bug_in_a_container_reader_surfaces(tmp_path: Path, fmt: str,
+                                            monkeypatch: pytest.MonkeyPatch) -> None:
+    """IndexError, once in both container-error tuples, is no damage any library reports."""
+    path = write_rig_log(log_path(tmp_path, fmt), fmt, make_rig_log(2))
+
+    def buggy(*args: object, **kwargs: object) -> object:
+        raise IndexError("list index out of range (a bug)")
+
+    monkeypatch.setattr(SeekingReader if fmt == "mcap" else AnyReader,
+                        "iter_messages" if fmt == "mcap" else "messages", buggy)
+    with pytest.raises(IndexError, match="a bug"):
+        _read_all(path)
+
+
+@pytest.mark.parametrize("error", [AttributeError, TypeError, ValueError])
+def test_bug_in_a_converter_surfaces(tmp_path: Path, error: type[Exception],
+                                     monkeypatch: pytest.MonkeyPatch) -> None:
+    """A standard message that our converter fails on is our bug, not a skipped message."""
+    path = write_rig_log(tmp_path / "x.mcap", "mcap", make_rig_log(2))
+
+    def buggy(*args: object) -> object:
+        raise error("a bug in the converter")
+
+    monkeypatch.setattr(convert, "camera_info", buggy)
+    with pytest.raises(error, match="a bug in the converter"):
+        _read_all(path)
+
+
+def test_message_of_a_foreign_definition_is_skipped(tmp_path: Path) -> None:
+    """A log embedding its own sensor_msgs/msg/CameraInfo (no k): that message is skipped."""
+    humble = get_typestore(Stores.ROS2_HUMBLE)
+    foreign = get_typestore(Stores.EMPTY)
+    foreign.register({n: humble.fielddefs[n]
+                      for n in ("std_msgs/msg/Header", "builtin_interfaces/msg/Time")})
+    foreign.register(get_types_from_msg("std_msgs/Header header\nuint32 height\nuint32 width\n",
+                                        "sensor_msgs/msg/CameraInfo"))
+    T = humble.types
+    header = T["std_msgs/msg/Header"](stamp=T["builtin_interfaces/msg/Time"](sec=9, nanosec=1),
+                                      frame_id="camera_optical_frame")
+    info = foreign.types["sensor_msgs/msg/CameraInfo"](header=header, height=480, width=640)
+    path = _hand_written_db3(tmp_path / "foreign", np.zeros(24, np.uint8), width=2)
+    with Bag2Writer(tmp_path / "with_info", version=9) as bag:
+        for connection, timestamp, raw in _messages(path):
+            out = bag.add_connection(connection.topic, connection.msgtype, typestore=humble)
+            bag.write(out, timestamp, raw)
+        conn = bag.add_connection(CFG.topics.camera_info, "sensor_msgs/msg/CameraInfo",
+                                  typestore=foreign)
+        bag.write(conn, 5, foreign.serialize_cdr(info, "sensor_msgs/msg/CameraInfo"))
+    streams = read_streams(tmp_path / "with_info", CFG)
+    assert streams.camera_info is None and len(streams.scans) == 1
+    (problem,) = [p for p in streams.problems if "skipped camera_info" in p]
+    assert problem.startswith(f"skipped camera_info message on {CFG.topics.camera_info} at log "
+                              "time 0.000000005: it does not fit the standard "
+                              "sensor_msgs/msg/CameraInfo (AttributeError: ")
+
+
+def _messages(path: Path) -> list:
+    with AnyReader([path]) as reader:
+        return list(reader.messages())
 
 
 def test_truncated_sonar_file(tmp_path: Path) -> None:

@@ -15,7 +15,6 @@ from __future__ import annotations
 import functools
 import heapq
 import struct
-import zlib
 from collections.abc import Callable, Collection, Iterator
 from pathlib import Path
 from typing import IO, Any
@@ -24,6 +23,7 @@ from mcap.exceptions import McapError
 from mcap.reader import SeekingReader
 from mcap.records import Channel, Message, Schema
 from mcap.stream_reader import CRCValidationError
+from rosbags.serde import SerdeError
 from rosbags.typesys import (
     Stores,
     TypesysError,
@@ -34,13 +34,29 @@ from rosbags.typesys import (
 from rosbags.typesys.store import Typestore
 from zstandard import ZstdError
 
-from .source import LogSource, RawMessage, TopicInfo
+from ..errors import LogReadError
+from .source import MAGICS, LogSource, RawMessage, TopicInfo, check_format
 
-# What the mcap package raises on damaged input, besides its own McapError (a damaged zstd
-# chunk: ZstdError).
-_CONTAINER_ERRORS = (McapError, CRCValidationError, ZstdError, struct.error, zlib.error, EOFError,
-                     OSError, ValueError, KeyError, IndexError, MemoryError)
+# What the mcap package (mcap 1.2-1.6: reader.py, stream_reader.py, data_stream.py) raises on
+# damaged input. Only mcap's code runs where these are caught (opening, reading the summary,
+# advancing its message iterator), so none of them can be a bug of ours.
+_CONTAINER_ERRORS = (
+    McapError,  # bad magic, a record longer than the file, an unexpected record, end of file
+    CRCValidationError,  # a chunk whose bytes do not match its CRC
+    ZstdError,  # a damaged zstd chunk
+    RuntimeError,  # a damaged lz4 chunk: lz4.frame raises a bare RuntimeError
+    struct.error,  # a record cut off mid-field (a short read)
+    UnicodeDecodeError,  # a damaged string field (topic, schema name, encoding)
+    KeyError,  # a message whose channel id, or a channel whose schema id, the summary lacks
+    MemoryError,  # a damaged length under the 4 GiB record limit, read into memory
+    OSError,  # the file cannot be read, or is shorter than a footer
+)
 _IDL_SEPARATOR = "=" * 80 + "\n"
+_MCAP_MAGIC = MAGICS["mcap"]
+
+
+class SchemaError(LogReadError):
+    """A channel whose messages cannot be decoded: no schema, another encoding, a bad schema."""
 
 
 class McapSource(LogSource):
@@ -58,12 +74,34 @@ class McapSource(LogSource):
     def open(self) -> None:
         try:
             for file in self.files:
+                check_format(file, "mcap")
                 stream = file.open("rb")
                 self._streams.append(stream)
                 self._readers.append(SeekingReader(stream, validate_crcs=True))
+                self._check_complete(len(self._streams) - 1, stream)
         except _CONTAINER_ERRORS as exc:
             self.close()
             raise self.corrupt("not a readable MCAP file", exc) from None
+        except LogReadError:
+            self.close()
+            raise
+
+    def _check_complete(self, index: int, stream: IO[bytes]) -> None:
+        """A recording cut off (a full disk, a killed recorder) lacks the closing magic; say so.
+
+        mcap itself would read the last bytes as a footer and report whatever they decode to
+        (typically RecordLengthLimitExceeded).
+        """
+        stream.seek(0, 2)
+        size = stream.tell()
+        stream.seek(max(size - len(_MCAP_MAGIC), 0))
+        if size < 2 * len(_MCAP_MAGIC) or stream.read(len(_MCAP_MAGIC)) != _MCAP_MAGIC:
+            name = self.files[index]
+            raise self.corrupt(
+                f"truncated MCAP file{'' if name == self.path else f' {name.name}'} ({size} "
+                "bytes, it does not end with the MCAP magic: the recording was cut off); "
+                f"`mcap recover {name} -o recovered.mcap` salvages its complete chunks")
+        stream.seek(0)
 
     def close(self) -> None:
         for stream in self._streams:
@@ -115,7 +153,9 @@ class McapSource(LogSource):
         try:
             deserialize = self._deserializer(index, schema, channel.message_encoding)
             msg = deserialize(message.data)
-        except Exception as exc:  # any failure of one message's bytes: skip that message only
+        # One message's bytes or its channel's schema: that costs the message only. rosbags
+        # (>= 0.11.6) raises SerdeError for any bytes that do not decode, SchemaError is ours.
+        except (SerdeError, SchemaError) as exc:
             self.skip_message(channel.topic, message.log_time, exc)
             return None
         return RawMessage(channel.topic, msgtype, message.log_time, msg)
@@ -127,9 +167,9 @@ class McapSource(LogSource):
         deserialize = self._deserializers.get(key)
         if deserialize is None:
             if schema is None or not schema.name:
-                raise LookupError("channel without a schema; cannot decode ROS messages")
+                raise SchemaError("channel without a schema; cannot decode ROS messages")
             if encoding not in ("cdr", "ros1"):
-                raise LookupError(f"message encoding {encoding!r}; expected cdr or ros1")
+                raise SchemaError(f"message encoding {encoding!r}; expected cdr or ros1")
             store = _schema_typestore(schema.name, schema.encoding, schema.data)
             name = normalize_msgtype(schema.name)
             method = store.deserialize_cdr if encoding == "cdr" else store.deserialize_ros1
@@ -170,7 +210,10 @@ def _schema_typestore(name: str, encoding: str, data: bytes) -> Typestore:
     Cached per schema: registering compiles code (~10 ms a type), and the scenes of a session
     carry the same schemas.
     """
-    text = data.decode()
+    try:
+        text = data.decode()
+    except UnicodeDecodeError as exc:
+        raise SchemaError(f"schema {name!r} is not UTF-8 text: {exc}") from None
     try:
         if encoding == "ros2idl":
             types: dict = {}
@@ -181,9 +224,13 @@ def _schema_typestore(name: str, encoding: str, data: bytes) -> Typestore:
         else:
             types = get_types_from_msg(text, normalize_msgtype(name))
     except TypesysError as exc:
-        raise LookupError(f"schema {name!r} does not parse: {exc}") from exc
+        raise SchemaError(f"schema {name!r} does not parse: {exc}") from None
     store = get_typestore(Stores.EMPTY)
     store.register(types)
+    try:  # builds the decoder now: a type the schema names but does not define is a KeyError
+        store.get_msgdef(normalize_msgtype(name))
+    except KeyError as exc:
+        raise SchemaError(f"schema {name!r} does not define type {exc}") from None
     return store
 
 

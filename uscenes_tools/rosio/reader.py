@@ -32,6 +32,7 @@ from ..config import PipelineConfig
 from ..errors import LogReadError, format_stamp
 from ..records import CameraInfo, ImageFrame, PoseSample, SonarScan, Transform
 from . import convert
+from ._ros import typestore
 from .mcap_source import McapSource
 from .pointcloud2 import PointCloud2Error
 from .rosbags_source import RosbagsSource
@@ -171,11 +172,18 @@ class _Collector:
         role = self.plan.roles[message.topic]
         try:
             getattr(self, f"_add_{role}")(message)
-        # AttributeError / TypeError / ValueError: a message whose fields are not what its type
-        # promises (e.g. a CameraInfo K of 8 values); it costs that message only.
-        except (convert.MessageError, AttributeError, TypeError, ValueError) as exc:
+        except convert.MessageError as exc:
             self.problems.append(f"skipped {role} message on {message.topic} at log time "
                                  f"{format_stamp(message.log_time_ns)}: {exc}")
+        # A log may embed its own definition of a standard type name, whose messages lack a
+        # field or hold another shape (a CameraInfo K of 8 values): that costs the message. A
+        # message that fits the standard definition makes the same errors a bug of ours: raised.
+        except (AttributeError, TypeError, ValueError) as exc:
+            if _fits_standard_definition(message):
+                raise
+            self.problems.append(f"skipped {role} message on {message.topic} at log time "
+                                 f"{format_stamp(message.log_time_ns)}: it does not fit the "
+                                 f"standard {message.msgtype} ({type(exc).__name__}: {exc})")
 
     def _add_image(self, message: RawMessage) -> None:
         self.images.append(convert.image_frame(message.msg, message.msgtype, message.topic,
@@ -277,3 +285,19 @@ def _native_streams(source: NativeSonarSource, cfg: PipelineConfig) -> LogStream
                       dynamic_transforms=[], source=source.path,
                       topic_counts=dict(sorted(counts.items())),
                       problems=source.problems + problems)
+
+
+def _fits_standard_definition(message: RawMessage) -> bool:
+    """Whether the standard ROS 2 (Humble) or ROS 1 (Noetic) definition of the message's type
+    can serialise it, i.e. it has every field of that definition, each of the right shape."""
+    for version in (2, 1):
+        store = typestore(version)
+        if message.msgtype not in store.types:
+            continue
+        serialize = store.serialize_cdr if version == 2 else store.serialize_ros1
+        try:
+            serialize(message.msg, message.msgtype)
+        except Exception:  # a probe: any failure to serialise means "does not fit"
+            continue
+        return True
+    return False

@@ -6,31 +6,42 @@ with the ROS 2 Humble typestore; ROS 1 bags always carry their definitions.
 
 from __future__ import annotations
 
-import sqlite3
 import struct
-import zlib
+import sys
 from collections.abc import Collection, Iterator
 from pathlib import Path
 from typing import Any
 
+import apsw
 from rosbags.highlevel import AnyReader, AnyReaderError
 from rosbags.rosbag1 import ReaderError as Bag1ReaderError
 from rosbags.rosbag2 import ReaderError as Bag2ReaderError
 from rosbags.typesys import TypesysError
 
 from ._ros import typestore
-from .source import LogSource, RawMessage, TopicInfo
+from .source import LogSource, RawMessage, TopicInfo, check_format
 
-# What rosbags and its storage libraries (apsw, lz4, bz2, zstd) raise on damaged input.
-_CONTAINER_ERRORS = (AnyReaderError, Bag1ReaderError, Bag2ReaderError, TypesysError,
-                     sqlite3.Error, struct.error, zlib.error, OSError, EOFError, ValueError,
-                     KeyError, IndexError, RuntimeError)
-try:  # apsw is what rosbags' sqlite3 storage reads with
-    import apsw
+if sys.version_info >= (3, 14):
+    from compression.zstd import ZstdError
+else:
+    from backports.zstd import ZstdError
 
-    _CONTAINER_ERRORS = (*_CONTAINER_ERRORS, apsw.Error)
-except ImportError:  # pragma: no cover - a rosbags dependency
-    pass
+# What rosbags (0.11: highlevel/anyreader.py, rosbag1/reader.py, rosbag2/reader.py and
+# storage_sqlite3.py) and the libraries it reads with raise on damaged input. Only rosbags' code
+# runs where these are caught (opening the log, advancing its message iterator), so none of them
+# can be a bug of ours.
+_CONTAINER_ERRORS = (
+    AnyReaderError, Bag1ReaderError, Bag2ReaderError,  # what rosbags itself found wrong
+    TypesysError,  # a message definition in the log that does not parse
+    apsw.Error,  # a damaged sqlite3 database (rosbags reads .db3 with apsw)
+    ZstdError,  # a damaged zstd-compressed rosbag2 file or message
+    RuntimeError,  # a damaged lz4 chunk of a ROS 1 bag: lz4.frame raises a bare RuntimeError
+    ValueError,  # a cut-off bz2 chunk of a ROS 1 bag (bz2 raises a bare ValueError); bad UTF-8
+    OSError,  # the file cannot be read; a damaged bz2 chunk ("Invalid data stream")
+    struct.error,  # a record cut off mid-field
+    KeyError,  # a ROS 1 message record naming a connection id the bag does not have
+    AssertionError,  # rosbag1's reader asserts that an index entry's time matches its record's
+)
 
 
 class RosbagsSource(LogSource):
@@ -42,6 +53,8 @@ class RosbagsSource(LogSource):
         self._reader: AnyReader | None = None
 
     def open(self) -> None:
+        if self.kind == "rosbag1":
+            check_format(self.path, "rosbag1")  # an MCAP file named .bag says so
         try:
             reader = AnyReader([self.path], default_typestore=typestore(2))
             reader.open()
@@ -83,7 +96,9 @@ class RosbagsSource(LogSource):
                 raw: bytes) -> RawMessage | None:
         try:
             msg = reader.deserialize(raw, connection.msgtype)
-        except Exception as exc:  # any failure of one message's bytes: skip that message only
+        # One message's bytes: that costs the message only. rosbags (>= 0.11.6) turns every
+        # failure to decode bytes into a SerdeError, re-raised by AnyReader as AnyReaderError.
+        except AnyReaderError as exc:
             self.skip_message(connection.topic, log_time, exc)
             return None
         return RawMessage(connection.topic, connection.msgtype, log_time, msg)

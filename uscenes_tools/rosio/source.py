@@ -17,6 +17,41 @@ from typing import Any, Self
 
 from ..errors import LogReadError, format_stamp
 
+# What a container's first bytes are (its "magic"), to tell what a file is whatever its name.
+MAGICS: dict[str, bytes] = {
+    "mcap": b"\x89MCAP0\r\n",
+    "rosbag1": b"#ROSBAG V2.0\n",
+    "sqlite3": b"SQLite format 3\x00",
+}
+_FORMAT_NAMES = {"mcap": "an MCAP file", "rosbag1": "a ROS 1 bag",
+                 "sqlite3": "an SQLite database (rosbag2 .db3 storage)"}
+_SUFFIXES = {"mcap": ".mcap", "rosbag1": ".bag"}
+
+
+def detect_format(path: Path) -> str | None:
+    """The container that the first bytes of file ``path`` announce (a key of ``MAGICS``), or None."""
+    try:
+        with Path(path).open("rb") as stream:
+            head = stream.read(max(map(len, MAGICS.values())))
+    except OSError:
+        return None  # the reader itself reports an unreadable file
+    return next((fmt for fmt, magic in MAGICS.items() if head.startswith(magic)), None)
+
+
+def check_format(path: Path, expected: str) -> None:
+    """A ``LogReadError`` when file ``path`` is another known container than ``expected``.
+
+    Without it an MCAP file named ``.bag`` is parsed as a ROS 1 bag and fails with whatever the
+    bag reader trips over first (a UnicodeDecodeError).
+    """
+    found = detect_format(path)
+    if found is None or found == expected:
+        return
+    fix = (f": rename it to {Path(path).stem}{_SUFFIXES[found]}" if found in _SUFFIXES
+           else "; give the rosbag2 directory (with its metadata.yaml) instead")
+    raise LogReadError(f"{path}: this is {_FORMAT_NAMES[found]} (its first bytes are "
+                       f"{MAGICS[found]!r}), not {_FORMAT_NAMES[expected]}{fix}")
+
 
 @dataclass(frozen=True, slots=True)
 class TopicInfo:
