@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import numpy as np
-import pytest
 from wlsonar import range_image_to_xyz
 
 from uscenes_tools.config import load_pipeline
