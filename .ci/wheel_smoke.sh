@@ -20,7 +20,7 @@ git -C "$repo" ls-files -z --cached --others --exclude-standard \
   | (cd "$repo" && xargs -0 tar -cf - --ignore-failed-read 2>/dev/null) | tar -xf - -C "$work/src"
 "$python" -m pip wheel -q --no-deps "$work/src" -w "$work/dist"
 wheel="$(ls "$work"/dist/uscenes_tools-*.whl)"
-contents="$(unzip -Z1 "$wheel")"
+contents="$("$python" -c 'import sys, zipfile; print(*zipfile.ZipFile(sys.argv[1]).namelist(), sep="\n")' "$wheel")"
 for file in uscenes_tools/pipelines/uscenes.toml uscenes_tools/pipelines/wlsonar_native.toml \
             uscenes_tools/schemas/targets.schema.json uscenes_tools/schemas/frames.schema.json \
             uscenes_tools/schemas/pipeline.schema.json aquabev/configs/paper.toml; do
