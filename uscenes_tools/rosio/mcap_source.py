@@ -113,7 +113,10 @@ class McapSource(LogSource):
         infos: dict[str, TopicInfo] = {}
         for index, reader in enumerate(self._readers):
             summary = self._summary(reader, index)
-            counts = _channel_counts(summary, reader)
+            try:  # without a statistics record the messages are counted: mcap reads them all
+                counts = _channel_counts(summary, reader)
+            except _CONTAINER_ERRORS as exc:
+                raise self._damaged(index, exc, None) from None
             for channel in summary.channels.values():
                 msgtype = normalize_msgtype(_schema_name(summary.schemas.get(channel.schema_id)))
                 previous = infos.get(channel.topic)
