@@ -327,3 +327,33 @@ def test_scan_written_as_organized_needs_matching_shape(tmp_path: Path) -> None:
     with pytest.raises(LogWriteError, match=r"organized_shape \(2, 3\) needs 6 points"), \
             LogWriter(tmp_path / "x.mcap", "mcap") as writer:
         writer.write_scan("/s", scan, T0, organized_shape=(2, 3))
+
+
+def test_channel_with_a_broken_schema_costs_its_messages_only(tmp_path: Path) -> None:
+    """The MCAP's odometry schema replaced by text that is no message definition (rosbags reads
+    it as fields of undefined types: a KeyError when the decoder is built, once a bare one)."""
+    from mcap.writer import Writer as McapWriter
+
+    good = write_rig_log(tmp_path / "good.mcap", "mcap", make_rig_log(3))
+    path = tmp_path / "bad_schema.mcap"
+    schemas: dict[int, int] = {}
+    channels: dict[int, int] = {}
+    with good.open("rb") as source, path.open("wb") as target:
+        writer = McapWriter(target)
+        writer.start(profile="ros2", library="test")
+        for schema, channel, message in SeekingReader(source).iter_messages():
+            if schema.id not in schemas:
+                data = b"this is { not a msg" if "Odometry" in schema.name else schema.data
+                schemas[schema.id] = writer.register_schema(schema.name, schema.encoding, data)
+            if channel.id not in channels:
+                channels[channel.id] = writer.register_channel(
+                    channel.topic, channel.message_encoding, schemas[schema.id], channel.metadata)
+            writer.add_message(channels[channel.id], message.log_time, message.data,
+                               message.publish_time)
+        writer.finish()
+    streams = read_streams(path, CFG)
+    assert len(streams.images) == 3 and len(streams.scans) == 3 and streams.poses == []
+    skipped = [p for p in streams.problems if p.startswith(f"skipped a message on {CFG.topics.pose}")]
+    assert len(skipped) == 3
+    assert skipped[0].endswith("that does not decode (SchemaError: schema 'nav_msgs/msg/Odometry' "
+                               "does not define type 'nav_msgs/msg/this')")
