@@ -21,10 +21,11 @@ from typing import Any, Self
 
 import jsonschema
 
+from ._package_data import data_dir, load_schema
 from .errors import ConfigError
 from .records import tf2_frame_id
 
-PIPELINES_DIR = Path(__file__).resolve().parent.parent / "pipelines"
+PIPELINES_PACKAGE = "uscenes_tools.pipelines"  # pipelines/ of the repository, as package data
 
 
 def _parse_section(cls: type, data: Any, where: str) -> Any:
@@ -272,9 +273,10 @@ def resolve_pipeline_path(name_or_path: str | Path) -> Path:
         if not p.is_file():
             raise ConfigError(f"pipeline definition {p} does not exist")
         return p
-    bundled = PIPELINES_DIR / f"{name_or_path}.toml"
+    bundled_dir = data_dir(PIPELINES_PACKAGE)
+    bundled = bundled_dir / f"{name_or_path}.toml"
     if not bundled.is_file():
-        known = sorted(q.stem for q in PIPELINES_DIR.glob("*.toml"))
+        known = sorted(q.stem for q in bundled_dir.glob("*.toml"))
         raise ConfigError(f"unknown pipeline {name_or_path!r}; bundled: {', '.join(known)}")
     return bundled
 
@@ -374,8 +376,6 @@ def _strict_integer(_checker: Any, value: Any) -> bool:
 
 @cache
 def _validator() -> Any:
-    from .store import load_schema  # lazily: store imports this module
-
     cls = jsonschema.validators.extend(
         jsonschema.Draft202012Validator,
         type_checker=jsonschema.Draft202012Validator.TYPE_CHECKER.redefine("integer", _strict_integer))

@@ -16,9 +16,8 @@ aligner (per-frame drop details, extrinsics) found into one ``Diagnosis`` per su
 
 from __future__ import annotations
 
-import difflib
 from collections import Counter
-from collections.abc import Iterable, Sequence
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass
 from typing import TYPE_CHECKING, Any
 
@@ -26,15 +25,15 @@ import numpy as np
 
 from .config import PipelineConfig
 from .errors import format_stamp
+from .names import listed, nearest_names, set_key, topic_suggestions
 
-if TYPE_CHECKING:  # the name helpers below serve the reader too: no heavy imports at run time
+if TYPE_CHECKING:  # annotations only: the reader and the aligner do not depend on this module
     from .align import SceneAlignment
     from .rosio.reader import LogStreams
     from .store import FrameRow
 
 DIAGNOSE_FRACTION = 0.5  # a reason dropping at least this share of a scene's frames is diagnosed
 MS = 1_000_000
-_LISTED = 8  # names listed in a line before "..."
 CAMERA_INFO_TYPE = "sensor_msgs/msg/CameraInfo"
 POSE_TYPES = ("nav_msgs/msg/Odometry", "geometry_msgs/msg/PoseStamped")
 POINTCLOUD2_TYPE = "sensor_msgs/msg/PointCloud2"
@@ -63,35 +62,6 @@ class Diagnosis:
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> Diagnosis:
         return cls(**data)
-
-
-def nearest_names(name: str, candidates: Iterable[str], n: int = 3) -> list[str]:
-    """The ``n`` names of ``candidates`` most like ``name`` (tf2 frame ids compare unslashed)."""
-    pool = sorted(set(candidates))
-    close = difflib.get_close_matches(name, pool, n=n, cutoff=0.55)
-    # "sonar" vs "sonar_link": a prefix or part match is as telling as a close spelling
-    parts = [c for c in pool if c not in close and (name in c or c in name) and c]
-    return (close + parts)[:n]
-
-
-def listed(names: Sequence[str], what: str) -> str:
-    """``frames in the log: a, b, c, ...`` (at most ``_LISTED`` names)."""
-    shown = ", ".join(names[:_LISTED]) + (", ..." if len(names) > _LISTED else "")
-    return f"{what}: {shown or 'none'}"
-
-
-def set_key(key: str, suggestions: Sequence[str]) -> str:
-    """``set frames.sonar (nearest in the log: sonar_link)``."""
-    if not suggestions:
-        return f"set {key}"
-    return f"set {key} (nearest in the log: {', '.join(suggestions)})"
-
-
-def topic_suggestions(topic: str, msgtype: str, topic_types: dict[str, str]) -> list[str]:
-    """Topics of the expected type (the likely fix), else the names closest to ``topic``."""
-    typed = [t for t, m in sorted(topic_types.items()) if m == msgtype and t != topic]
-    close = [t for t in nearest_names(topic, topic_types) if t != topic]
-    return [f"{t} ({topic_types[t]})" for t in (typed or close)[:3]]
 
 
 # ---------------------------------------------------------------------------------------------

@@ -52,6 +52,7 @@ import pyarrow.parquet as pq
 import zarr
 from zarr.codecs import Crc32cCodec, ZstdCodec
 
+from ._package_data import load_schema
 from .config import GridConfig, PipelineConfig, PolarConfig, StoreConfig, definition_from_dict
 from .errors import FormatError
 from .targets_format import CODES
@@ -63,7 +64,6 @@ FORMAT_VERSION = 1
 ZARR_NAME = "targets.zarr"
 INDEX_NAME = "frames.parquet"
 SUCCESS_NAME = "_SUCCESS"
-SCHEMAS_DIR = Path(__file__).resolve().parent.parent / "schemas"
 
 # 1-D per-frame arrays and the image bytes are tiny per frame: bigger chunks keep the number
 # of chunk files and index entries small.
@@ -84,16 +84,6 @@ _WRITE_EVERY_CHUNK = {"write_empty_chunks": True}
 
 # ---------------------------------------------------------------------------------------------
 # Schemas
-
-
-@cache
-def load_schema(name: str) -> dict[str, Any]:
-    """A JSON file of ``schemas/`` (``targets``, ``frames`` or ``pipeline``), parsed."""
-    path = SCHEMAS_DIR / f"{name}.schema.json"
-    try:
-        return json.loads(path.read_text())
-    except (OSError, json.JSONDecodeError) as exc:
-        raise FormatError(f"schema {path} cannot be read: {exc}") from exc
 
 
 def attrs_problems(attrs: dict[str, Any]) -> list[str]:

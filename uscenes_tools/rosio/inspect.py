@@ -26,7 +26,7 @@ import click
 import numpy as np
 
 from ..config import PipelineConfig, load_pipeline
-from ..diagnose import listed, nearest_names, set_key, topic_suggestions
+from ..names import listed, nearest_names, set_key, topic_suggestions
 from ..records import tf2_frame_id
 from .reader import POSE_TYPES, TFMESSAGE, open_log
 from .source import RawMessage
