@@ -29,7 +29,6 @@ import contextlib
 import ctypes
 import dataclasses
 import errno
-import hashlib
 import json
 import logging
 import multiprocessing
@@ -55,6 +54,7 @@ from .clocks import MS
 from .config import PipelineConfig, StoreConfig, load_pipeline
 from .diagnose import Diagnosis, diagnose_scene
 from .errors import ConfigError, LogReadError, OutputError, StageError, UScenesError, format_stamp
+from .files import atomic_output, files_of, scene_name, sha256_of, write_json_atomic
 from .locks import LOCK_NAME, exclusive_lock
 from .masks import camera_visible_mask, sector_mask
 from .raycast import raycast_bev_indexed
@@ -79,7 +79,6 @@ log = logging.getLogger(__name__)
 
 PARTS_DIR = ".parts"
 LOG_SUFFIXES = (".mcap", ".bag", ".sonar")
-_HASH_BLOCK = 8 * 1024 * 1024
 
 
 # ---------------------------------------------------------------------------------------------
@@ -112,7 +111,7 @@ def discover_scenes(raw_root: Path, session: int) -> list[SceneInput]:
     if not logs:
         skipped = "".join(f"; skipped {s}" for s in skipped_inputs(raw_root, session))
         raise ConfigError(f"no logs (*.mcap, *.bag, *.sonar, rosbag2 directories) in {directory}{skipped}")
-    return [SceneInput(_scene_name(p), p, i) for i, p in enumerate(logs)]
+    return [SceneInput(scene_name(p), p, i) for i, p in enumerate(logs)]
 
 
 def skipped_inputs(raw_root: Path, session: int) -> tuple[str, ...]:
@@ -161,30 +160,10 @@ def _skip_reason(path: Path) -> str | None:
     return "not a log (expected *.mcap, *.bag, *.sonar or a rosbag2 directory)"
 
 
-def _scene_name(path: Path) -> str:
-    return path.name if path.is_dir() else path.stem
-
-
-def _files_of(path: Path) -> list[Path]:
-    return sorted(p for p in path.rglob("*") if p.is_file()) if path.is_dir() else [path]
-
-
 def input_fingerprint(path: Path) -> dict[str, int]:
     """Total size and newest mtime of a log (cheap; the resume key)."""
-    stats = [p.stat() for p in _files_of(path)]
+    stats = [p.stat() for p in files_of(path)]
     return {"size": sum(s.st_size for s in stats), "mtime_ns": max(s.st_mtime_ns for s in stats)}
-
-
-def sha256_of(path: Path) -> str:
-    """sha256 over the log's bytes (a directory: relative names and bytes, in name order)."""
-    digest = hashlib.sha256()
-    for file in _files_of(path):
-        if path.is_dir():
-            digest.update(str(file.relative_to(path)).encode() + b"\0")
-        with file.open("rb") as fh:
-            while block := fh.read(_HASH_BLOCK):
-                digest.update(block)
-    return digest.hexdigest()
 
 
 # ---------------------------------------------------------------------------------------------
@@ -377,22 +356,14 @@ def write_part(parts_dir: Path, scene: SceneInput, cfg: PipelineConfig, targets:
                sha256: str) -> dict[str, Any]:
     """Save a finished scene: arrays, then the JSON that marks the part complete."""
     npz, meta_path = _part_paths(parts_dir, scene.name)
-    tmp = npz.with_name(f".{npz.name}.tmp-{os.getpid()}")
-    with tmp.open("wb") as fh:
+    with atomic_output(npz) as tmp, tmp.open("wb") as fh:
         np.savez(fh, **{name: getattr(targets, name) for name in SceneTargets.ARRAYS})
-    os.replace(tmp, npz)
     meta = {"key": part_key(scene, cfg), "scene": scene.name, "sha256": sha256,
             "num_written": targets.num_written, "rgb_bytes": int(targets.rgb_offsets[-1]),
             "rows": [r.to_dict() for r in targets.rows], "clocks": targets.clocks,
             "problems": targets.problems, "diagnoses": [d.to_dict() for d in targets.diagnoses]}
-    _write_json_atomic(meta_path, meta)
+    write_json_atomic(meta_path, meta)
     return meta
-
-
-def _write_json_atomic(path: Path, data: dict[str, Any]) -> None:
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    tmp.write_text(json.dumps(data, indent=1, sort_keys=True))
-    os.replace(tmp, path)
 
 
 @dataclass(frozen=True)
@@ -741,7 +712,7 @@ class _Merger:
         os.replace(self.index_tmp, self.out_dir / INDEX_NAME)
         # The manifest lets the next run verify the store instead of trusting _SUCCESS.
         manifest = make_manifest(self.out_dir, attrs)
-        _write_json_atomic(self.out_dir / SUCCESS_NAME, {"key": build_key, "num_frames": summary.frames_written,
+        write_json_atomic(self.out_dir / SUCCESS_NAME, {"key": build_key, "num_frames": summary.frames_written,
                                                          "summary": summary.to_dict(), "manifest": manifest})
         return summary
 

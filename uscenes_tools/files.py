@@ -15,7 +15,9 @@ from pathlib import Path
 from typing import Any
 
 HASH_BLOCK = 8 * 1024 * 1024  # bytes read at a time when hashing a log
-PARTIAL_MARK = ".partial-"  # in the name of a temporary file that an atomic write leaves on a kill
+# In the name of the temporary file of an atomic write (".name.tmp-PID"): what a kill leaves
+# behind, and what the build's clean-up removes (under the session's lock).
+PARTIAL_MARK = ".tmp-"
 
 
 @contextmanager

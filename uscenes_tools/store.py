@@ -55,6 +55,7 @@ from zarr.codecs import Crc32cCodec, ZstdCodec
 from ._package_data import load_schema
 from .config import GridConfig, PipelineConfig, PolarConfig, StoreConfig, definition_from_dict
 from .errors import FormatError
+from .files import sha256_of
 from .targets_format import CODES
 
 log = logging.getLogger(__name__)
@@ -435,11 +436,6 @@ def attrs_digest(attrs: dict[str, Any]) -> str:
     return hashlib.sha256(json.dumps(attrs, sort_keys=True, separators=(",", ":")).encode()).hexdigest()
 
 
-def _file_sha256(path: Path) -> str:
-    with path.open("rb") as fh:
-        return hashlib.file_digest(fh, "sha256").hexdigest()
-
-
 def _store_files(session_dir: Path) -> list[Path]:
     zarr_files = sorted(p for p in (session_dir / ZARR_NAME).rglob("*") if p.is_file())
     return [*zarr_files, session_dir / INDEX_NAME]
@@ -453,7 +449,7 @@ def make_manifest(session_dir: Path, attrs: dict[str, Any]) -> dict[str, Any]:
     for path in _store_files(session_dir):
         stat = path.stat()
         files[path.relative_to(session_dir).as_posix()] = {
-            "size": stat.st_size, "mtime_ns": stat.st_mtime_ns, "sha256": _file_sha256(path)}
+            "size": stat.st_size, "mtime_ns": stat.st_mtime_ns, "sha256": sha256_of(path)}
     return {"version": 1, "files": files, "attrs_digest": attrs_digest(attrs)}
 
 
@@ -478,7 +474,7 @@ def manifest_problems(session_dir: Path, manifest: Any, *, content: str = "chang
             continue
         if stat.st_size != expected.get("size"):
             problems.append(f"{rel} is {stat.st_size} bytes, the build wrote {expected.get('size')}")
-        elif _hash_it(content, stat.st_mtime_ns, expected) and _file_sha256(path) != expected.get("sha256"):
+        elif _hash_it(content, stat.st_mtime_ns, expected) and sha256_of(path) != expected.get("sha256"):
             problems.append(f"{rel} changed since the build (sha256 differs)")
     if not problems and content != "none":
         problems += _attrs_problem(session_dir, manifest)
