@@ -35,6 +35,7 @@ from torch.utils.data import DataLoader
 from tqdm import tqdm
 
 from uscenes_tools.errors import ConfigError
+from uscenes_tools.targets_format import OCCUPIED
 
 from .checkpoint import read_checkpoint, save_checkpoint
 from .config import ExperimentConfig
@@ -177,7 +178,7 @@ def prior_counts(dataset: ShardDataset) -> PriorCounts:
     shape = dataset.grid.shape
     occ, obs, vis_occ, vis = (np.zeros(shape, np.int64) for _ in range(4))
     for block in dataset.iter_targets():
-        occupied = block.grid == 2
+        occupied = block.grid == OCCUPIED
         occ += occupied.sum(0)
         obs += block.observed.sum(0)
         vis_occ += (occupied & block.visible).sum(0)

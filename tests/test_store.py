@@ -10,6 +10,7 @@ import numpy as np
 import pyarrow.parquet as pq
 import pytest
 import zarr
+from frame_cameras import level_camera
 
 from uscenes_tools import store
 from uscenes_tools.config import PipelineConfig, StoreConfig
@@ -37,7 +38,8 @@ def _block(start: int, n: int, seed: int) -> tuple[store.TargetsBlock, list[byte
         start=start, grid=grid, observed=grid > 0, visible=rng.random((n, X, Y)) < 0.3,
         rgb_bytes=np.frombuffer(b"".join(images), np.uint8), rgb_offsets=offsets,
         stamp_ns=np.arange(start, start + n, dtype=np.int64) * 100_000_000,
-        T_world_ref=T, scene_index=np.zeros(n, np.int32), frame_index=np.arange(start, start + n, dtype=np.int32))
+        T_world_ref=T, scene_index=np.zeros(n, np.int32), frame_index=np.arange(start, start + n, dtype=np.int32),
+        **level_camera(n, 32, 24))
     return block, images
 
 
@@ -143,8 +145,8 @@ def test_plain_zarr_opens_it(session: tuple[Path, list[bytes]]) -> None:
 def test_version_refused_with_what_to_do(tmp_path: Path) -> None:
     write_session(tmp_path, sizes=[4])
     group = zarr.open_group(tmp_path / store.ZARR_NAME, mode="r+")
-    group.attrs["format_version"] = 2
-    with pytest.raises(FormatError, match=r"format_version 2, this reader reads 1; rebuild"):
+    group.attrs["format_version"] = 1  # a store of the previous version: rebuild it
+    with pytest.raises(FormatError, match=r"format_version 1, this reader reads 2; rebuild"):
         store.TargetsReader(tmp_path)
     group.attrs["format"] = "something-else"
     with pytest.raises(FormatError, match="not a uscenes-tools targets store"):

@@ -74,6 +74,7 @@ from .store import (
     manifest_problems,
     write_index,
 )
+from .targets_format import FREE, NUM_DISTORTION, OCCUPIED, UNKNOWN
 
 log = logging.getLogger(__name__)
 
@@ -182,13 +183,16 @@ class SceneTargets:
     stamp_ns: np.ndarray  # (n,) int64
     T_world_ref: np.ndarray  # (n, 4, 4) float64
     frame_index: np.ndarray  # (n,) int32
+    camera_K: np.ndarray  # (n, 3, 3) float64, at the stored image's pixel size
+    camera_D: np.ndarray  # (n, NUM_DISTORTION) float64
+    T_ref_camera: np.ndarray  # (n, 4, 4) float64
     rows: list[FrameRow] = field(default_factory=list)  # every RGB frame; row = local index
     clocks: list[dict[str, Any]] = field(default_factory=list)
     problems: list[str] = field(default_factory=list)
     diagnoses: list[Diagnosis] = field(default_factory=list)  # why most frames dropped, if so
 
     ARRAYS = ("grid", "observed", "visible", "rgb_bytes", "rgb_offsets", "stamp_ns", "T_world_ref",
-              "frame_index")
+              "frame_index", "camera_K", "camera_D", "T_ref_camera")
 
     @property
     def num_written(self) -> int:
@@ -205,6 +209,7 @@ class _FrameMaker:
         self.session, self.scene, self.scene_index = session, scene, scene_index
         self.sector = sector_mask(cfg.grid, cfg.polar)
         self.sector_cells = max(int(self.sector.sum()), 1)
+        self.camera_info = camera_info
         self.visible = self._visible(camera_info)
         self.scene_flags = tuple(f"clock_corrected:{c.topic}" for c in alignment.clocks if c.corrected)
 
@@ -213,6 +218,18 @@ class _FrameMaker:
         if camera_info is None or ex.T_base_sonar is None or ex.T_base_camera is None:
             return np.zeros_like(self.sector)  # every frame is dropped in this case
         return camera_visible_mask(self.cfg.grid, self.cfg.polar, camera_info, ex.T_ref_camera())
+
+    def camera(self, frame: AlignedFrame) -> tuple[np.ndarray, np.ndarray, np.ndarray, str]:
+        """(K, D, T_ref_camera, distortion model) of a written frame: the camera_info's
+        intrinsics rescaled to the frame's stored image size (the pinhole the visible mask used)."""
+        info = self.camera_info
+        assert info is not None  # a frame without camera_info is dropped before it gets here
+        scale = np.diag([frame.width / info.width, frame.height / info.height, 1.0])
+        D = np.zeros(NUM_DISTORTION)
+        coefficients = np.asarray(info.D, dtype=np.float64)[:NUM_DISTORTION]
+        D[:coefficients.size] = coefficients
+        model = info.distortion_model if np.any(coefficients) else ""
+        return scale @ np.asarray(info.K, dtype=np.float64), D, self.alignment.extrinsics.T_ref_camera(), model
 
     def row(self, frame: AlignedFrame, **changes: Any) -> FrameRow:
         """The index row of ``frame`` from what alignment found (``changes`` override)."""
@@ -245,8 +262,8 @@ class _FrameMaker:
 
     def _fractions(self, grid: np.ndarray) -> dict[str, float]:
         in_sector = grid[self.sector]
-        occupied = np.count_nonzero(in_sector == 2) / self.sector_cells
-        free = np.count_nonzero(in_sector == 1) / self.sector_cells
+        occupied = np.count_nonzero(in_sector == OCCUPIED) / self.sector_cells
+        free = np.count_nonzero(in_sector == FREE) / self.sector_cells
         return {"frac_occupied": occupied, "frac_free": free, "frac_unknown": 1.0 - occupied - free}
 
     def _flags(self, frame: AlignedFrame, points: int) -> tuple[str, ...]:
@@ -272,7 +289,12 @@ def targets_from_streams(streams: LogStreams, cfg: PipelineConfig, session: int,
             collected.add_row(maker.row(frame))
             continue
         grid, row = maker.targets(frame)
-        collected.add(frame, grid, maker.visible, row)
+        if grid is None:
+            collected.add_row(row)
+            continue
+        K, D, T_ref_camera, model = maker.camera(frame)
+        collected.add(frame, grid, maker.visible, (K, D, T_ref_camera),
+                      dataclasses.replace(row, camera_distortion_model=model))
     targets = collected.finish([c.to_dict() for c in alignment.clocks],
                                [*streams.problems, *alignment.problems])
     diagnoses = diagnose_scene(scene, streams, alignment, targets.rows, cfg)
@@ -288,6 +310,9 @@ class _Collector:
         self.stamps = np.zeros(capacity, np.int64)
         self.T = np.zeros((capacity, 4, 4))
         self.frame_index = np.zeros(capacity, np.int32)
+        self.K = np.zeros((capacity, 3, 3))
+        self.D = np.zeros((capacity, NUM_DISTORTION))
+        self.T_ref_camera = np.zeros((capacity, 4, 4))
         self.images: list[bytes] = []
         self.rows: list[FrameRow] = []
         self.n = 0
@@ -295,12 +320,11 @@ class _Collector:
     def add_row(self, row: FrameRow) -> None:
         self.rows.append(row)
 
-    def add(self, frame: AlignedFrame, grid: np.ndarray | None, visible: np.ndarray, row: FrameRow) -> None:
-        if grid is None:
-            self.rows.append(row)
-            return
+    def add(self, frame: AlignedFrame, grid: np.ndarray, visible: np.ndarray,
+            camera: tuple[np.ndarray, np.ndarray, np.ndarray], row: FrameRow) -> None:
         k = self.n
         self.grid[k], self.visible[k] = grid, visible
+        self.K[k], self.D[k], self.T_ref_camera[k] = camera
         self.stamps[k], self.T[k], self.frame_index[k] = frame.stamp_ns, frame.T_world_ref, frame.frame_index
         self.images.append(frame.image.data)
         self.rows.append(_with_row(row, k))
@@ -310,10 +334,10 @@ class _Collector:
         n = self.n
         offsets = np.cumsum([0, *map(len, self.images)], dtype=np.int64)
         return SceneTargets(
-            grid=self.grid[:n], observed=self.grid[:n] != 0, visible=self.visible[:n],
+            grid=self.grid[:n], observed=self.grid[:n] != UNKNOWN, visible=self.visible[:n],
             rgb_bytes=np.frombuffer(b"".join(self.images), np.uint8), rgb_offsets=offsets,
             stamp_ns=self.stamps[:n], T_world_ref=self.T[:n], frame_index=self.frame_index[:n],
-            rows=self.rows, clocks=clocks, problems=problems)
+            camera_K=self.K[:n], camera_D=self.D[:n], T_ref_camera=self.T_ref_camera[:n], rows=self.rows, clocks=clocks, problems=problems)
 
 
 def _with_row(row: FrameRow, k: int) -> FrameRow:

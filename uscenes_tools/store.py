@@ -56,12 +56,19 @@ from ._package_data import load_schema
 from .config import GridConfig, PipelineConfig, PolarConfig, StoreConfig, definition_from_dict
 from .errors import FormatError
 from .files import sha256_of
-from .targets_format import CODES
+from .masks import cell_centres
+from .records import CameraInfo
+from .targets_format import (
+    ARRAY_NAMES,
+    ARRAYS,
+    CODES,
+    FORMAT_NAME,
+    FORMAT_VERSION,
+    FRAME_COORDINATES,
+)
 
 log = logging.getLogger(__name__)
 
-FORMAT_NAME = "uscenes-targets"
-FORMAT_VERSION = 1
 ZARR_NAME = "targets.zarr"
 INDEX_NAME = "frames.parquet"
 SUCCESS_NAME = "_SUCCESS"
@@ -71,12 +78,16 @@ SUCCESS_NAME = "_SUCCESS"
 _SMALL_SHARDS_PER_BIG = 16
 _RGB_CHUNK_BYTES = 128 * 1024
 _RGB_CHUNKS_PER_SHARD = 128
-_GRID_ARRAYS = ("grid", "observed", "visible")
+# The format's arrays by role (targets_format.ARRAYS is the one list of them).
+_GRID_ARRAYS = tuple(a.name for a in ARRAYS if a.layout == "grid")
+_STATIC_ARRAYS = tuple(a.name for a in ARRAYS if a.layout == "static")
 # zarr's default codec pipeline encodes and decodes one chunk per task (batch_size 1) on a
 # thread pool; our shards hold 64 one-frame chunks, so batching a whole shard into one call and
 # staying on the calling thread is ~2-3x faster for both writes and reads (bench_build.py --read).
 _ZARR_IO = {"codec_pipeline.batch_size": 256, "threading.max_workers": 1}
-_SMALL_ARRAYS = ("stamp_ns", "T_world_ref", "scene_index", "frame_index")
+_SMALL_ARRAYS = tuple(a.name for a in ARRAYS if a.layout == "frame" and a.name != "rgb_offsets")
+# The per-frame arrays a block holds, stacked along axis 0 (``rgb_offsets`` is rebased instead).
+_BLOCK_ARRAYS = (*_GRID_ARRAYS, "rgb_bytes", *_SMALL_ARRAYS)
 # zarr skips (and reads back as the fill value) a shard whose values all equal the fill value,
 # so a deleted shard file would be indistinguishable from an all-zero one. Writing every shard
 # makes "every shard the shape implies exists" a check readers can make (``missing_shards``).
@@ -156,6 +167,7 @@ class FrameRow:
     rgb_encoding: str = ""
     rgb_width: int = 0
     rgb_height: int = 0
+    camera_distortion_model: str = ""  # of the frame's camera_D (written frames)
     sonar_stamp_ns: int | None = None
     sonar_residual_ns: int | None = None  # t_sonar - t_rgb of the paired scan
     pose_gap_ns: int | None = None  # span of the two pose samples interpolated between
@@ -193,6 +205,23 @@ def write_index(path: Path, rows: Sequence[FrameRow]) -> None:
     pq.write_table(rows_to_table(rows), path, compression="zstd")
 
 
+@dataclass(frozen=True, kw_only=True)
+class FrameCamera:
+    """A written frame's camera: what projects a BEV cell into its stored image."""
+
+    K: np.ndarray  # (3, 3) float64, pixels of the stored image
+    D: np.ndarray  # (NUM_DISTORTION,) float64, zero-padded coefficients of distortion_model
+    distortion_model: str  # "plumb_bob", "rational_polynomial", "equidistant", or "" (none)
+    width: int
+    height: int
+    T_ref_camera: np.ndarray  # (4, 4) float64 camera optical frame -> BEV reference frame
+
+    def camera_info(self) -> CameraInfo:
+        """As a ``CameraInfo`` record (the visible mask's input)."""
+        return CameraInfo(stamp_ns=0, frame_id="camera", width=self.width, height=self.height,
+                          K=self.K, D=self.D, distortion_model=self.distortion_model)
+
+
 @dataclass(frozen=True)
 class TargetsBlock:
     """Frames ``[start, start + len)`` of a session, arrays stacked along axis 0.
@@ -212,6 +241,9 @@ class TargetsBlock:
     T_world_ref: np.ndarray  # (B, 4, 4) float64
     scene_index: np.ndarray  # (B,) int32
     frame_index: np.ndarray  # (B,) int32
+    camera_K: np.ndarray  # (B, 3, 3) float64, at the stored image's pixel size
+    camera_D: np.ndarray  # (B, NUM_DISTORTION) float64, zero-padded
+    T_ref_camera: np.ndarray  # (B, 4, 4) float64 camera optical frame -> reference frame
     rgb_encoding: tuple[str, ...] = field(default=())
     rgb_width: np.ndarray | None = None  # (B,) int32
     rgb_height: np.ndarray | None = None  # (B,) int32
@@ -229,9 +261,7 @@ def concat_blocks(blocks: Sequence[TargetsBlock]) -> TargetsBlock:
     sizes = [int(b.rgb_offsets[-1]) for b in blocks]
     bases = np.cumsum([0, *sizes[:-1]])
     offsets = np.concatenate([[0], *[b.rgb_offsets[1:] + base for b, base in zip(blocks, bases, strict=True)]])
-    cat = {name: np.concatenate([getattr(b, name) for b in blocks])
-           for name in ("grid", "observed", "visible", "rgb_bytes", "stamp_ns", "T_world_ref",
-                        "scene_index", "frame_index")}
+    cat = {name: np.concatenate([getattr(b, name) for b in blocks]) for name in _BLOCK_ARRAYS}
     return TargetsBlock(start=blocks[0].start, rgb_offsets=offsets.astype(np.int64), **cat)
 
 
@@ -309,6 +339,19 @@ class _ShardAlignedAppender:
         self._pending, self._pending_len = [], 0
 
 
+def _chunking(layout: str, shape: tuple[int, ...], frames_per_shard: int
+              ) -> tuple[tuple[int, ...], tuple[int, ...]]:
+    """(chunks, shards) of a growing array: ``grid`` one frame a chunk and ``frames_per_shard`` a
+    shard; ``frame`` (small per-frame values) ``frames_per_shard`` a chunk, 16 chunks a shard;
+    ``bytes`` 128 KiB chunks, 128 a shard."""
+    rest = shape[1:]
+    if layout == "grid":
+        return (1, *rest), (frames_per_shard, *rest)
+    if layout == "frame":
+        return (frames_per_shard, *rest), (frames_per_shard * _SMALL_SHARDS_PER_BIG, *rest)
+    return (_RGB_CHUNK_BYTES,), (_RGB_CHUNK_BYTES * _RGB_CHUNKS_PER_SHARD,)
+
+
 class TargetsWriter:
     """Streams frames into a new ``targets.zarr`` at ``path``, in row order.
 
@@ -332,32 +375,31 @@ class TargetsWriter:
 
     def _create_arrays(self, grid: GridConfig, sector: np.ndarray, cfg: StoreConfig
                        ) -> dict[str, _ShardAlignedAppender]:
-        X, Y = grid.shape
-        fps = cfg.frames_per_shard
-        small = fps * _SMALL_SHARDS_PER_BIG
+        """Every array of ``targets_format.ARRAYS``, with its Zarr v3 ``dimension_names``; the
+        static ones (sector mask, cell-centre coordinates) are written at once."""
         codecs = (ZstdCodec(level=cfg.compression_level), Crc32cCodec())
-        specs: dict[str, tuple[tuple[int, ...], tuple[int, ...], tuple[int, ...], str]] = {
-            "grid": ((0, X, Y), (1, X, Y), (fps, X, Y), "uint8"),
-            "observed": ((0, X, Y), (1, X, Y), (fps, X, Y), "bool"),
-            "visible": ((0, X, Y), (1, X, Y), (fps, X, Y), "bool"),
-            "stamp_ns": ((0,), (fps,), (small,), "int64"),
-            "T_world_ref": ((0, 4, 4), (fps, 4, 4), (small, 4, 4), "float64"),
-            "scene_index": ((0,), (fps,), (small,), "int32"),
-            "frame_index": ((0,), (fps,), (small,), "int32"),
-            "rgb_offsets": ((0,), (fps,), (small,), "int64"),
-            "rgb_bytes": ((0,), (_RGB_CHUNK_BYTES,), (_RGB_CHUNK_BYTES * _RGB_CHUNKS_PER_SHARD,), "uint8"),
-        }
         appenders = {}
-        for name, (shape, chunks, shards, dtype) in specs.items():
-            array = self._root.create_array(name, shape=shape, chunks=chunks, shards=shards,
-                                            dtype=dtype, compressors=codecs, fill_value=0,
+        for spec in ARRAYS:
+            shape = spec.shape(frames=0, grid_shape=grid.shape)
+            if spec.layout == "static":
+                array = self._root.create_array(spec.name, shape=shape, chunks=shape, dtype=spec.dtype,
+                                                compressors=codecs, fill_value=spec.fill_value,
+                                                dimension_names=spec.dims, config=_WRITE_EVERY_CHUNK)
+                array[...] = self._static_values(spec.name, grid, sector)
+                continue
+            chunks, shards = _chunking(spec.layout, shape, cfg.frames_per_shard)
+            attributes = {"coordinates": " ".join(FRAME_COORDINATES)} if spec.layout == "grid" else {}
+            array = self._root.create_array(spec.name, shape=shape, chunks=chunks, shards=shards,
+                                            dtype=spec.dtype, compressors=codecs, fill_value=spec.fill_value,
+                                            dimension_names=spec.dims, attributes=attributes,
                                             config=_WRITE_EVERY_CHUNK)
-            appenders[name] = _ShardAlignedAppender(array, shards[0])
-        sector_array = self._root.create_array("sector", shape=(X, Y), chunks=(X, Y), dtype="bool",
-                                               compressors=codecs, fill_value=False,
-                                               config=_WRITE_EVERY_CHUNK)
-        sector_array[...] = np.asarray(sector, dtype=bool)
+            appenders[spec.name] = _ShardAlignedAppender(array, shards[0])
         return appenders
+
+    @staticmethod
+    def _static_values(name: str, grid: GridConfig, sector: np.ndarray) -> np.ndarray:
+        x, y = cell_centres(grid)
+        return {"sector": np.asarray(sector, dtype=bool), "x": x[:, 0], "y": y[0, :]}[name]
 
     @property
     def num_frames(self) -> int:
@@ -368,7 +410,7 @@ class TargetsWriter:
         """Append the next frames (``block.start`` must equal the frames appended so far)."""
         if block.start != self.num_frames:
             raise FormatError(f"{self.path}: block starts at row {block.start}, expected {self.num_frames}")
-        for name in (*_GRID_ARRAYS, *_SMALL_ARRAYS, "rgb_bytes"):
+        for name in _BLOCK_ARRAYS:
             self._appenders[name].append(np.asarray(getattr(block, name)))
         self._appenders["rgb_offsets"].append(block.rgb_offsets[1:] + self._rgb_written)
         self._rgb_written += int(block.rgb_offsets[-1])
@@ -598,11 +640,10 @@ class TargetsReader:
             raise FormatError(f"{self.path / ZARR_NAME}: not a Zarr v3 group ({exc})") from exc
 
     def _open_arrays(self) -> dict[str, zarr.Array]:
-        names = (*_GRID_ARRAYS, *_SMALL_ARRAYS, "rgb_bytes", "rgb_offsets", "sector")
-        missing = [n for n in names if n not in self._root]
+        missing = [n for n in ARRAY_NAMES if n not in self._root]
         if missing:
             raise FormatError(f"{self.path / ZARR_NAME}: array(s) {', '.join(missing)} missing")
-        return {name: self._root[name] for name in names}
+        return {name: self._root[name] for name in ARRAY_NAMES}
 
     def _check_files(self) -> None:
         """Refuse a store whose files are not what the build wrote: arrays whose length
@@ -611,9 +652,8 @@ class TargetsReader:
         contents are verified by the crc32c of every chunk as it is read)."""
         zarr_path = self.path / ZARR_NAME
         n = int(self.attrs["num_frames"])
-        shapes = {**{name: (n, *self.grid.shape) for name in _GRID_ARRAYS},
-                  **{name: (n,) for name in ("stamp_ns", "scene_index", "frame_index")},
-                  "T_world_ref": (n, 4, 4), "rgb_offsets": (n + 1,), "sector": self.grid.shape}
+        shapes = {spec.name: spec.shape(frames=n, grid_shape=self.grid.shape) for spec in ARRAYS
+                  if spec.name != "rgb_bytes"}
         wrong = [f"{name} {self._arrays[name].shape}, expected {shape}" for name, shape in shapes.items()
                  if self._arrays[name].shape != shape]
         if wrong:
@@ -708,6 +748,9 @@ class TargetsReader:
         self.T_world_ref: np.ndarray = self._read("T_world_ref", 0, n)  # (N, 4, 4) float64
         self.scene_index: np.ndarray = self._read("scene_index", 0, n)  # (N,) int32
         self.frame_index: np.ndarray = self._read("frame_index", 0, n)  # (N,) int32
+        self.camera_K: np.ndarray = self._read("camera_K", 0, n)  # (N, 3, 3) float64
+        self.camera_D: np.ndarray = self._read("camera_D", 0, n)  # (N, NUM_DISTORTION) float64
+        self.T_ref_camera: np.ndarray = self._read("T_ref_camera", 0, n)  # (N, 4, 4) float64
         self.rgb_offsets = self._read("rgb_offsets", 0, n + 1)  # (N + 1,) int64
         self.sector: np.ndarray = self._read("sector", 0, self.grid.shape[0])  # (X, Y) bool
         total = self._arrays["rgb_bytes"].shape[0]
@@ -718,6 +761,8 @@ class TargetsReader:
         self.rgb_encoding: tuple[str, ...] = tuple(self.index.column("rgb_encoding").to_pylist())
         self.rgb_width = self.index.column("rgb_width").to_numpy()
         self.rgb_height = self.index.column("rgb_height").to_numpy()
+        self.camera_distortion_model: tuple[str, ...] = tuple(
+            self.index.column("camera_distortion_model").to_pylist())
 
     def __len__(self) -> int:
         return int(self.stamp_ns.shape[0])
@@ -753,6 +798,15 @@ class TargetsReader:
         lo, hi = int(self.rgb_offsets[i]), int(self.rgb_offsets[i + 1])
         return self._read("rgb_bytes", lo, hi).tobytes(), self.rgb_encoding[i]
 
+    def camera(self, i: int) -> FrameCamera:
+        """The camera geometry of frame ``i``: intrinsics at the stored image's size, distortion,
+        and the camera optical frame in the BEV reference frame."""
+        i = self._check_row(i)
+        return FrameCamera(K=self.camera_K[i], D=self.camera_D[i],
+                           distortion_model=self.camera_distortion_model[i],
+                           width=int(self.rgb_width[i]), height=int(self.rgb_height[i]),
+                           T_ref_camera=self.T_ref_camera[i])
+
     def image(self, i: int) -> np.ndarray:
         """Frame ``i`` decoded to (H, W, 3) uint8 RGB (mono images are repeated to 3 channels)."""
         data, encoding = self.rgb(i)
@@ -778,7 +832,9 @@ class TargetsReader:
             start=start, **arrays, rgb_bytes=rgb_bytes,
             rgb_offsets=self.rgb_offsets[start:stop + 1] - lo, stamp_ns=self.stamp_ns[start:stop],
             T_world_ref=self.T_world_ref[start:stop], scene_index=self.scene_index[start:stop],
-            frame_index=self.frame_index[start:stop], rgb_encoding=self.rgb_encoding[start:stop],
+            frame_index=self.frame_index[start:stop], camera_K=self.camera_K[start:stop],
+            camera_D=self.camera_D[start:stop], T_ref_camera=self.T_ref_camera[start:stop],
+            rgb_encoding=self.rgb_encoding[start:stop],
             rgb_width=self.rgb_width[start:stop], rgb_height=self.rgb_height[start:stop])
 
 

@@ -16,6 +16,10 @@ Checks (each failing check reports up to ``MAX_EXAMPLES`` examples and a count):
 - targets: grid values in {0, 1, 2} (free and occupied disjoint by encoding), observed == free
   or occupied, visible within the sector, sector equal to the polar definition, index cell
   fractions equal to the arrays, poses rigid;
+- cameras: per frame, finite intrinsics (``camera_K`` at the stored image's size) with positive
+  focal lengths and the principal point inside the image, a rigid ``T_ref_camera``, and the
+  visible mask equal to the one its K and T give (undistorted pinhole, as the build makes it);
+  the ``x`` / ``y`` coordinates are the grid's cell centres;
 - images: offsets start at 0, increase, end at the byte count; every image decodes
   (header + 1/8-scale decode) with the size the index gives.
 """
@@ -39,8 +43,8 @@ import zarr
 from .align import DropReason, check_image
 from .config import GridConfig, PolarConfig
 from .errors import FormatError
-from .masks import sector_mask
-from .records import ImageFrame
+from .masks import camera_visible_mask, cell_centres, sector_mask
+from .records import CameraInfo, ImageFrame
 from .store import (
     INDEX_NAME,
     SUCCESS_NAME,
@@ -52,14 +56,13 @@ from .store import (
     missing_shards,
     shard_files,
 )
+from .targets_format import ARRAYS, CODES, FREE, OCCUPIED, UNKNOWN
 
 log = logging.getLogger(__name__)
 
 MAX_EXAMPLES = 10
 FRACTION_TOLERANCE = 1e-5  # float32 storage of the index fractions
-_ARRAY_DTYPES = {"grid": "uint8", "observed": "bool", "visible": "bool", "sector": "bool",
-                 "rgb_bytes": "uint8", "rgb_offsets": "int64", "stamp_ns": "int64",
-                 "T_world_ref": "float64", "scene_index": "int32", "frame_index": "int32"}
+RIGID_TOLERANCE = 1e-6  # |R R^T - I| of a stored rotation (float64 products of unit quaternions)
 
 
 @dataclass
@@ -113,6 +116,7 @@ class _Checker:
         self.attrs: dict[str, Any] = {}
         self.arrays: dict[str, zarr.Array] = {}
         self.index: pa.Table | None = None
+        self._visible_cache: dict[tuple[bytes, bytes, int, int], np.ndarray] = {}
 
     def run(self) -> list[str]:
         ran = ["completeness"]
@@ -136,7 +140,7 @@ class _Checker:
             for message in manifest_problems(self.dir, marker["manifest"], content="all"):
                 self.p.add("manifest", message)
         if arrays_ok:
-            ran += ["targets", "images", "poses"]
+            ran += ["targets", "images", "poses", "cameras"]
             self._frames(index_ok)
         return ran
 
@@ -173,23 +177,24 @@ class _Checker:
         return "grid" in self.attrs and "polar" in self.attrs
 
     def _arrays(self, root: zarr.Group) -> bool:
-        n, (X, Y) = self.num_frames, tuple(self.attrs["grid"]["shape"])
-        shapes = {"grid": (n, X, Y), "observed": (n, X, Y), "visible": (n, X, Y), "sector": (X, Y),
-                  "rgb_offsets": (n + 1,), "stamp_ns": (n,), "T_world_ref": (n, 4, 4),
-                  "scene_index": (n,), "frame_index": (n,)}
+        grid_shape = tuple(self.attrs["grid"]["shape"])
         ok = True
-        for name, dtype in _ARRAY_DTYPES.items():
-            if name not in root:
-                self.p.add("arrays", f"array {name!r} missing")
+        for spec in ARRAYS:
+            if spec.name not in root:
+                self.p.add("arrays", f"array {spec.name!r} missing")
                 ok = False
                 continue
-            array = self.arrays[name] = root[name]
-            if str(array.dtype) != dtype:
-                self.p.add("arrays", f"{name}: dtype {array.dtype}, expected {dtype}")
+            array = self.arrays[spec.name] = root[spec.name]
+            if str(array.dtype) != spec.dtype:
+                self.p.add("arrays", f"{spec.name}: dtype {array.dtype}, expected {spec.dtype}")
                 ok = False
-            if name in shapes and array.shape != shapes[name]:
-                self.p.add("arrays", f"{name}: shape {array.shape}, expected {shapes[name]}")
+            expected = spec.shape(frames=self.num_frames, grid_shape=grid_shape)
+            if spec.name != "rgb_bytes" and array.shape != expected:
+                self.p.add("arrays", f"{spec.name}: shape {array.shape}, expected {expected}")
                 ok = False
+            if tuple(array.metadata.dimension_names or ()) != spec.dims:
+                self.p.add("arrays", f"{spec.name}: dimension_names {array.metadata.dimension_names}, "
+                                     f"expected {spec.dims}")
         return ok
 
     def _shard_files(self) -> None:
@@ -257,9 +262,11 @@ class _Checker:
         written = self._written_index() if index_ok and self.index is not None else None
         offsets = self._offsets()
         sector = self._sector()
+        self._coordinates()
         for start, stop in self._blocks():
             self._block_targets(start, stop, sector, written)
             self._block_metadata(start, stop, written)
+            self._block_cameras(start, stop, written)
             if offsets is not None:
                 self._block_images(start, stop, offsets, written)
 
@@ -298,8 +305,7 @@ class _Checker:
 
     def _sector(self) -> np.ndarray | None:
         sector = self._read("sector", 0, self.arrays["sector"].shape[0])
-        grid = GridConfig(**{k: v for k, v in self.attrs["grid"].items() if k != "shape"})
-        expected = sector_mask(grid, PolarConfig(**self.attrs["polar"]))
+        expected = sector_mask(self._grid_config(), PolarConfig(**self.attrs["polar"]))
         if sector is not None and not np.array_equal(sector, expected):
             self.p.add("targets", f"sector differs from the polar definition in "
                                   f"{np.count_nonzero(sector != expected)} cells")
@@ -310,13 +316,14 @@ class _Checker:
         grid, observed, visible = (self._read(n, start, stop) for n in ("grid", "observed", "visible"))
         if grid is None:
             return
-        bad = ~np.isin(grid, (0, 1, 2))
+        bad = ~np.isin(grid, tuple(CODES.values()))
         for k in np.flatnonzero(bad.any(axis=(1, 2))):
-            self.p.add("targets", f"frame {start + k}: grid values {np.unique(grid[k][bad[k]])} not in 0/1/2")
+            self.p.add("targets", f"frame {start + k}: grid values {np.unique(grid[k][bad[k]])} not in "
+                                  + "/".join(str(c) for c in sorted(CODES.values())))
         if observed is not None:
-            for k in np.flatnonzero((observed != (grid != 0)).any(axis=(1, 2))):
+            for k in np.flatnonzero((observed != (grid != UNKNOWN)).any(axis=(1, 2))):
                 self.p.add("targets", f"frame {start + k}: observed != free | occupied in "
-                                      f"{np.count_nonzero(observed[k] != (grid[k] != 0))} cells")
+                                      f"{np.count_nonzero(observed[k] != (grid[k] != UNKNOWN))} cells")
         if visible is not None and sector is not None:
             for k in np.flatnonzero((visible & ~sector).any(axis=(1, 2))):
                 self.p.add("targets", f"frame {start + k}: visible outside the sector in "
@@ -327,9 +334,9 @@ class _Checker:
     def _fractions(self, start: int, grid: np.ndarray, sector: np.ndarray, written: dict[str, np.ndarray]) -> None:
         cells = max(int(sector.sum()), 1)
         in_sector = grid[:, sector]
-        computed = {"frac_occupied": (in_sector == 2).sum(axis=1) / cells,
-                    "frac_free": (in_sector == 1).sum(axis=1) / cells,
-                    "frac_unknown": (in_sector == 0).sum(axis=1) / cells}
+        computed = {"frac_occupied": (in_sector == OCCUPIED).sum(axis=1) / cells,
+                    "frac_free": (in_sector == FREE).sum(axis=1) / cells,
+                    "frac_unknown": (in_sector == UNKNOWN).sum(axis=1) / cells}
         for name, values in computed.items():
             stored = written[name][start:start + len(grid)]
             present = written["present"][start:start + len(grid)]
@@ -339,10 +346,7 @@ class _Checker:
     def _block_metadata(self, start: int, stop: int, written: dict[str, np.ndarray] | None) -> None:
         T = self._read("T_world_ref", start, stop)
         if T is not None:
-            R = T[:, :3, :3]
-            rigid = (np.abs(R @ R.transpose(0, 2, 1) - np.eye(3)).max(axis=(1, 2)) < 1e-6) & \
-                np.all(np.abs(T[:, 3] - [0, 0, 0, 1]) < 1e-12, axis=1) & np.isfinite(T).all(axis=(1, 2))
-            for k in np.flatnonzero(~rigid):
+            for k in np.flatnonzero(~rigid_transforms(T)):
                 self.p.add("poses", f"frame {start + k}: T_world_ref is not a rigid transform")
         if written is None:
             return
@@ -354,6 +358,47 @@ class _Checker:
             for k in np.flatnonzero(mismatch):
                 self.p.add("index", f"frame {start + k}: {name} {values[k]} in the arrays, "
                                     f"{written[name][start + k]} in the index")
+
+    def _coordinates(self) -> None:
+        x, y = cell_centres(self._grid_config())
+        for name, expected in (("x", x[:, 0]), ("y", y[0, :])):
+            values = self._read(name, 0, expected.shape[0])
+            if values is not None and not np.allclose(values, expected, rtol=0, atol=1e-9):
+                self.p.add("targets", f"coordinate {name} is not the cell centres of the grid")
+
+    def _block_cameras(self, start: int, stop: int, written: dict[str, np.ndarray] | None) -> None:
+        """Stored geometry: finite intrinsics with positive focal lengths and the principal point
+        inside the image, a rigid T_ref_camera, and each frame's visible mask equal to the mask
+        its K and T give (the undistorted pinhole, ``masks.camera_visible_mask``)."""
+        K, D, T = (self._read(n, start, stop) for n in ("camera_K", "camera_D", "T_ref_camera"))
+        visible = self._read("visible", start, stop)
+        if K is None or D is None or T is None or written is None:
+            return
+        width, height = written["rgb_width"][start:stop], written["rgb_height"][start:stop]
+        for k in range(stop - start):
+            problem = intrinsics_problem(K[k], D[k], int(width[k]), int(height[k]))
+            if problem:
+                self.p.add("cameras", f"frame {start + k}: {problem}")
+            elif not rigid_transforms(T[k:k + 1])[0]:
+                self.p.add("cameras", f"frame {start + k}: T_ref_camera is not a rigid transform")
+            elif visible is not None:
+                expected = self._visible_of(K[k], T[k], int(width[k]), int(height[k]))
+                wrong = np.count_nonzero(expected != visible[k])
+                if wrong:
+                    self.p.add("cameras", f"frame {start + k}: visible differs in {wrong} cells from the "
+                                          "mask of its camera_K and T_ref_camera")
+
+    def _visible_of(self, K: np.ndarray, T: np.ndarray, width: int, height: int) -> np.ndarray:
+        key = (K.tobytes(), T.tobytes(), width, height)  # one geometry per scene: compute once
+        if key not in self._visible_cache:
+            info = CameraInfo(stamp_ns=0, frame_id="camera", width=width, height=height, K=K,
+                              D=np.zeros(5))
+            self._visible_cache[key] = camera_visible_mask(self._grid_config(),
+                                                           PolarConfig(**self.attrs["polar"]), info, T)
+        return self._visible_cache[key]
+
+    def _grid_config(self) -> GridConfig:
+        return GridConfig(**{k: v for k, v in self.attrs["grid"].items() if k != "shape"})
 
     def _offsets(self) -> np.ndarray | None:
         offsets = self._read("rgb_offsets", 0, self.num_frames + 1)
@@ -399,3 +444,28 @@ def validate_command(session_dir: Path) -> None:
     for line in report.problems:
         click.echo(f"  {line}", err=True)
     raise click.ClickException(f"{session_dir}: {len(report.problems)} violation(s) listed above")
+
+
+def rigid_transforms(T: np.ndarray) -> np.ndarray:
+    """(N,) bool: which of (N, 4, 4) ``T`` are finite rigid transforms (orthonormal R, det +1)."""
+    R = T[:, :3, :3]
+    finite = np.isfinite(T).all(axis=(1, 2))
+    with np.errstate(invalid="ignore"):
+        orthonormal = np.abs(R @ R.transpose(0, 2, 1) - np.eye(3)).max(axis=(1, 2)) < RIGID_TOLERANCE
+        proper = np.linalg.det(np.where(finite[:, None, None], R, np.eye(3))) > 0
+    return finite & orthonormal & proper & np.all(np.abs(T[:, 3] - [0, 0, 0, 1]) < 1e-12, axis=1)
+
+
+def intrinsics_problem(K: np.ndarray, D: np.ndarray, width: int, height: int) -> str:
+    """What is wrong with a stored camera (``""`` when nothing): finite K and D, fx, fy > 0, the
+    principal point inside the ``width x height`` image."""
+    if not (np.isfinite(K).all() and np.isfinite(D).all()):
+        return "camera_K or camera_D is not finite"
+    fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
+    if not (fx > 0 and fy > 0):
+        return f"focal lengths fx={fx}, fy={fy} must be > 0"
+    if not (0 <= cx <= width and 0 <= cy <= height):
+        return f"principal point ({cx:.1f}, {cy:.1f}) outside the {width} x {height} image"
+    if np.any(K[2] != [0, 0, 1]) or K[1, 0] != 0:
+        return "camera_K is not a pinhole matrix (K[1, 0] = 0, K[2] = (0, 0, 1))"
+    return ""

@@ -16,6 +16,7 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+from frame_cameras import level_camera
 
 from uscenes_tools.config import PipelineConfig, load_pipeline
 from uscenes_tools.geometry import rpy_to_quat
@@ -174,7 +175,8 @@ def write_store(session_dir: Path, raw_log: Path, rows: list[FrameRow], grids: n
         rgb_bytes=np.frombuffer(b"".join(images), np.uint8),
         rgb_offsets=np.cumsum([0, *map(len, images)]).astype(np.int64),
         stamp_ns=np.array([r.stamp_ns for r in written], np.int64), T_world_ref=np.tile(np.eye(4), (n, 1, 1)),
-        scene_index=np.zeros(n, np.int32), frame_index=np.array([r.frame_index for r in written], np.int32)))
+        scene_index=np.zeros(n, np.int32), frame_index=np.array([r.frame_index for r in written], np.int32),
+        **level_camera(n, 64, 36)))
     writer.close()
     write_index(session_dir / INDEX_NAME, rows)
     (session_dir / SUCCESS_NAME).write_text(json.dumps({"num_frames": n}))

@@ -32,6 +32,7 @@ from ..errors import UScenesError
 from ..files import write_text_atomic
 from ..sessions import DEFAULT_TARGETS_ROOT, parse_sessions, session_dirname
 from ..store import TargetsReader, session_pipeline
+from ..targets_format import FREE, OCCUPIED, UNKNOWN
 from . import figures as fig
 from . import flags as rules
 from .findings import (
@@ -169,12 +170,12 @@ def grid_sums(reader: TargetsReader) -> GridSums:
     counts = np.zeros(5)  # occupied, free, unknown (sector cells), visible cells, visible & observed
     for start, stop in reader.shard_ranges():
         block = reader.read_block(start, stop)
-        occupied += np.count_nonzero(block.grid == 2, axis=0)
+        occupied += np.count_nonzero(block.grid == OCCUPIED, axis=0)
         observed += np.count_nonzero(block.observed, axis=0)
         visible += np.count_nonzero(block.visible, axis=0)
         in_sector = block.grid[:, sector]
-        counts += [np.count_nonzero(in_sector == 2), np.count_nonzero(in_sector == 1),
-                   np.count_nonzero(in_sector == 0), np.count_nonzero(block.visible),
+        counts += [np.count_nonzero(in_sector == OCCUPIED), np.count_nonzero(in_sector == FREE),
+                   np.count_nonzero(in_sector == UNKNOWN), np.count_nonzero(block.visible),
                    np.count_nonzero(block.visible & block.observed)]
     n = len(reader)
     cells = max(int(sector.sum()), 1) * max(n, 1)
