@@ -18,7 +18,8 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 PYPROJECT = tomllib.loads((ROOT / "pyproject.toml").read_text())
 FIRST_PARTY = {"uscenes_tools", "aquabev", "pipelines", "schemas", "tests"} | {
-    p.stem for d in ("tests", "benchmarks") for p in (ROOT / d).rglob("*.py")}  # test_build, ...
+    p.stem for d in ("tests", "benchmarks") for p in (ROOT / d).rglob("*.py")} | {  # test_build, ...
+    p.parent.name for p in (ROOT / "tests").rglob("__init__.py")}  # the test packages (qa, rosio, sim)
 NEWER_STDLIB = {"compression"}  # stdlib from Python 3.14 (imported behind a version check)
 
 
