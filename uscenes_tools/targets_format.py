@@ -97,3 +97,22 @@ def encode_cells(occupied: np.ndarray, observed: np.ndarray) -> np.ndarray:
     codes = np.where(observed, FREE, UNKNOWN).astype(np.uint8)
     codes[np.asarray(occupied, dtype=bool)] = OCCUPIED
     return codes
+
+
+_CHUNKING_DOC = {"grid": "1 frame / `store.frames_per_shard` frames (fps)", "frame": "fps / 16 fps",
+                 "bytes": "128 KiB / 16 MiB", "static": "one chunk"}
+_DIM_DOC = {"frame": "N", "frame_edge": "N+1", "x": "X", "y": "Y", "byte": "total"}
+
+
+def markdown_table() -> str:
+    """The array table of ``docs/targets_format.md`` (a test checks that the docs hold it)."""
+    lines = ["| array | dimensions (shape) | dtype | chunk / shard | meaning |", "|---|---|---|---|---|"]
+    for spec in ARRAYS:
+        shape = ", ".join(_DIM_DOC.get(d, str(FIXED_DIMS.get(d, d))) for d in spec.dims)
+        lines.append(f"| `{spec.name}` | {', '.join(spec.dims)} ({shape}) | {spec.dtype} | "
+                     f"{_CHUNKING_DOC[spec.layout]} | {spec.meaning} |")
+    return "\n".join(lines) + "\n"
+
+
+if __name__ == "__main__":  # python -m uscenes_tools.targets_format: the docs table
+    print(markdown_table(), end="")

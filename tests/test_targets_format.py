@@ -1,0 +1,107 @@
+"""One definition of the targets format (``uscenes_tools/targets_format.py``): the docs, the
+schema and the written store agree with it; the stored camera geometry projects the targets
+into their images; xarray opens a store as a labelled dataset."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+import test_build
+import zarr
+from test_build import CFG, write_session
+
+from uscenes_tools import targets_format as fmt
+from uscenes_tools.build import build_session
+from uscenes_tools.masks import cell_centres
+from uscenes_tools.store import ZARR_NAME, TargetsReader
+from uscenes_tools.validate import validate_session
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+# A camera narrower than the sonar (56 deg against 90 deg), so that the wall has occupied cells
+# both inside and outside the visible wedge.
+NARROW = dataclasses.replace(test_build.CAMERA, K=np.array([[60.0, 0, 32], [0, 60, 18], [0, 0, 1]]))
+
+
+@pytest.fixture(scope="module")
+def built(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    root = tmp_path_factory.mktemp("format")
+    wide, test_build.CAMERA = test_build.CAMERA, NARROW
+    try:
+        write_session(root / "raw", scenes=1)
+    finally:
+        test_build.CAMERA = wide
+    return build_session(4, root / "raw", root / "targets", CFG).out_dir
+
+
+def test_docs_hold_the_array_table() -> None:
+    docs = (REPO / "docs" / "targets_format.md").read_text()
+    assert fmt.markdown_table() in docs, "regenerate it: python -m uscenes_tools.targets_format"
+    assert f"format_version {fmt.FORMAT_VERSION})" in docs.splitlines()[0]
+
+
+def test_schema_agrees_with_the_format() -> None:
+    schema = json.loads((REPO / "schemas" / "targets.schema.json").read_text())
+    assert schema["properties"]["format"]["const"] == fmt.FORMAT_NAME
+    assert schema["properties"]["format_version"]["const"] == fmt.FORMAT_VERSION
+    codes = schema["properties"]["codes"]["properties"]
+    assert {name: spec["const"] for name, spec in codes.items()} == fmt.CODES
+
+
+def test_every_array_is_written_as_the_table_says(built: Path) -> None:
+    root = zarr.open_group(built / ZARR_NAME, mode="r")
+    assert sorted(name for name, _ in root.arrays()) == sorted(fmt.ARRAY_NAMES)
+    for spec in fmt.ARRAYS:
+        array = root[spec.name]
+        assert tuple(array.metadata.dimension_names) == spec.dims, spec.name
+        assert str(array.dtype) == spec.dtype, spec.name
+    assert validate_session(built).ok
+
+
+def test_xarray_opens_a_store_as_a_labelled_dataset(built: Path) -> None:
+    xr = pytest.importorskip("xarray")
+    ds = xr.open_zarr(built / ZARR_NAME, consolidated=False)
+    assert ds["grid"].dims == ("frame", "x", "y")
+    assert ds.sizes["x"] == CFG.grid.shape[0] and ds.sizes["y"] == CFG.grid.shape[1]
+    x, y = cell_centres(CFG.grid)
+    np.testing.assert_allclose(ds["x"].values, x[:, 0])
+    np.testing.assert_allclose(ds["y"].values, y[0, :])
+    assert "stamp_ns" in ds["grid"].coords and ds["camera_K"].dims == ("frame", "k_row", "k_col")
+    # labelled selection: the cell 2 m ahead on the axis, by metres
+    reader = TargetsReader(built)
+    cell = ds["grid"].isel(frame=3).sel(x=2.0, y=0.0, method="nearest")
+    i, j = int(np.argmin(np.abs(x[:, 0] - 2.0))), int(np.argmin(np.abs(y[0, :])))
+    assert int(cell) == int(reader.targets(3)[0][i, j])
+
+
+def test_occupied_cells_project_into_the_image_where_visible(built: Path) -> None:
+    """Each frame's occupied cells, at the camera's height, projected with cv2.projectPoints
+    through the stored K and T_ref_camera: their horizontal image coordinate lies inside the
+    image exactly where the visible mask is true (the rig's camera is level; cells within a
+    pixel of the image edge aside)."""
+    reader = TargetsReader(built)
+    x, y = cell_centres(reader.grid)
+    checked = outside = 0
+    for i in range(len(reader)):
+        grid, _, visible = reader.targets(i)
+        camera = reader.camera(i)
+        occupied = grid == fmt.OCCUPIED
+        T_camera_ref = np.linalg.inv(camera.T_ref_camera)
+        points = np.stack([x[occupied], y[occupied], np.full(occupied.sum(), camera.T_ref_camera[2, 3])], 1)
+        rvec, _ = cv2.Rodrigues(T_camera_ref[:3, :3])
+        pixels, _ = cv2.projectPoints(points, rvec, T_camera_ref[:3, 3], camera.K, camera.D[:5])
+        u = pixels[:, 0, 0]
+        in_front = (points - camera.T_ref_camera[:3, 3]) @ camera.T_ref_camera[:3, 2] > 0
+        inside = in_front & (u >= 0) & (u <= camera.width)
+        clear = np.abs(u) > 1.0
+        clear &= np.abs(u - camera.width) > 1.0
+        assert np.array_equal(inside[clear], visible[occupied][clear]), f"frame {i}"
+        checked += int(clear.sum())
+        outside += int((clear & ~inside).sum())
+    assert checked > 100 and 0.1 * checked < outside < 0.9 * checked  # both sides are tested
