@@ -48,16 +48,15 @@ import click
 import numpy as np
 
 from . import __version__
-from .accumulate import accumulate, frame_seed
 from .align import AlignedFrame, DropReason, SceneAlignment, align_scene
 from .clocks import MS
 from .config import PipelineConfig, StoreConfig, load_pipeline
 from .diagnose import Diagnosis, diagnose_scene
 from .errors import ConfigError, LogReadError, OutputError, StageError, UScenesError, format_stamp
 from .files import atomic_output, files_of, scene_name, sha256_of, write_json_atomic
+from .frame_recipe import frame_targets
 from .locks import LOCK_NAME, exclusive_lock
 from .masks import camera_visible_mask, sector_mask
-from .raycast import raycast_bev_indexed
 from .records import CameraInfo
 from .rosio.reader import LogStreams, read_streams
 from .sessions import DEFAULT_RAW_ROOT, DEFAULT_TARGETS_ROOT, parse_sessions, session_dirname
@@ -247,18 +246,16 @@ class _FrameMaker:
 
     def targets(self, frame: AlignedFrame) -> tuple[np.ndarray | None, FrameRow]:
         """(X, Y) uint8 three-state grid of an aligned frame (None if dropped), and its row."""
-        scans = [self.alignment.scans[k] for k in frame.scan_indices]
-        seed = frame_seed(self.session, self.scene, frame.frame_index, frame.stamp_ns)
-        cloud = accumulate(scans, list(frame.T_ref_sonar), frame.stamp_ns, self.cfg.accumulate, seed)
+        made = frame_targets(self.alignment, frame, self.cfg, self.session, self.scene)
+        if made is None:  # alignment gives every frame it keeps a sonar pose
+            raise StageError(f"scene {self.scene} frame {frame.frame_index}: kept without a sonar pose")
+        cloud = made.cloud
         counts = dict(scans_used=cloud.num_scans, points_before=int(cloud.points_before),
                       points_after=int(cloud.points_after))
-        if cloud.points.shape[0] < self.cfg.accumulate.min_points:
+        if made.grid is None:
             return None, self.row(frame, drop_reason=DropReason.TOO_FEW_POINTS.value, **counts)
-        bev = raycast_bev_indexed(cloud.points[:, :2], cloud.origins[:, :2], cloud.scan_index,
-                                  self.cfg.grid)
-        grid = bev.three_state()
-        return grid, self.row(frame, flags=self._flags(frame, cloud.points.shape[0]),
-                              **counts, **self._fractions(grid))
+        return made.grid, self.row(frame, flags=self._flags(frame, cloud.points.shape[0]),
+                                   **counts, **self._fractions(made.grid))
 
     def _fractions(self, grid: np.ndarray) -> dict[str, float]:
         in_sector = grid[self.sector]

@@ -17,10 +17,10 @@ from pathlib import Path
 import click
 import numpy as np
 
-from ..accumulate import accumulate, frame_seed
 from ..align import AlignedFrame, SceneAlignment, align_scene
 from ..config import PipelineConfig
 from ..errors import ConfigError, StageError, format_stamp
+from ..frame_recipe import frame_cloud
 from ..geometry import invert_transform
 from ..records import CameraInfo, Transform
 from ..rosio import read_streams
@@ -54,12 +54,8 @@ class SceneReplay:
 
     def points_ref(self, frame: AlignedFrame, cfg: PipelineConfig) -> np.ndarray | None:
         """(N, 3) float32 accumulated points of an aligned frame in its reference frame."""
-        if frame.T_ref_sonar is None or not frame.scan_indices:
-            return None
-        scans = [self.alignment.scans[k] for k in frame.scan_indices]
-        seed = frame_seed(self.session, self.scene, frame.frame_index, frame.stamp_ns)
-        cloud = accumulate(scans, list(frame.T_ref_sonar), frame.stamp_ns, cfg.accumulate, seed)
-        return np.asarray(cloud.points, dtype=np.float32)
+        cloud = frame_cloud(self.alignment, frame, cfg, self.session, self.scene) if frame.scan_indices else None
+        return None if cloud is None else np.asarray(cloud.points, dtype=np.float32)
 
     def T_camera_ref(self) -> np.ndarray | None:
         ex = self.alignment.extrinsics
