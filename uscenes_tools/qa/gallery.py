@@ -20,12 +20,14 @@ from matplotlib.figure import Figure
 from matplotlib.patches import Patch
 
 from ..config import GridConfig
-from ..geometry import transform_points
+from ..geometry import invert_transform, transform_points
 from ..records import CameraInfo
+from ..store import FrameCamera
 from ..targets_format import FREE, OCCUPIED, UNKNOWN
 from . import figures
 
 MIN_DEPTH_M = 0.05  # points closer to (or behind) the camera plane are not projected
+GRID_LINE_STEP_M = 1.0  # the BEV grid lines drawn over the RGB image
 TARGET_CMAP = ListedColormap([figures.STATE_COLOURS["unknown"], figures.STATE_COLOURS["free"],
                               figures.STATE_COLOURS["occupied"]])
 
@@ -75,6 +77,42 @@ def project_points(points_ref: np.ndarray, T_camera_ref: np.ndarray, info: Camer
                       int(points_ref.shape[0]), int(in_front.sum()))
 
 
+def project_with_camera(points_ref: np.ndarray, camera: FrameCamera) -> tuple[np.ndarray, np.ndarray]:
+    """(N, 3) points of the reference frame -> (N, 2) pixels of the stored image, through the
+    frame's stored geometry (K, distortion, T_ref_camera), and (N,) bool: in front of the camera."""
+    points_camera = transform_points(invert_transform(camera.T_ref_camera), np.asarray(points_ref, np.float64))
+    in_front = points_camera[:, 2] > MIN_DEPTH_M
+    pixels = np.full((points_camera.shape[0], 2), np.nan)
+    if not in_front.any():
+        return pixels, in_front
+    front = points_camera[in_front].reshape(-1, 1, 3)
+    if camera.distortion_model == "equidistant":
+        projected, _ = cv2.fisheye.projectPoints(front, np.zeros(3), np.zeros(3), camera.K, camera.D[:4])
+    else:  # plumb_bob (5), rational_polynomial (8) or none: zero-padded coefficients are neutral
+        projected, _ = cv2.projectPoints(front, np.zeros(3), np.zeros(3), camera.K, camera.D)
+    pixels[in_front] = projected.reshape(-1, 2)
+    return pixels, in_front
+
+
+def grid_lines(grid: GridConfig, camera: FrameCamera, z_m: float, step_m: float = GRID_LINE_STEP_M,
+               samples: int = 60) -> list[np.ndarray]:
+    """The BEV grid's lines every ``step_m`` metres (x and y), at height ``z_m`` of the reference
+    frame, as (M, 2) pixel polylines in the stored image (parts behind the camera removed).
+    A wrong calibration shows at a glance: the lines then miss the seabed's features."""
+    xs = np.arange(np.ceil(grid.x_min / step_m), np.floor(grid.x_max / step_m) + 1) * step_m
+    ys = np.arange(np.ceil(grid.y_min / step_m), np.floor(grid.y_max / step_m) + 1) * step_m
+    lines = [np.column_stack([np.full(samples, x), np.linspace(grid.y_min, grid.y_max, samples)]) for x in xs]
+    lines += [np.column_stack([np.linspace(grid.x_min, grid.x_max, samples), np.full(samples, y)]) for y in ys]
+    out = []
+    for line in lines:
+        pixels, in_front = project_with_camera(np.column_stack([line, np.full(samples, z_m)]), camera)
+        inside = in_front & (np.abs(pixels[:, 0] - camera.width / 2) < camera.width) & \
+            (np.abs(pixels[:, 1] - camera.height / 2) < camera.height)  # keep near the image
+        if inside.sum() >= 2:
+            out.append(pixels[inside])
+    return out
+
+
 def band_edges(bands_m: Sequence[float]) -> list[tuple[str, float, float]]:
     """``[0.5, 3, 6, 10]`` -> [("near", 0.5, 3), ("mid", 3, 6), ("far", 6, 10)]."""
     names = ("near", "mid", "far") if len(bands_m) == 4 else tuple(f"band {k}" for k in range(len(bands_m) - 1))
@@ -83,18 +121,24 @@ def band_edges(bands_m: Sequence[float]) -> list[tuple[str, float, float]]:
 
 def render_frame(image_rgb: np.ndarray, projection: Projection | None, target: np.ndarray | None,
                  visible: np.ndarray, sector: np.ndarray, grid: GridConfig,
-                 bands_m: Sequence[float], title: str, max_range_m: float, fmt: str = "png") -> bytes:
+                 bands_m: Sequence[float], title: str, max_range_m: float, fmt: str = "png",
+                 lines: Sequence[np.ndarray] = ()) -> bytes:
     """The gallery picture of one frame, PNG or (``fmt="jpeg"``) JPEG bytes.
 
     ``image_rgb`` (H, W, 3) uint8; ``target`` (X, Y) uint8 three-state, None for a dropped
     frame (drawn all unknown); ``visible`` and ``sector`` (X, Y) bool; ``projection`` None
-    when the points could not be recomputed.
+    when the points could not be recomputed; ``lines`` pixel polylines drawn over the image
+    (``grid_lines``: the BEV grid through the stored camera geometry).
     """
     height, width = image_rgb.shape[:2]
     image_width_in = 5.2 * width / max(height, 1) * 0.75
     fig = figures.new_figure(image_width_in + 5.6, 5.0)
     left, right = fig.subplots(1, 2, width_ratios=[image_width_in, 5.0])
     _draw_camera(left, image_rgb, projection, max_range_m, fig)
+    for line in lines:
+        left.plot(line[:, 0], line[:, 1], color="white", linewidth=0.6, alpha=0.55)
+    left.set_xlim(0, width)
+    left.set_ylim(height, 0)
     _draw_target(right, np.zeros(sector.shape, np.uint8) if target is None else target, visible,
                  sector, grid, bands_m)
     if target is None:

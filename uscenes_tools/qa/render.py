@@ -27,7 +27,7 @@ from ..rosio import read_streams
 from ..sessions import DEFAULT_TARGETS_ROOT, parse_sessions, session_dirname
 from ..store import FrameRow, TargetsReader, decode_image, session_pipeline
 from .findings import FrameRef, frame_anchor
-from .gallery import Projection, project_points, render_frame
+from .gallery import Projection, grid_lines, project_points, render_frame
 from .inputs import SceneLog, scene_logs
 
 log = logging.getLogger(__name__)
@@ -101,9 +101,19 @@ def frame_picture(reader: TargetsReader, replay: SceneReplay, row: FrameRow,
     projection = _projection(replay, aligned, image, cfg)
     title = (f"{replay.scene} #{row.frame_index}  t={format_stamp(row.stamp_ns)}"
              + ("" if written else f"  (dropped: {row.drop_reason})"))
+    lines = _grid_lines(reader, row, replay.points_ref(aligned, cfg), cfg) if written else []
     png = render_frame(image, projection, target, visible, reader.sector, cfg.grid, cfg.qa.bands_m,
-                       title, cfg.polar.range_max, fmt)
+                       title, cfg.polar.range_max, fmt, lines)
     return png, _caption(replay.scene, row, projection)
+
+
+def _grid_lines(reader: TargetsReader, row: FrameRow, points: np.ndarray | None,
+               cfg: PipelineConfig) -> list[np.ndarray]:
+    """The metre grid of the BEV, drawn at the seabed (the median height of the frame's points,
+    most of which are seabed returns; the sonar's height without points) through the geometry
+    the store holds for the frame."""
+    z = float(np.median(points[:, 2])) if points is not None and len(points) else 0.0
+    return grid_lines(cfg.grid, reader.camera(row.row), z)
 
 
 def _projection(replay: SceneReplay, aligned: AlignedFrame, image: np.ndarray,
