@@ -16,8 +16,7 @@ from pathlib import Path
 from typing import Any, Self
 
 from uscenes_tools._package_data import data_dir
-from uscenes_tools.config import _parse_section as parse_section
-from uscenes_tools.config import apply_overrides
+from uscenes_tools.config import apply_overrides, parse_section
 from uscenes_tools.errors import ConfigError
 from uscenes_tools.sessions import DEFAULT_SPLIT
 

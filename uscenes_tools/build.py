@@ -361,29 +361,62 @@ def _part_paths(parts_dir: Path, scene: str) -> tuple[Path, Path]:
     return parts_dir / f"{scene}.npz", parts_dir / f"{scene}.json"
 
 
-def read_part_meta(parts_dir: Path, scene: SceneInput, cfg: PipelineConfig) -> dict[str, Any] | None:
+@dataclass(frozen=True, kw_only=True)
+class PartMeta:
+    """The JSON beside a finished scene part (``.parts/<scene>.json``): what the part was built
+    from, and what the merge needs of it. Written last, so its presence marks the part complete."""
+
+    key: dict[str, Any]  # part_key: a mismatch rebuilds the scene
+    scene: str
+    sha256: str  # of the log
+    num_written: int
+    rgb_bytes: int
+    rows: tuple[FrameRow, ...]  # every RGB frame of the scene; row = index within the part
+    clocks: tuple[dict[str, Any], ...]  # ClockReport.to_dict() per topic
+    problems: tuple[str, ...]
+    diagnoses: tuple[Diagnosis, ...]
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"key": self.key, "scene": self.scene, "sha256": self.sha256,
+                "num_written": self.num_written, "rgb_bytes": self.rgb_bytes,
+                "rows": [r.to_dict() for r in self.rows], "clocks": list(self.clocks),
+                "problems": list(self.problems), "diagnoses": [d.to_dict() for d in self.diagnoses]}
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> PartMeta:
+        return cls(key=data["key"], scene=data["scene"], sha256=data["sha256"],
+                   num_written=int(data["num_written"]), rgb_bytes=int(data["rgb_bytes"]),
+                   rows=tuple(FrameRow.from_dict(r) for r in data["rows"]), clocks=tuple(data["clocks"]),
+                   problems=tuple(data["problems"]),
+                   diagnoses=tuple(Diagnosis.from_dict(d) for d in data.get("diagnoses", ())))
+
+
+def read_part_meta(parts_dir: Path, scene: SceneInput, cfg: PipelineConfig) -> PartMeta | None:
     """The metadata of a reusable part of ``scene``, or None (missing, stale or unreadable)."""
     npz, meta_path = _part_paths(parts_dir, scene.name)
     try:
-        meta = json.loads(meta_path.read_text())
+        data = json.loads(meta_path.read_text())
     except (OSError, json.JSONDecodeError):
         return None
-    if meta.get("key") != part_key(scene, cfg) or not npz.is_file():
+    if data.get("key") != part_key(scene, cfg) or not npz.is_file():
         return None
-    return meta
+    try:
+        return PartMeta.from_dict(data)
+    except (KeyError, TypeError, ValueError):  # a part of another layout: rebuild the scene
+        return None
 
 
 def write_part(parts_dir: Path, scene: SceneInput, cfg: PipelineConfig, targets: SceneTargets,
-               sha256: str) -> dict[str, Any]:
+               sha256: str) -> PartMeta:
     """Save a finished scene: arrays, then the JSON that marks the part complete."""
     npz, meta_path = _part_paths(parts_dir, scene.name)
     with atomic_output(npz) as tmp, tmp.open("wb") as fh:
         np.savez(fh, **{name: getattr(targets, name) for name in SceneTargets.ARRAYS})
-    meta = {"key": part_key(scene, cfg), "scene": scene.name, "sha256": sha256,
-            "num_written": targets.num_written, "rgb_bytes": int(targets.rgb_offsets[-1]),
-            "rows": [r.to_dict() for r in targets.rows], "clocks": targets.clocks,
-            "problems": targets.problems, "diagnoses": [d.to_dict() for d in targets.diagnoses]}
-    write_json_atomic(meta_path, meta)
+    meta = PartMeta(key=part_key(scene, cfg), scene=scene.name, sha256=sha256,
+                    num_written=targets.num_written, rgb_bytes=int(targets.rgb_offsets[-1]),
+                    rows=tuple(targets.rows), clocks=tuple(targets.clocks), problems=tuple(targets.problems),
+                    diagnoses=tuple(targets.diagnoses))
+    write_json_atomic(meta_path, meta.to_dict())
     return meta
 
 
@@ -400,7 +433,7 @@ class SceneJob:
 @dataclass(frozen=True)
 class SceneOutcome:
     scene: str
-    meta: dict[str, Any]
+    meta: PartMeta
     reused: bool
     seconds: float
 
@@ -491,7 +524,7 @@ def _watch_parent(parent_pid: int) -> None:
 # Session
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, kw_only=True)
 class BuildSummary:
     """What ``build_session`` did, for the CLI's closing lines and the demo."""
 
@@ -594,7 +627,7 @@ def _build_locked(session: int, scenes: Sequence[SceneInput], out_dir: Path, cfg
             for job, outcome in zip(jobs, results, strict=True):
                 merger.add(job.scene, outcome)  # in scene order, while later scenes still run
                 if progress is not None:
-                    progress(outcome.scene, len(outcome.meta["rows"]))
+                    progress(outcome.scene, len(outcome.meta.rows))
             summary = merger.finish(session, scenes, command, build_key)
         except BaseException:
             merger.abort()
@@ -669,9 +702,11 @@ def _up_to_date(out_dir: Path, build_key: dict[str, Any], session: int, start: f
     _remove_leftovers(out_dir)
     shutil.rmtree(out_dir / PARTS_DIR, ignore_errors=True)
     s = marker["summary"]
-    return BuildSummary(session, out_dir, s["scenes"], s["scenes"], s["frames_total"], s["frames_written"],
-                        s["dropped"], time.perf_counter() - start, True,
-                        tuple(s["clock_corrections"]), tuple(s["problems"]))
+    return BuildSummary(session=session, out_dir=out_dir, scenes=s["scenes"], scenes_reused=s["scenes"],
+                        frames_total=s["frames_total"], frames_written=s["frames_written"],
+                        dropped=s["dropped"], seconds=time.perf_counter() - start, up_to_date=True,
+                        clock_corrections=tuple(s["clock_corrections"]), problems=tuple(s["problems"]),
+                        clock_jumps=tuple(s.get("clock_jumps", ())))
 
 
 def _prepare(out_dir: Path) -> Path:
@@ -720,12 +755,12 @@ class _Merger:
         metas = [o.meta for o in self.outcomes]
         rows = _global_rows(metas)
         summary = _summary(session, self.out_dir, scenes, rows, metas)
-        provenance = {"inputs": [{"path": str(s.path), "size": m["key"]["size"], "sha256": m["sha256"]}
+        provenance = {"inputs": [{"path": str(s.path), "size": m.key["size"], "sha256": m.sha256}
                                  for s, m in zip(scenes, metas, strict=True)],
                       "code_version": __version__, "command": command}
         attrs = make_attrs(session=session, scenes=[s.name for s in scenes],
                            num_frames=self.writer.num_frames, cfg=self.cfg, provenance=provenance,
-                           extra={"drops": summary.dropped, "clocks": [c for m in metas for c in m["clocks"]],
+                           extra={"drops": summary.dropped, "clocks": [c for m in metas for c in m.clocks],
                                   "diagnoses": [d.to_dict() for d in summary.diagnoses]})
         self.writer.close(attrs)
         write_index(self.index_tmp, rows)
@@ -752,46 +787,46 @@ def _part_block(parts_dir: Path, scene: SceneInput, base: int) -> TargetsBlock:
     return TargetsBlock(start=base, scene_index=np.full(n, scene.index, np.int32), **arrays)
 
 
-def _global_rows(metas: Sequence[dict[str, Any]]) -> list[FrameRow]:
+def _global_rows(metas: Sequence[PartMeta]) -> list[FrameRow]:
     """Every scene's rows with ``row`` made global (written frames numbered across scenes)."""
     rows, base = [], 0
     for meta in metas:
-        for data in meta["rows"]:
-            row = FrameRow.from_dict(data)
-            rows.append(_with_row(row, base + row.row) if row.row >= 0 else row)
-        base += meta["num_written"]
+        rows += [_with_row(row, base + row.row) if row.row >= 0 else row for row in meta.rows]
+        base += meta.num_written
     return rows
 
 
 def _summary(session: int, out_dir: Path, scenes: Sequence[SceneInput], rows: Sequence[FrameRow],
-             metas: Sequence[dict[str, Any]]) -> BuildSummary:
+             metas: Sequence[PartMeta]) -> BuildSummary:
     dropped: dict[str, int] = {}
     for row in rows:
         if row.drop_reason is not None:
             dropped[row.drop_reason] = dropped.get(row.drop_reason, 0) + 1
-    corrections = tuple(f"{m['scene']} {c['topic']}: {c['offset_ns'] / MS:+.1f} ms"
-                        for m in metas for c in m["clocks"] if c["corrected"])
-    problems = tuple(f"{m['scene']}: {p}" for m in metas for p in m["problems"])
+    corrections = tuple(f"{m.scene} {c['topic']}: {c['offset_ns'] / MS:+.1f} ms"
+                        for m in metas for c in m.clocks if c["corrected"])
+    problems = tuple(f"{m.scene}: {p}" for m in metas for p in m.problems)
     written = sum(r.row >= 0 for r in rows)
-    diagnoses = tuple(Diagnosis.from_dict(d) for m in metas for d in m.get("diagnoses", ()))
-    summary = BuildSummary(session, out_dir, len(scenes), 0, len(rows), written, dict(sorted(dropped.items())),
-                           0.0, False, corrections, problems, diagnoses, clock_jumps=_jump_lines(metas))
+    diagnoses = tuple(d for m in metas for d in m.diagnoses)
+    summary = BuildSummary(session=session, out_dir=out_dir, scenes=len(scenes), scenes_reused=0,
+                           frames_total=len(rows), frames_written=written, dropped=dict(sorted(dropped.items())),
+                           seconds=0.0, clock_corrections=corrections, problems=problems, diagnoses=diagnoses,
+                           clock_jumps=_jump_lines(metas))
     if written == 0:  # before _SUCCESS: a session of nothing must not look complete
         raise EmptySessionError(summary)
     return summary
 
 
-def _jump_lines(metas: Sequence[dict[str, Any]]) -> tuple[str, ...]:
+def _jump_lines(metas: Sequence[PartMeta]) -> tuple[str, ...]:
     """One line per clock jump alignment found (``ClockReport.steps``): the step of the header
     clock (the latency steps the other way), the correction after it, the frames dropped."""
     lines = []
     for m in metas:
-        for c in m["clocks"]:
+        for c in m.clocks:
             segments = c.get("segments", [])
             for k, j in enumerate(c.get("steps", ())):
                 after = segments[k + 1]["offset_ns"] if k + 1 < len(segments) else 0
                 shift = f"; stamps after it shifted by {after / MS:+.1f} ms" if after else ""
-                lines.append(f"{m['scene']} {c['topic']}: header clock stepped {-j['step_ns'] / MS:+.1f} ms at "
+                lines.append(f"{m.scene} {c['topic']}: header clock stepped {-j['step_ns'] / MS:+.1f} ms at "
                              f"log time {format_stamp(j['log_time_ns'])}{shift}; {j['frames_dropped']} frame(s) "
                              f"around it dropped (clock_jump)")
     return tuple(lines)

@@ -28,7 +28,7 @@ from .records import tf2_frame_id
 PIPELINES_PACKAGE = "uscenes_tools.pipelines"  # pipelines/ of the repository, as package data
 
 
-def _parse_section(cls: type, data: Any, where: str) -> Any:
+def parse_section(cls: type, data: Any, where: str) -> Any:
     """Build dataclass ``cls`` from a TOML table, checking keys and scalar types."""
     if not isinstance(data, dict):
         raise ConfigError(f"{where}: expected a table, got {type(data).__name__}")
@@ -45,7 +45,7 @@ def _parse_section(cls: type, data: Any, where: str) -> Any:
         default = cls.__dataclass_fields__[name].default
         sub = _SECTIONS.get((cls, name))
         if sub is not None:
-            kwargs[name] = _parse_section(sub, value, key)
+            kwargs[name] = parse_section(sub, value, key)
             continue
         kwargs[name] = _coerce(value, default, key)
     try:
@@ -238,9 +238,9 @@ class PipelineConfig:
         statics = data.pop("static_transforms", [])
         if not isinstance(statics, list):
             raise ConfigError("static_transforms: expected an array of tables")
-        cfg = _parse_section(cls, data, "")
+        cfg = parse_section(cls, data, "")
         parsed = tuple(
-            _parse_section(StaticTransformConfig, s, f"static_transforms[{i}]")
+            parse_section(StaticTransformConfig, s, f"static_transforms[{i}]")
             for i, s in enumerate(statics)
         )
         return dataclasses.replace(cfg, static_transforms=parsed)

@@ -575,7 +575,7 @@ class SimulationFindings(Record):
 # The whole report
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, kw_only=True)
 class QAReport(Record):
     """Everything ``qa.json`` holds."""
 

@@ -344,11 +344,13 @@ def assemble(reader: TargetsReader, cols: FrameColumns, evidence: Sequence[Scene
     checks = rules.checks(flags, inputs, alignment, drops, accumulation, targets, invariants, simulation, cfg)
     raw_dir = str(raw_session_dir) if raw_session_dir else str(Path(inputs[0].path).parent) if inputs else ""
     return QAReport(
-        QA_FORMAT, QA_FORMAT_VERSION, int(reader.session), str(reader.path), raw_dir, cfg.name,
-        str(reader.attrs.get("pipeline_digest", cfg.digest())),
-        {**reader.attrs["provenance"], "qa_code_version": __version__},
-        worst([c.verdict for c in checks]), checks, tuple(flags), inputs, clocks, alignment, drops,
-        accumulation, targets, invariants, simulation, gallery, diagnoses)
+        format=QA_FORMAT, format_version=QA_FORMAT_VERSION, session=int(reader.session),
+        session_dir=str(reader.path), raw_dir=raw_dir, pipeline=cfg.name,
+        pipeline_digest=str(reader.attrs.get("pipeline_digest", cfg.digest())),
+        provenance={**reader.attrs["provenance"], "qa_code_version": __version__},
+        verdict=worst([c.verdict for c in checks]), checks=checks, flags=tuple(flags), inputs=inputs,
+        clocks=clocks, alignment=alignment, drops=drops, accumulation=accumulation, targets=targets,
+        invariants=invariants, simulation=simulation, gallery=gallery, diagnoses=diagnoses)
 
 
 def gallery_entries(reader: TargetsReader, logs: Sequence[SceneLog], picks: Sequence[GalleryPick],
