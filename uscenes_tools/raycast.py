@@ -395,24 +395,6 @@ def _bins_of(rays, keys, last_steps, nbins):
     return members, starts, reach
 
 
-@njit(cache=True, nogil=True, inline="always")
-def _bins_by_reach(reach, max_step):
-    """Bins in order of reach (CSR over reach 0..max_step): when the sweep drops each bin."""
-    starts = np.zeros(max_step + 2, dtype=np.int64)
-    for r in reach:
-        if r >= 0:
-            starts[r + 1] += 1
-    for d in range(max_step + 1):
-        starts[d + 1] += starts[d]
-    fill = starts[:-1].copy()
-    order = np.empty(starts[-1], dtype=np.int64)
-    for b in range(reach.size):
-        if reach[b] >= 0:
-            order[fill[reach[b]]] = b
-            fill[reach[b]] += 1
-    return order, starts
-
-
 @njit(cache=True, nogil=True)
 def _sweep_bundle(free, rays, keys, last_steps, sign, b_o, a_o, first, step, n_major, n_minor,
                   stride_major, stride_minor):
@@ -430,7 +412,7 @@ def _sweep_bundle(free, rays, keys, last_steps, sign, b_o, a_o, first, step, n_m
     if nbins > MAX_BINS:
         return False
     members, starts, reach = _bins_of(rays, keys, last_steps, nbins)
-    dropped, drop_starts = _bins_by_reach(reach, max_step)
+    dropped, drop_starts = _group_members(reach, max_step + 1)  # bins by reach: when the sweep drops each
     words = np.zeros(nbins // 32, dtype=np.int64)
     for b in range(nbins):
         if reach[b] >= 0:

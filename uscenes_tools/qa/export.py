@@ -41,11 +41,11 @@ from ..geometry import invert_transform, make_transform, split_transform
 from ..records import CameraInfo, ImageFrame, Transform
 from ..rosio._ros import MessageBuilder, stamp_parts
 from ..rosio.pointcloud2 import encode_pointcloud2
-from ..sessions import DEFAULT_TARGETS_ROOT, parse_sessions, session_dirname
+from ..sessions import parse_sessions, session_dirname
 from ..store import TargetsReader, session_pipeline
 from ..targets_format import FREE, OCCUPIED, UNKNOWN
 from .inputs import scene_logs
-from .render import SceneReplay, replay_scene
+from .render import SceneReplay, replay_scene, scene_options
 
 log = logging.getLogger(__name__)
 
@@ -270,14 +270,9 @@ def export_scene(session_dir: Path, scene: str, out_path: Path, raw_session_dir:
 
 
 @click.command("export-mcap")
-@click.option("--session", "session_spec", required=True, help="Session number, e.g. 4.")
-@click.option("--scene", required=True, help="Scene name (log file stem), e.g. scene_000.")
+@scene_options
 @click.option("--out", "out_path", type=click.Path(path_type=Path), default=None,
               help="MCAP to write (default: <targets>/session_NN/qa/<scene>.targets.mcap).")
-@click.option("--targets-root", type=click.Path(path_type=Path), default=DEFAULT_TARGETS_ROOT,
-              show_default=True, help="Where build-targets wrote session_NN/.")
-@click.option("--raw-root", type=click.Path(path_type=Path), default=None,
-              help="Directory holding session_NN/ of the raw logs (default: where the build read them).")
 @click.option("--points/--no-points", default=True, show_default=True,
               help="Re-accumulate and export each target's sonar points (PointCloud2).")
 def export_mcap_command(session_spec: str, scene: str, out_path: Path | None, targets_root: Path,

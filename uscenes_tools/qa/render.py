@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import html
 import logging
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -163,17 +163,27 @@ def render_one(session_dir: Path, scene: str, frame_index: int, raw_session_dir:
     return png
 
 
+def scene_options(command: Callable[..., None]) -> Callable[..., None]:
+    """The options every command on one built scene takes: which scene, where its targets and
+    its raw log are (``render``, ``export-mcap``)."""
+    for option in reversed((
+        click.option("--session", "session_spec", required=True, help="Session number, e.g. 4."),
+        click.option("--scene", required=True, help="Scene name (log file stem), e.g. scene_000."),
+        click.option("--targets-root", type=click.Path(path_type=Path), default=DEFAULT_TARGETS_ROOT,
+                     show_default=True, help="Where build-targets wrote session_NN/."),
+        click.option("--raw-root", type=click.Path(path_type=Path), default=None,
+                     help="Directory holding session_NN/ of the raw logs (default: where the build read them)."),
+    )):
+        command = option(command)
+    return command
+
+
 @click.command("render")
-@click.option("--session", "session_spec", required=True, help="Session number, e.g. 4.")
-@click.option("--scene", required=True, help="Scene name (log file stem), e.g. scene_000.")
+@scene_options
 @click.option("--frame", "frame_index", required=True, type=click.IntRange(min=0),
               help="RGB frame index within the scene (as in frames.parquet).")
 @click.option("--out", "out_path", type=click.Path(path_type=Path), default=None,
               help="PNG to write (default: <targets>/session_NN/qa/<scene>_<frame>.png).")
-@click.option("--targets-root", type=click.Path(path_type=Path), default=DEFAULT_TARGETS_ROOT,
-              show_default=True, help="Where build-targets wrote session_NN/.")
-@click.option("--raw-root", type=click.Path(path_type=Path), default=None,
-              help="Directory holding session_NN/ of the raw logs (default: where the build read them).")
 def render_command(session_spec: str, scene: str, frame_index: int, out_path: Path | None,
                    targets_root: Path, raw_root: Path | None) -> None:
     """Render the QA gallery picture of one frame."""
