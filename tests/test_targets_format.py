@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import shutil
 from pathlib import Path
 
 import cv2
@@ -105,3 +106,18 @@ def test_occupied_cells_project_into_the_image_where_visible(built: Path) -> Non
         checked += int(clear.sum())
         outside += int((clear & ~inside).sum())
     assert checked > 100 and 0.1 * checked < outside < 0.9 * checked  # both sides are tested
+
+
+def test_validate_checks_the_stored_geometry(built: Path, tmp_path: Path) -> None:
+    session = tmp_path / built.name
+    shutil.copytree(built, session)
+    root = zarr.open_group(session / ZARR_NAME, mode="r+")
+    K, T = root["camera_K"][...], root["T_ref_camera"][...]
+    K[2, 0, 0] = -1.0  # a negative focal length
+    K[4, 0, 0] *= 2.0  # another camera than the one the visible mask was made with
+    T[3, 0, 0] = 2.0  # not a rotation
+    root["camera_K"][...], root["T_ref_camera"][...] = K, T
+    problems = validate_session(session).problems
+    assert any(p.startswith("cameras: frame 2: focal lengths") for p in problems)
+    assert any(p.startswith("cameras: frame 3: T_ref_camera is not a rigid transform") for p in problems)
+    assert any(p.startswith("cameras: frame 4: visible differs in") for p in problems)
