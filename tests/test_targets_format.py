@@ -66,7 +66,7 @@ def test_every_array_is_written_as_the_table_says(built: Path) -> None:
 
 
 def test_xarray_opens_a_store_as_a_labelled_dataset(built: Path) -> None:
-    xr = pytest.importorskip("xarray")
+    import xarray as xr  # a dev dependency: users of gridded data reach for it first
     ds = xr.open_zarr(built / ZARR_NAME, consolidated=False)
     assert ds["grid"].dims == ("frame", "x", "y")
     assert ds.sizes["x"] == CFG.grid.shape[0] and ds.sizes["y"] == CFG.grid.shape[1]
