@@ -73,6 +73,7 @@ from .store import (
     manifest_problems,
     write_index,
 )
+from .targets_format import ARRAYS as FORMAT_ARRAYS
 from .targets_format import FREE, NUM_DISTORTION, OCCUPIED, UNKNOWN
 
 log = logging.getLogger(__name__)
@@ -190,8 +191,8 @@ class SceneTargets:
     problems: list[str] = field(default_factory=list)
     diagnoses: list[Diagnosis] = field(default_factory=list)  # why most frames dropped, if so
 
-    ARRAYS = ("grid", "observed", "visible", "rgb_bytes", "rgb_offsets", "stamp_ns", "T_world_ref",
-              "frame_index", "camera_K", "camera_D", "T_ref_camera")
+    # The per-frame arrays of the format, but scene_index: the merge knows a scene's index.
+    ARRAYS = tuple(a.name for a in FORMAT_ARRAYS if a.layout != "static" and a.name != "scene_index")
 
     @property
     def num_written(self) -> int:
