@@ -40,18 +40,27 @@ class MeshCaster:
 
     def __init__(self, vertices: np.ndarray, triangles: np.ndarray) -> None:
         """``vertices`` (V, 3) float32, ``triangles`` (T, 3) int."""
+        self._rays = np.empty((0, 6), dtype=np.float32)  # reused between casts of one size
         self._scene = o3d.t.geometry.RaycastingScene()
         self._scene.add_triangles(
             o3d.core.Tensor(np.ascontiguousarray(vertices, dtype=np.float32)),
             o3d.core.Tensor(np.ascontiguousarray(triangles, dtype=np.uint32)))
 
     def cast(self, origins: np.ndarray, directions: np.ndarray) -> Hits:
-        """(N, 3) or (3,) origins, (N, 3) unit directions (world frame) -> ``Hits``."""
+        """(N, 3) or (3,) origins, (N, 3) unit directions (world frame) -> ``Hits``.
+
+        Not for concurrent calls on one caster: the ray buffer is shared between calls.
+        """
         dirs = np.asarray(directions, dtype=np.float32)
-        rays = np.empty((dirs.shape[0], 6), dtype=np.float32)
+        # A fresh 5.5 MB ray array per camera frame, and open3d's copy of it, cost more CPU
+        # in page faults than the packing itself: fill one buffer in place and lend it to
+        # open3d without a copy (cast_rays reads it before returning).
+        if self._rays.shape[0] != dirs.shape[0]:
+            self._rays = np.empty((dirs.shape[0], 6), dtype=np.float32)
+        rays = self._rays
         rays[:, :3] = origins
         rays[:, 3:] = dirs
-        out = self._scene.cast_rays(o3d.core.Tensor(rays))
+        out = self._scene.cast_rays(o3d.core.Tensor.from_numpy(rays))
         return Hits(out["t_hit"].numpy(), out["primitive_ids"].numpy(),
                     out["primitive_uvs"].numpy(), out["primitive_normals"].numpy())
 
@@ -63,13 +72,15 @@ class MeshCaster:
         return np.where(hits.hit, z_from - hits.t.astype(np.float64), -np.inf)
 
 
-def rotate(vectors: np.ndarray, R: np.ndarray) -> np.ndarray:
+def rotate(vectors: np.ndarray, R: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
     """(N, 3) vectors rotated by (3, 3) ``R`` -> (N, 3) float32 (``vectors @ R.T``).
 
     A plain loop instead of numpy's matmul: (N, 3) x (3, 3) goes to BLAS, whose thread pool
-    then spins on the cores that open3d and the render kernels need.
+    then spins on the cores that open3d and the render kernels need. ``out``: a C-contiguous
+    (N, 3) float32 array to write into (a renderer reuses one per frame).
     """
-    out = np.empty((vectors.shape[0], 3), dtype=np.float32)
+    if out is None:
+        out = np.empty((vectors.shape[0], 3), dtype=np.float32)
     _rotate(np.ascontiguousarray(vectors, dtype=np.float32), np.asarray(R, dtype=np.float64), out)
     return out
 

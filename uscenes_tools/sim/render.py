@@ -77,6 +77,10 @@ class Renderer:
         self.T_base_optical = T_base_optical
         self.jpeg_quality = jpeg_quality
         self.rays_optical = camera.pixel_rays()
+        # Per-frame work arrays, reused: fresh multi-megabyte arrays every frame cost CPU in
+        # page faults and cache misses. Every element is written before it is read.
+        self._dirs = np.empty(self.rays_optical.shape, dtype=np.float32)
+        self._radiance = np.empty(self.rays_optical.shape, dtype=np.float32)
         self.water = np.array([*conditions.attenuation, *conditions.backscatter,
                                *conditions.ambient, conditions.turbidity], dtype=np.float32)
         self.lamp_radiance = (conditions.lamp_power *
@@ -92,11 +96,11 @@ class Renderer:
         """(H, W, 3) uint8 BGR image seen from ``T_world_base`` (4, 4) at ``time_s``."""
         T_world_optical = T_world_base @ self.T_base_optical
         origin = T_world_optical[:3, 3].astype(np.float32)
-        dirs = rotate(self.rays_optical, T_world_optical[:3, :3])
+        dirs = rotate(self.rays_optical, T_world_optical[:3, :3], self._dirs)
         hits = self.caster.cast(origin, dirs)
         lamps = self._lamps(T_world_optical)
         w = self.world
-        radiance = np.empty((dirs.shape[0], 3), dtype=np.float32)
+        radiance = self._radiance
         _shade(origin, dirs, hits.t, hits.primitive_ids, hits.uv, w.triangles, w.vertex_normals,
                w.triangle_structure, w.materials, w.lattice, lamps.positions, lamps.axes,
                lamps.radiance, self.water, self.scatter, SCATTER_SAMPLES,
