@@ -69,7 +69,9 @@ def beam_directions() -> np.ndarray:
     return np.stack([np.cos(P) * np.cos(Y), np.cos(P) * np.sin(Y), -np.sin(P)], axis=-1)
 
 
-_BEAMS_F32 = beam_directions().reshape(-1, 3).astype(np.float32)
+_BEAMS = beam_directions()  # read-only: ping_points and organized_points index it per ping
+_BEAMS.setflags(write=False)
+_BEAMS_F32 = _BEAMS.reshape(-1, 3).astype(np.float32)
 
 
 def first_returns(caster: MeshCaster, T_world_sonar: np.ndarray,
@@ -136,13 +138,13 @@ def ping_points(ping: Ping) -> tuple[np.ndarray, np.ndarray]:
     """Valid returns in row-major beam order: (N, 3) float32 points (driver frame), (N,) beams."""
     flat = ping.ranges.reshape(-1)
     index = np.flatnonzero(flat > 0)
-    dirs = beam_directions().reshape(-1, 3)[index]
+    dirs = _BEAMS.reshape(-1, 3)[index]
     return (dirs * flat[index, None]).astype(np.float32), index
 
 
 def organized_points(ping: Ping) -> np.ndarray:
     """(64, 256, 3) float32 points with NaN where there is no return."""
-    points = (beam_directions() * ping.ranges[..., None]).astype(np.float32)
+    points = (_BEAMS * ping.ranges[..., None]).astype(np.float32)
     points[~ping.valid] = np.nan
     return points
 
