@@ -7,11 +7,16 @@ The first part times the whole job (world, trajectory, rendering, sonar, JPEG, w
 MCAP and the truth) through ``synthesize``; the second times one camera frame's steps on one
 scene (ray cast, shading, marine snow, exposure/noise, JPEG) and one sonar ping. Numba
 kernels are compiled (or loaded from the cache) before timing.
+
+Every figure is given as CPU time (user + sys of all threads of this process, and of the
+worker processes for ``--workers``) next to wall time: on a shared machine the wall time
+follows the other load, and threads that wait or fight each other show up as CPU time.
 """
 
 from __future__ import annotations
 
 import argparse
+import resource
 import tempfile
 import time
 from pathlib import Path
@@ -39,12 +44,25 @@ def bench_job(params: SynthParams, workers: int) -> None:
                           "scenes_per_session": 1, "seconds": 0.5, "rig": params.rig})
     with tempfile.TemporaryDirectory() as tmp:
         synthesize_report(Path(tmp) / "warm", warm, progress=False)  # compile / load kernels
+        cpu = _cpu_seconds()
         report = synthesize_report(Path(tmp) / "run", params, progress=False, workers=workers)
+        cpu = _cpu_seconds() - cpu
         size = sum(p.stat().st_size for p in (Path(tmp) / "run").rglob("*") if p.is_file())
     scenes = report.simulated
     print(f"synthesize: {scenes} scenes, {report.frames} RGB frames at {params.width}x"
           f"{params.height} in {report.seconds:.1f} s = {report.frames_per_second:.1f} frames/s "
           f"({size / 1e6:.0f} MB written, workers={workers})")
+    print(f"  CPU {cpu:.1f} s = {1e3 * cpu / max(report.frames, 1):.1f} ms per RGB frame "
+          "(all processes; worker start-up included)")
+
+
+def _cpu_seconds() -> float:
+    """user + sys of this process and of its finished children (the pool's workers)."""
+    total = 0.0
+    for who in (resource.RUSAGE_SELF, resource.RUSAGE_CHILDREN):
+        usage = resource.getrusage(who)
+        total += usage.ru_utime + usage.ru_stime
+    return total
 
 
 def bench_steps(params: SynthParams, repeat: int) -> None:
@@ -62,12 +80,14 @@ def bench_steps(params: SynthParams, repeat: int) -> None:
                         rngs["camera"], params.jpeg_quality)
     poses = trajectory.poses_at(np.linspace(0, params.seconds * 1e9, repeat + 1).astype(np.int64))
     renderer.render(poses[0], 0.0, 0)
-    steps: dict[str, float] = {}
+    steps: dict[str, tuple[float, float]] = {}  # name -> (CPU s, wall s)
 
     def timed(name: str, fn, *args):
-        start = time.perf_counter()
+        cpu, wall = time.process_time(), time.perf_counter()
         out = fn(*args)
-        steps[name] = steps.get(name, 0.0) + time.perf_counter() - start
+        before = steps.get(name, (0.0, 0.0))
+        steps[name] = (before[0] + time.process_time() - cpu,
+                       before[1] + time.perf_counter() - wall)
         return out
 
     for k, T in enumerate(poses[1:]):
@@ -89,11 +109,13 @@ def bench_steps(params: SynthParams, repeat: int) -> None:
         timed("jpeg (cv2)", renderer.encode, out)
         timed("sonar ping", sonar.simulate_ping, caster, T @ params.rig.T_base_sonar(),
               world.reflectivity, world.triangle_structure, sonar.SonarModel(), rngs["sonar"])
-    total = sum(v for k, v in steps.items() if k != "sonar ping")
+    cpu = sum(v[0] for k, v in steps.items() if k != "sonar ping")
+    wall = sum(v[1] for k, v in steps.items() if k != "sonar ping")
     print(f"one camera frame at {params.width}x{params.height} ({world.triangles.shape[0]} "
-          f"triangles), mean of {repeat}: {1e3 * total / repeat:.1f} ms")
-    for name, seconds in steps.items():
-        print(f"  {name:20s} {1e3 * seconds / repeat:7.2f} ms")
+          f"triangles), mean of {repeat}: CPU {1e3 * cpu / repeat:.1f} ms, "
+          f"wall {1e3 * wall / repeat:.1f} ms")
+    for name, (cpu, wall) in steps.items():
+        print(f"  {name:20s} CPU {1e3 * cpu / repeat:7.2f} ms   wall {1e3 * wall / repeat:7.2f} ms")
 
 
 def main() -> None:
