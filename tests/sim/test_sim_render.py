@@ -114,3 +114,32 @@ def test_material_table_columns() -> None:
     world = wall_world(3.0)
     assert world.materials.shape == (2, MATERIAL_COLUMNS)
     assert world.reflectivity[1] == pytest.approx(0.95)
+
+
+def test_reused_buffers_do_not_leak_between_frames() -> None:
+    """One renderer and caster over several frames (buffers reused) = a fresh one per frame."""
+    world = wall_world(3.0)
+    renderer = Renderer(world, MeshCaster(world.vertices, world.triangles), CAMERA,
+                        conditions_for(2), RIG.T_base_optical(), np.random.default_rng(2), 90)
+    level = make_transform(np.zeros(3), rpy_to_quat(0.0, -np.deg2rad(RIG.camera_pitch_deg), 0.0))
+    turned = make_transform(np.array([0.5, 0.2, 0.0]), rpy_to_quat(0.0, 0.0, 0.3))
+    first = renderer.render(level, 1.0, 0)
+    second = renderer.render(turned, 1.0, 1)
+    np.testing.assert_array_equal(second, render(world, pose=turned, frame=1))
+    np.testing.assert_array_equal(first, render(world, frame=0))  # not overwritten by frame 1
+    np.testing.assert_array_equal(renderer.render(level, 1.0, 0), first)
+
+
+def test_caster_hits_survive_later_casts() -> None:
+    """Hits of one cast stay valid after casts of other rays and other ray counts."""
+    world = wall_world(3.0)
+    caster = MeshCaster(world.vertices, world.triangles)
+    rays = CAMERA.pixel_rays()
+    ahead = caster.cast(np.zeros(3), rays[:, [2, 0, 1]])  # optical z -> world x: the wall
+    expected = (ahead.t.copy(), ahead.primitive_ids.copy(), ahead.uv.copy())
+    back = caster.cast(np.zeros(3), -rays[:, [2, 0, 1]])  # away from the wall: all misses
+    few = caster.cast(np.zeros(3), rays[:10, [2, 0, 1]])
+    assert np.isfinite(ahead.t).all() and not np.isfinite(back.t).any()
+    np.testing.assert_array_equal(few.t, expected[0][:10])
+    for got, want in zip((ahead.t, ahead.primitive_ids, ahead.uv), expected, strict=True):
+        np.testing.assert_array_equal(got, want)
