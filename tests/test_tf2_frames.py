@@ -72,18 +72,18 @@ def _build(raw_root: Path, out: Path, *overrides: str) -> tuple[int, str]:
 
 def test_missing_frame_one_line_names_it_and_the_nearest(raw_root: Path, tmp_path: Path) -> None:
     code, output = _build(raw_root, tmp_path, "frames.sonar=sonar_frame")
-    assert code == 0, output
+    assert code != 0, output  # a session that writes no frame fails (no _SUCCESS); the line says why
     assert ("scene scene_000: 40/40 frames dropped (missing_extrinsics): no TF path base_link -> "
             "sonar_frame; frames in the log: base_link, camera_optical_frame, odom, sonar_link; "
             "set frames.sonar (nearest in the log: sonar_link)") in output
     lines = output.splitlines()
-    summary = next(i for i, line in enumerate(lines) if "frames written to" in line)
-    assert "scene scene_000: 40/40" in lines[summary + 1]  # right under the summary line
+    summary = next(i for i, line in enumerate(lines) if line.endswith("session_04: no frame written"))
+    assert "scene scene_000: 40/40" in lines[summary + 1]  # right under the session's line
 
 
 def test_missing_camera_info_topic(raw_root: Path, tmp_path: Path) -> None:
     code, output = _build(raw_root, tmp_path, "topics.camera_info=/camera/info")
-    assert code == 0, output
+    assert code != 0, output  # a session that writes no frame fails (no _SUCCESS); the line says why
     assert ("40/40 frames dropped (missing_camera_info): no camera_info topic /camera/info in the log; "
             "topics in the log: /camera/camera_info, /camera/image_raw/compressed, /odometry, "
             "/sonar_node/point_cloud, /tf_static; set topics.camera_info (nearest in the log: "
@@ -92,7 +92,7 @@ def test_missing_camera_info_topic(raw_root: Path, tmp_path: Path) -> None:
 
 def test_missing_pose_topic(raw_root: Path, tmp_path: Path) -> None:
     code, output = _build(raw_root, tmp_path, "topics.pose=/odom")
-    assert code == 0, output
+    assert code != 0, output  # a session that writes no frame fails (no _SUCCESS); the line says why
     assert ("40/40 frames dropped (pose_out_of_range): no pose topic /odom in the log; ") in output
     assert "set topics.pose (nearest in the log: /odometry (nav_msgs/msg/Odometry))" in output
 
@@ -164,4 +164,4 @@ def test_export_writes_tf2_frame_ids(tmp_path: Path) -> None:
 def test_other_dominant_reasons_are_diagnosed(raw_root: Path, tmp_path: Path, override: str,
                                               expected: str) -> None:
     code, output = _build(raw_root, tmp_path, override)
-    assert code == 0 and expected in output, output
+    assert code != 0 and expected in output, output  # nothing written: an error, diagnosed
