@@ -7,6 +7,6 @@ Reads the shards that ``uscenes-tools build-targets`` writes (``targets.zarr`` +
 
 from importlib.metadata import version as _version
 
-# One distribution (uscenes-tools) ships both packages. The tests live in tests/aquabev/,
-# which pytest can put first on sys.path, so nothing may rely on this module having run.
+# One distribution (uscenes-tools) ships both packages. The tests live in tests/model/: a test
+# folder named aquabev/ would shadow this package under plain `pytest` (tests/test_packaging.py).
 __version__ = _version("uscenes-tools")

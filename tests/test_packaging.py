@@ -17,7 +17,8 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 PYPROJECT = tomllib.loads((ROOT / "pyproject.toml").read_text())
-FIRST_PARTY = {"uscenes_tools", "aquabev", "pipelines", "schemas", "tests"} | {
+FIRST_PARTY_PACKAGES = {"uscenes_tools", "aquabev"}
+FIRST_PARTY = {*FIRST_PARTY_PACKAGES, "pipelines", "schemas", "tests"} | {
     p.stem for d in ("tests", "benchmarks") for p in (ROOT / d).rglob("*.py")} | {  # test_build, ...
     p.parent.name for p in (ROOT / "tests").rglob("__init__.py")}  # the test packages (qa, rosio, sim)
 NEWER_STDLIB = {"compression"}  # stdlib from Python 3.14 (imported behind a version check)
@@ -135,3 +136,11 @@ def test_no_code_finds_package_data_relative_to_the_source_tree() -> None:
                 if "__file__" in line and re.search(r"pipelines|schemas|configs", line):
                     offenders.append(f"{path.relative_to(ROOT)}:{number}: {line.strip()}")
     assert offenders == []
+
+
+def test_no_test_folder_shadows_a_package() -> None:
+    """A folder ``tests/aquabev/`` (no ``__init__.py``) on pytest's sys.path is a namespace
+    portion named ``aquabev``: under plain ``pytest`` it wins over the editable install's
+    finder, and ``importlib.resources`` then looks for the bundled configs in the tests."""
+    shadows = sorted(p.name for p in (ROOT / "tests").rglob("*") if p.is_dir() and p.name in FIRST_PARTY_PACKAGES)
+    assert shadows == []
