@@ -1,4 +1,4 @@
 """Test data lives in ``tests/data``; the real recording (MIT, licence beside it) in ``tests/data/real``.
 
-No test reads ``../shared``: a fresh clone carries everything its tests need.
+No test reads anything outside the repository: a fresh clone carries everything its tests need.
 """

@@ -145,6 +145,13 @@ def write_session(raw_root: Path, session: int = 4, scenes: int = 2, fmt: str = 
     return directory
 
 
+def write_and_build(root: Path, out: str = "out") -> Path:
+    """``root/raw``: two clean scenes of session 4; ``root/<out>/session_04``: their complete
+    build (the reference that the fault tests damage, copy or race against). Returns it."""
+    write_session(root / "raw", scenes=2)
+    return build_session(4, root / "raw", root / out, CFG, workers=1).out_dir
+
+
 @pytest.fixture(scope="module")
 def built(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
     root = tmp_path_factory.mktemp("build")

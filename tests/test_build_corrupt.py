@@ -7,7 +7,7 @@ import shutil
 from pathlib import Path
 
 import pytest
-from test_build import CFG, Faults, write_session
+from test_build import CFG, Faults, write_and_build, write_session
 
 from uscenes_tools import store
 from uscenes_tools.build import BuildSummary, EmptySessionError, build_session
@@ -22,8 +22,7 @@ SCENE = "scene_000.mcap"
 def complete(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """A clean raw session and its complete build, copied by the tests that damage them."""
     root = tmp_path_factory.mktemp("corrupt")
-    write_session(root / "raw", scenes=2)
-    build_session(4, root / "raw", root / "out", CFG, workers=1)
+    write_and_build(root)
     return root
 
 

@@ -10,7 +10,7 @@ import time
 from pathlib import Path
 
 import pytest
-from test_build import CFG, OVERRIDES, assert_same_arrays, write_session
+from test_build import CFG, OVERRIDES, assert_same_arrays, write_and_build
 
 import uscenes_tools
 from uscenes_tools.build import build_session
@@ -26,9 +26,7 @@ DEADLINE_S = 180  # generous: the machine may be busy; not a timing assertion
 def reference(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
     """Raw logs and an uninterrupted build of them."""
     root = tmp_path_factory.mktemp("lock")
-    write_session(root / "raw", scenes=2)
-    build_session(4, root / "raw", root / "ref", CFG, workers=1)
-    return root / "raw", root / "ref" / "session_04"
+    return root / "raw", write_and_build(root, "ref")
 
 
 def _command(raw: Path, out: Path, *extra: str) -> list[str]:

@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import zarr.storage
-from test_build import CFG, OVERRIDES, assert_same_arrays, write_session
+from test_build import CFG, OVERRIDES, assert_same_arrays, write_and_build
 
 import uscenes_tools
 from uscenes_tools import store
@@ -27,9 +27,7 @@ ENOSPC = OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
 @pytest.fixture(scope="module")
 def reference(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
     root = tmp_path_factory.mktemp("output")
-    write_session(root / "raw", scenes=2)
-    build_session(4, root / "raw", root / "ref", CFG, workers=1)
-    return root / "raw", root / "ref" / "session_04"
+    return root / "raw", write_and_build(root, "ref")
 
 
 def _argv(raw: Path, out: Path) -> list[str]:

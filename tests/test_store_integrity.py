@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from test_build import CFG, assert_same_arrays, write_session
+from test_build import CFG, assert_same_arrays, write_and_build
 from test_store import _block
 
 from uscenes_tools import store
@@ -31,8 +31,7 @@ from uscenes_tools.validate import validate_session
 def complete(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """Raw logs and their complete build (``out/session_04``); tests damage copies."""
     root = tmp_path_factory.mktemp("integrity")
-    write_session(root / "raw", scenes=2)
-    build_session(4, root / "raw", root / "out", CFG, workers=1)
+    write_and_build(root)
     return root
 
 
