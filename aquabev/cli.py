@@ -8,6 +8,8 @@ from __future__ import annotations
 
 import json
 import logging
+import os
+import sys
 from pathlib import Path
 
 import click
@@ -36,6 +38,17 @@ def cli(verbose: int) -> None:
     """AquaBEV: monocular underwater BEV occupancy, trained on uscenes-tools shards."""
     level = logging.WARNING - 10 * min(verbose, 2)
     logging.basicConfig(level=level, format="%(levelname)s %(name)s: %(message)s")
+    _only_rank0_talks()
+
+
+def _only_rank0_talks() -> None:
+    """Under ``torchrun`` every rank runs the same command: rank 0 prints, logs and warns; the
+    others print errors only (a traceback still names its rank), so each line appears once."""
+    if int(os.environ.get("RANK", "0")) == 0:
+        return
+    logging.getLogger().setLevel(logging.ERROR)
+    logging.captureWarnings(True)  # Python warnings become log records, below ERROR: silent
+    sys.stdout = open(os.devnull, "w")  # for the life of the process
 
 
 @cli.command("train")

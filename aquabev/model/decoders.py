@@ -28,14 +28,20 @@ ANGULAR_MODES = ("local", "metric")
 
 
 class ChannelNorm(nn.Module):
-    """LayerNorm over channels at every cell of ``(B, C, H, W)``; never mixes cells."""
+    """LayerNorm over channels at every cell of ``(B, C, H, W)``; never mixes cells.
+
+    The result is made contiguous again: a permuted (channels-last) tensor makes the next
+    convolution run channels-last, and a depthwise (C, 1, 3, 1) weight then gets a gradient whose
+    strides differ from the parameter's, which DDP reports as "grad strides do not match bucket
+    view strides" and answers with a copy per step.
+    """
 
     def __init__(self, dim: int) -> None:
         super().__init__()
         self.norm = nn.LayerNorm(dim)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return self.norm(x.permute(0, 2, 3, 1)).permute(0, 3, 1, 2)
+        return self.norm(x.permute(0, 2, 3, 1)).permute(0, 3, 1, 2).contiguous()
 
 
 class GatedConvBlock(nn.Module):
