@@ -856,28 +856,47 @@ def _finish(out_dir: Path, summary: BuildSummary, start: float, reused: int) -> 
 # CLI
 
 
-def _print_summary(summary: BuildSummary, min_written_fraction: float = 0.0) -> None:
+def _print_summary(summary: BuildSummary, min_written_fraction: float = 0.0, *, brief: bool = False) -> None:
+    """The session's line, then what it needs under it. ``brief``: drops, clock notes and
+    warnings are counted on the line instead of listed (the QA report lists them); the
+    diagnoses, which say what to change, are still printed under it."""
     name = session_dirname(summary.session)
     low = ""
     if summary.frames_total and summary.written_fraction < min_written_fraction:
         low = (f"; warning: only {100 * summary.written_fraction:.0f} % written, under "
-               f"store.min_written_fraction = {min_written_fraction:g} (see the drops below)")
+               f"store.min_written_fraction = {min_written_fraction:g} (the drops say why)")
     if summary.up_to_date:
         click.echo(f"{name}: up to date ({summary.frames_written} frames in {summary.out_dir}){low}")
     else:
+        counts = _detail_counts(summary) if brief else ""
         click.echo(f"{name}: {summary.frames_written} of {summary.frames_total} frames written to "
                    f"{summary.out_dir} in {summary.seconds:.1f} s ({summary.frames_per_s:.0f} frames/s; "
-                   f"{summary.scenes} scenes, {summary.scenes_reused} reused){low}")
-    _print_details(summary)
+                   f"{summary.scenes} scenes, {summary.scenes_reused} reused){counts}{low}")
+    _print_details(summary, brief=brief)
 
 
-def _print_details(summary: BuildSummary) -> None:
+def _detail_counts(summary: BuildSummary) -> str:
+    """``; dropped 13 (no_sonar_in_tolerance 13); 6 warnings``: the details as counts."""
+    parts = []
+    if summary.dropped:
+        reasons = ", ".join(f"{reason} {count}" for reason, count in summary.dropped.items())
+        parts.append(f"dropped {sum(summary.dropped.values())} ({reasons})")
+    for what, lines in (("clock offset(s) corrected", summary.clock_corrections),
+                        ("clock jump(s)", summary.clock_jumps), ("warning(s)", summary.problems)):
+        if lines:
+            parts.append(f"{len(lines)} {what}")
+    return "".join(f"; {part}" for part in parts)
+
+
+def _print_details(summary: BuildSummary, *, brief: bool = False) -> None:
     for line in summary.skipped:
         click.echo(f"  skipped {line}")
     if summary.up_to_date:
         return
     for diagnosis in summary.diagnoses:  # the one line that says what to change, first
         click.echo(f"  {diagnosis.line()}")
+    if brief:
+        return
     for reason, count in summary.dropped.items():
         click.echo(f"  dropped {count:6d}  {reason}")
     for line in summary.clock_corrections:
@@ -901,8 +920,11 @@ def _print_details(summary: BuildSummary) -> None:
               show_default=True, help="Scenes built in parallel.")
 @click.option("--no-wait", is_flag=True,
               help="Fail at once if another build holds the session's lock, instead of waiting for it.")
+@click.option("--brief", is_flag=True,
+              help="One line per session: drops, clock notes and warnings counted, not listed "
+                   "(diagnoses still printed; qa lists everything).")
 def build_targets_command(session_spec: str, raw_root: Path, out_root: Path, pipeline: str,
-                          overrides: tuple[str, ...], workers: int, no_wait: bool) -> None:
+                          overrides: tuple[str, ...], workers: int, no_wait: bool, brief: bool = False) -> None:
     """Build BEV occupancy targets (Zarr v3 shards + Parquet index) for sessions."""
     from tqdm import tqdm
 
@@ -932,7 +954,7 @@ def build_targets_command(session_spec: str, raw_root: Path, out_root: Path, pip
                 _print_details(dataclasses.replace(exc.summary, skipped=skipped_inputs(raw_root, session)))
                 failed.append(exc)
                 continue
-        _print_summary(summary, cfg.store.min_written_fraction)
+        _print_summary(summary, cfg.store.min_written_fraction, brief=brief)
     if len(failed) == 1:
         raise failed[0]
     if failed:

@@ -31,12 +31,17 @@ from .sessions import parse_sessions, session_dirname
               show_default=True, help="Parallel scenes in synth and build-targets.")
 @click.option("--qa-session", type=int, default=4, show_default=True,
               help="Session that gets the QA report (the held-out test session).")
+@click.option("-v", "--verbose", is_flag=True,
+              help="List every drop reason, clock note and warning under each session's line "
+                   "(by default they are counted on it: the simulator injects them on purpose, "
+                   "and the QA report lists them).")
 @click.pass_context
 def demo_command(ctx: click.Context, root: Path, session_spec: str, scenes_per_session: int,
-                 seconds: float, seed: int, workers: int, qa_session: int) -> None:
+                 seconds: float, seed: int, workers: int, qa_session: int, verbose: bool) -> None:
     """Synthesise sample data and run the main jobs on it (synth, build-targets, validate, qa)."""
     from .build import build_targets_command
     from .qa.report import qa_command
+    from .sim.manifest import fault_summary, read_manifest
     from .sim.synth import synth_command
     from .validate import validate_command
 
@@ -48,7 +53,8 @@ def demo_command(ctx: click.Context, root: Path, session_spec: str, scenes_per_s
                seconds=seconds, seed=seed, workers=workers)
     _step(f"2/4 build-targets: sessions {spec} -> {targets}")
     ctx.invoke(build_targets_command, session_spec=spec, raw_root=raw, out_root=targets,
-               workers=workers)
+               workers=workers, brief=not verbose)
+    click.echo(fault_summary(read_manifest(raw), sessions))
     if qa_session not in sessions:
         click.echo(f"(session {qa_session} not built: no validate/qa step)")
         return

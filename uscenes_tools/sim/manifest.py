@@ -16,6 +16,8 @@ wall clock or the output directory, so the same parameters give the same bytes.
 from __future__ import annotations
 
 import json
+from collections import Counter
+from collections.abc import Iterable
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any, Self
@@ -124,3 +126,22 @@ def read_manifest(out: Path) -> Manifest:
     except ValueError as exc:
         raise FormatError(f"{path}: not valid JSON ({exc})") from exc
     return Manifest.from_dict(data, str(path))
+
+
+def fault_summary(manifest: Manifest, sessions: Iterable[int] | None = None) -> str:
+    """One line: the messages the simulator dropped and recorded twice, per stream, summed over
+    the scenes of ``sessions`` (all by default), and any sonar clock offset it injected."""
+    wanted = None if sessions is None else set(sessions)
+    dropped: Counter[str] = Counter()
+    duplicated: Counter[str] = Counter()
+    offsets = 0
+    for entry in manifest.scenes:
+        if wanted is not None and entry.session not in wanted:
+            continue
+        for stream, counts in entry.faults.get("streams", {}).items():
+            dropped[stream] += counts.get("dropped", 0)
+            duplicated[stream] += counts.get("duplicated", 0)
+        offsets += bool(entry.faults.get("sonar_clock_offset_ns"))
+    streams = ", ".join(f"{s} {dropped[s]} / {duplicated[s]}" for s in sorted(dropped | duplicated))
+    offset = f"; sonar clock offset in {offsets} scene(s)" if offsets else ""
+    return f"injected faults (dropped / recorded twice): {streams or 'none'}{offset}"
