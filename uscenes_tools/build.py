@@ -57,6 +57,7 @@ from .files import atomic_output, files_of, scene_name, sha256_of, write_json_at
 from .frame_recipe import frame_targets
 from .locks import LOCK_NAME, exclusive_lock
 from .masks import camera_visible_mask, sector_mask
+from .raycast import raycast_bev_indexed
 from .records import CameraInfo
 from .rosio.reader import LogStreams, read_streams
 from .sessions import DEFAULT_RAW_ROOT, DEFAULT_TARGETS_ROOT, parse_sessions, session_dirname
@@ -480,6 +481,8 @@ def _scene_results(jobs: Sequence[SceneJob], workers: int) -> Iterator[Iterator[
         yield map(build_scene, jobs)
         return
     method = "fork" if "fork" in multiprocessing.get_all_start_methods() else "spawn"
+    if method == "fork":
+        _load_kernels(jobs[0].cfg)
     context = multiprocessing.get_context(method)
     with ProcessPoolExecutor(max_workers=min(workers, len(jobs)), mp_context=context,
                              initializer=_die_with_parent, initargs=(os.getpid(),)) as pool:
@@ -488,6 +491,13 @@ def _scene_results(jobs: Sequence[SceneJob], workers: int) -> Iterator[Iterator[
         except BaseException:
             pool.shutdown(wait=True, cancel_futures=True)  # scenes not started are not built
             raise
+
+
+def _load_kernels(cfg: PipelineConfig) -> None:
+    """Load the ray caster's compiled kernels (numba's on-disk cache) in the parent, once, so
+    that forked workers inherit them instead of each loading them again (~0.3 s CPU apiece)."""
+    ray = np.array([[1.0, 0.0]])
+    raycast_bev_indexed(ray, np.zeros((1, 2)), np.zeros(1, np.int64), cfg.grid)
 
 
 _PR_SET_PDEATHSIG = 1  # linux/prctl.h
@@ -936,7 +946,7 @@ def build_targets_command(session_spec: str, raw_root: Path, out_root: Path, pip
     for session in sessions:
         check_out_dir(Path(out_root) / session_dirname(session))
     for session in sessions:
-        with tqdm(total=scene_counts[session], unit="scene", desc=session_dirname(session)) as bar:
+        with tqdm(total=scene_counts[session], unit="scene", desc=session_dirname(session), leave=False) as bar:
             frames = 0
 
             def progress(scene: str, n: int, bar: tqdm = bar) -> None:
