@@ -2,7 +2,11 @@
 side by side for every source given (one column each), and the range-image picture.
 
     python benchmarks/sonar_realism.py tests/data/real/ship_short.sonar /tmp/sim/session_04/scene_000.mcap
-    python benchmarks/sonar_realism.py REAL.sonar SIM.mcap --figure docs/img/sonar_realism.png
+    python benchmarks/sonar_realism.py tests/data/real/ship_short.sonar sim:hull --figure docs/img/sonar_realism.png
+
+``sim:hull`` (or ``sim:hull:SEED``) is no file: it simulates 4 s of the sonar in front of a
+ship hull at the real recording's ranges (``uscenes_tools.sim.sonar_scene``), the scene the
+realism tests use.
 
 The first source is the reference: every other column is marked ``ok`` where it lies within
 +-25 % of the reference's value or within the reference scans' own spread (whichever is
@@ -17,12 +21,13 @@ from pathlib import Path
 
 import numpy as np
 
-from uscenes_tools.config import load_pipeline
+from uscenes_tools.config import PipelineConfig, load_pipeline
 from uscenes_tools.sonar_stats import (
     RangeImages,
     Statistic,
     read_range_images,
     sonar_stats,
+    to_range_images,
     tolerance,
     within_tolerance,
 )
@@ -81,13 +86,24 @@ def draw(names: list[str], images: list[RangeImages], path: Path) -> None:
     plt.close(fig)
 
 
+def _read(source: Path, cfg: PipelineConfig | None) -> RangeImages:
+    """A log's range images, or those of the simulated hull scene for ``sim:hull[:SEED]``."""
+    name = str(source)
+    if name.startswith("sim:hull"):
+        from uscenes_tools.sim.sonar_scene import hull_scans
+
+        seed = int(name.split(":")[2]) if name.count(":") == 2 else 0
+        return to_range_images(hull_scans(seed))
+    return read_range_images(source, None if source.suffix == ".sonar" else cfg)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
                                      formatter_class=argparse.RawDescriptionHelpFormatter,
                                      epilog=__doc__.split("\n\n", 1)[1])
     parser.add_argument("sources", nargs="+", type=Path,
-                        help="sonar sources: .sonar, .mcap, rosbag2 directory or .bag; the "
-                             "first is the reference")
+                        help="sonar sources: .sonar, .mcap, rosbag2 directory, .bag or sim:hull[:SEED]; "
+                             "the first is the reference")
     parser.add_argument("--label", action="append", default=[],
                         help="column name of each source, in order (default: the file name)")
     parser.add_argument("--pipeline", default=None,
@@ -97,7 +113,7 @@ def main() -> None:
     args = parser.parse_args()
     cfg = load_pipeline(args.pipeline) if args.pipeline else None
     names = [*args.label, *(p.name for p in args.sources[len(args.label):])]
-    images = [read_range_images(p, None if p.suffix == ".sonar" else cfg) for p in args.sources]
+    images = [_read(p, cfg) for p in args.sources]
     for name, im in zip(names, images, strict=True):
         print(f"{name}: {len(im.ranges)} scans")
     print(format_table(names, [sonar_stats(im) for im in images]))

@@ -231,8 +231,12 @@ def isolated_fraction(images: RangeImages, band: tuple[float, float] = FAR_BAND_
 
 
 def scan_intervals_ms(images: RangeImages) -> np.ndarray:
-    """(S-1,) time between consecutive scans in ms."""
-    return np.diff(images.stamps_ns) / 1e6
+    """Time between consecutive scans in ms; a gap of more than 1.5 median intervals is a
+    scan the recorder lost (a fault of the log, not of the sensor's timing): left out."""
+    intervals = np.diff(images.stamps_ns) / 1e6
+    if intervals.size == 0:
+        return intervals
+    return intervals[intervals <= 1.5 * np.median(intervals)]
 
 
 def intensity_values(images: RangeImages) -> np.ndarray:

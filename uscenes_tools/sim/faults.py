@@ -17,8 +17,10 @@ import numpy as np
 NS = 1_000_000_000
 MS = 1_000_000
 STREAMS = ("image", "camera_info", "sonar", "pose", "tf")
-SONAR_RATE_HZ = (5.2, 5.9)  # the 3D-15 pings at ~5-6 Hz depending on range and settings
-SONAR_PERIOD_JITTER_MS = 8.0
+# The 3D-15 at its 15 m range setting: 166.6 ms between scans, 0.35 ms (1 sigma) of jitter,
+# as measured on the real recording (tests/data/real/ship_short.sonar).
+SONAR_PERIOD_MS = 166.6
+SONAR_PERIOD_JITTER_MS = 0.35
 # (base latency range in ms, jitter sigma in ms) per stream.
 LATENCY_MS = {"image": ((45.0, 110.0), 8.0), "sonar": ((5.0, 30.0), 3.0),
               "pose": ((3.0, 12.0), 1.5)}
@@ -81,13 +83,12 @@ def camera_schedule(rng: np.random.Generator, start_ns: int, end_ns: int, hz: fl
 
 
 def sonar_schedule(rng: np.random.Generator, start_ns: int, end_ns: int) -> np.ndarray:
-    """Pings at 5.2-5.9 Hz with a per-ping period jitter (the device's own scheduling)."""
-    rate = rng.uniform(*SONAR_RATE_HZ)
-    count = int((end_ns - start_ns) / NS * rate) + 2
-    periods = NS / rate + rng.normal(0.0, SONAR_PERIOD_JITTER_MS * MS, count)
-    periods = np.clip(periods, NS / 7.0, NS / 4.5)
+    """Pings every 166.6 ms with a small per-ping period jitter (the device's own clock)."""
+    period = SONAR_PERIOD_MS * MS
+    count = int((end_ns - start_ns) / period) + 2
+    periods = period + rng.normal(0.0, SONAR_PERIOD_JITTER_MS * MS, count)
     offsets = np.concatenate([[0.0], np.cumsum(periods[:-1])])
-    times = start_ns + MS + rng.uniform(0.0, NS / rate) + offsets
+    times = start_ns + MS + rng.uniform(0.0, period) + offsets
     return _inside(np.round(times).astype(np.int64), start_ns, end_ns)
 
 

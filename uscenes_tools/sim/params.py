@@ -21,7 +21,7 @@ from ..sessions import ALL_SESSIONS
 
 LOG_FORMATS = ("mcap", "db3", "bag")
 MIN_SECONDS = 0.5
-SIM_MODEL_VERSION = 1  # bump when a change of the models changes the output bytes
+SIM_MODEL_VERSION = 2  # bump when a change of the models changes the output bytes
 
 # Standard rotation camera_link (x forward, y left, z up) -> camera_optical_frame
 # (x right, y down, z forward), as robot_state_publisher rigs declare it: rpy (-90, 0, -90) deg.

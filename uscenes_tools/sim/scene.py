@@ -206,7 +206,7 @@ def _scans(caster: MeshCaster, world: WorldMesh, trajectory: Trajectory,
         points, beams = sonar.ping_points(ping)
         intensity = None
         if params.intensity:
-            intensity = sonar.intensity_of(ping.strength_db.reshape(-1)[beams])
+            intensity = sonar.intensity_of(ping.strength_db.reshape(-1)[beams], model)
         scan = SonarScan(stamp_ns=int(stream.header_ns[index]), log_time_ns=log_ns,
                          frame_id=cfg.frames.sonar, points=points, intensity=intensity,
                          beams_total=sonar.BEAMS_H * sonar.BEAMS_V, topic=cfg.topics.sonar)

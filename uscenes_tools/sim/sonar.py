@@ -31,21 +31,42 @@ RANGE_MIN = 0.3  # m, the transducer's blanking distance
 PIXEL_SCALE = 25.0 / 32768.0  # m per range unit of the Range Image Protocol
 
 
+# What a beam's reported range is (``Ping.echo``).
+NO_ECHO, SURFACE, FOOTPRINT, BEHIND, IN_FRONT, OUTLIER = range(6)
+ECHO_KINDS = ("none", "surface", "footprint", "behind", "in_front", "outlier")
+BEAM_STEP_DEG = (FOV_V_DEG / (BEAMS_V - 1), FOV_H_DEG / (BEAMS_H - 1))  # rows, columns
+
+
 @dataclass(frozen=True)
 class SonarModel:
-    """Noise and detection parameters of the simulated sonar."""
+    """Echo, detection and noise parameters of the simulated sonar, calibrated on the real
+    3D-15 recording (tests/data/real/ship_short.sonar; docs/sensor_models.md, "Sonar")."""
 
     range_max: float = 15.0  # the device's range setting
-    range_noise: float = 0.01  # m, 1 sigma
-    range_noise_relative: float = 0.001  # of the range, 1 sigma
-    outlier_fraction: float = 0.004  # of the detected beams
+    range_noise: float = 0.0023  # m, 1 sigma at 1 m ...
+    range_noise_exponent: float = 1.35  # ... growing as range ** exponent
+    noise_shared: float = 0.75  # part of the range noise shared by neighbouring beams (0-1)
+    noise_correlation: float = 1.0  # beams, Gaussian width of the shared part
+    beam_width_deg: float = 0.6  # -3 dB two-way width of a beam's footprint
+    footprint_beams: tuple[int, int] = (1, 1)  # footprint half-size in rows, columns
+    behind_db: float = -8.3  # a multipath echo behind the surface, re the surface's echo
+    in_front_db: float = -6.8  # a side-lobe / water-column echo in front of it
+    echo_offset_m: tuple[float, float] = (0.35, 3.0)  # range offset of those echoes (log-uniform)
+    ghost_db: float = 6.0  # 1 sigma of their strength, shared over patches of ...
+    ghost_beams: float = 3.0  # ... this many beams
+    ghost_db_per_m: float = 1.0  # their extra loss per metre of range (a longer bounce path)
+    ghost_path_beams: float = 8.0  # beams over which their extra path changes
+    outlier_fraction: float = 0.002  # of the detected beams: a spurious range in the water
     absorption_db_per_m: float = 0.12  # two-way at the 3D-15's 1.2 MHz is ~0.3 dB/m
-    speckle_db: float = 6.0  # 1 sigma of the log-normal fading
-    speckle_correlation: float = 1.2  # beams, of the correlated part
-    threshold_db: float = -35.0  # detection threshold, relative to a normal echo at 1 m
+    texture_db: float = 5.0  # 1 sigma of a surface's backscatter over it, fixed in the world
+    texture_scale_m: float = 0.35  # its wavelength
+    speckle_db: float = 4.0  # 1 sigma of the log-normal fading shared over a few beams
+    speckle_correlation: float = 1.5  # beams, of that shared fading
+    threshold_db: float = -32.0  # detection threshold, relative to a normal echo at 1 m
+    intensity_per_db: float = 4.0  # device strength units per dB above the threshold
 
-    def to_dict(self) -> dict[str, float]:
-        return {k: float(v) for k, v in self.__dict__.items()}
+    def to_dict(self) -> dict[str, float | list[float]]:
+        return {k: list(v) if isinstance(v, tuple) else float(v) for k, v in self.__dict__.items()}
 
 
 @dataclass(frozen=True)
@@ -54,11 +75,16 @@ class Ping:
 
     ranges: np.ndarray  # (64, 256) float32 metres, 0 where there is no return
     strength_db: np.ndarray  # (64, 256) float32 echo level, -inf where there is no return
-    outlier: np.ndarray  # (64, 256) bool: the range is a speckle outlier, not the surface
+    echo: np.ndarray  # (64, 256) uint8 what the range is: NO_ECHO, SURFACE, ... (ECHO_KINDS)
 
     @property
     def valid(self) -> np.ndarray:
         return self.ranges > 0
+
+    @property
+    def outlier(self) -> np.ndarray:
+        """(64, 256) bool: the range is a speckle outlier in the water, not an echo."""
+        return self.echo == OUTLIER
 
 
 def beam_directions() -> np.ndarray:
@@ -97,21 +123,143 @@ def simulate_ping(caster: MeshCaster, T_world_sonar: np.ndarray, reflectivity: n
                   rng: np.random.Generator) -> Ping:
     """One noisy, quantised scan (see the module docstring)."""
     t, triangle, cos_inc = first_returns(caster, T_world_sonar, model.range_max)
-    hit = np.isfinite(t)
     structure = triangle_structure[np.maximum(triangle, 0)]
     level = _echo_level(t, cos_inc, reflectivity[structure], model)
-    level = level + _speckle(rng, model)
-    detected = hit & (level > model.threshold_db)
-    ranges = np.where(detected, t, 0.0)
-    noise_sigma = model.range_noise + model.range_noise_relative * ranges
-    ranges = np.where(detected, ranges + rng.standard_normal(ranges.shape) * noise_sigma, 0.0)
+    level = np.where(np.isfinite(t), level + _texture_db(T_world_sonar, t, model), -np.inf)
+    ranges, strength, echo = _strongest_echo(t, level, model, rng)
+    # The reported echo fades too, beam by beam and scan by scan: the dropouts.
+    strength = strength + _fading(rng, t.shape) + _speckle(rng, model)
+    detected = strength > model.threshold_db
+    ranges = np.where(detected, ranges + _range_noise(ranges, model, rng), 0.0)
+    echo = np.where(detected, echo, NO_ECHO).astype(np.uint8)
     outlier = detected & (rng.random(ranges.shape) < model.outlier_fraction)
     # An outlier is an echo from the water column (fish, debris) in front of the surface.
     ranges = np.where(outlier, rng.uniform(0.2, 0.95, ranges.shape) * ranges, ranges)
+    echo[outlier] = OUTLIER
     quantised = np.round(np.clip(ranges, 0.0, model.range_max) / PIXEL_SCALE) * PIXEL_SCALE
     quantised = np.where(detected, np.maximum(quantised, PIXEL_SCALE), 0.0)
-    strength = np.where(detected, level, -np.inf)
-    return Ping(quantised.astype(np.float32), strength.astype(np.float32), outlier)
+    strength = np.where(detected, strength, -np.inf)
+    return Ping(quantised.astype(np.float32), strength.astype(np.float32), echo)
+
+
+def _strongest_echo(t: np.ndarray, level: np.ndarray, model: SonarModel,
+                    rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per beam the strongest of its competing echoes: the surfaces in its footprint (its own
+    and its neighbours' first surfaces, weighted by the beam pattern), a multipath echo behind
+    its surface and a side-lobe echo in front of it, each with its own Rayleigh fading this
+    scan. Returns (64, 256) range, the winner's level before its fading (dB, -inf for none)
+    and echo kind."""
+    half_r, half_c = model.footprint_beams
+    t = t.astype(np.float32)
+    level = level.astype(np.float32)
+    t_pad = np.pad(np.where(np.isfinite(t), t, np.float32(0.0)), ((half_r,), (half_c,)))
+    level_pad = np.pad(level, ((half_r,), (half_c,)), constant_values=-np.inf)
+    best = _Best(np.zeros_like(t), np.full(t.shape, -np.inf, np.float32),
+                 np.full(t.shape, -np.inf, np.float32), np.zeros(t.shape, dtype=np.uint8))
+    footprint = _footprint(model)
+    fading = iter(_fading(rng, (len(footprint) + 2, *t.shape)))  # one draw for all echoes
+    for di, dj, pattern_db in footprint:
+        window = (slice(half_r + di, half_r + di + t.shape[0]),
+                  slice(half_c + dj, half_c + dj + t.shape[1]))
+        base = level_pad[window] + np.float32(pattern_db)
+        best.keep_stronger(base, base + next(fading), t_pad[window],
+                           SURFACE if di == dj == 0 else FOOTPRINT)
+    low, high = np.log(model.echo_offset_m)
+    # A secondary echo's extra path and strength vary smoothly over the beams (it is a mirror
+    # image of a surface, or a side lobe on one), so where it wins it wins in patches that
+    # form a ghost surface, not scattered points. Fields: [behind, in front].
+    extra = np.exp(low + (high - low) * _smooth_uniform(rng, (2, *t.shape),
+                                                        model.ghost_path_beams))
+    patches = _smooth_normal(rng, (2, *t.shape), model.ghost_beams) * np.float32(model.ghost_db)
+    ghost_loss = np.float32(model.ghost_db_per_m) * t
+    for k, (kind, gain_db, sign) in enumerate(((BEHIND, model.behind_db, 1.0),
+                                               (IN_FRONT, model.in_front_db, -1.0))):
+        ghost = np.where(np.isfinite(t), t + np.float32(sign) * extra[k], np.float32(0.0))
+        base = np.where((ghost >= RANGE_MIN) & (ghost <= model.range_max),
+                        level + np.float32(gain_db) - ghost_loss + patches[k],
+                        np.float32(-np.inf))
+        best.keep_stronger(base, base + next(fading), ghost, kind)
+    return best.range, best.base, best.echo
+
+
+@dataclass
+class _Best:
+    """The strongest echo so far, per beam: range, level before and after its fading, kind."""
+
+    range: np.ndarray
+    base: np.ndarray
+    faded: np.ndarray
+    echo: np.ndarray
+
+    def keep_stronger(self, base: np.ndarray, faded: np.ndarray, ranges: np.ndarray,
+                      kind: int) -> None:
+        """Where ``faded`` (dB) beats the best so far, take this echo (in place)."""
+        stronger = faded > self.faded
+        np.copyto(self.range, ranges, where=stronger)
+        np.copyto(self.base, base, where=stronger)
+        np.copyto(self.faded, faded, where=stronger)
+        np.copyto(self.echo, np.uint8(kind), where=stronger)
+
+
+def _footprint(model: SonarModel) -> list[tuple[int, int, float]]:
+    """(row offset, column offset, beam pattern loss in dB) of the beams whose surfaces
+    compete in one beam's footprint: a Gaussian beam, diagonal neighbours left out (at the
+    3D-15's beam spacing they are 17 dB down and never win)."""
+    half_r, half_c = model.footprint_beams
+    out = []
+    for di in range(-half_r, half_r + 1):
+        for dj in range(-half_c, half_c + 1):
+            if di and dj:
+                continue
+            offset = np.hypot(di * BEAM_STEP_DEG[0], dj * BEAM_STEP_DEG[1])
+            out.append((di, dj, -3.0 * (2 * offset / model.beam_width_deg) ** 2))
+    return out
+
+
+def _fading(rng: np.random.Generator, shape: tuple[int, ...]) -> np.ndarray:
+    """float32 Rayleigh fading of one echo in dB (its intensity is exponentially distributed)."""
+    power = rng.standard_exponential(shape, dtype=np.float32)
+    return np.float32(10.0) * np.log10(np.maximum(power, np.float32(1e-12)))
+
+
+_FIELD_TILE = (4 * BEAMS_V, 4 * BEAMS_H)  # a periodic smooth field, 16 scans in size
+_FIELDS: dict[float, np.ndarray] = {}
+
+
+def _smooth_normal(rng: np.random.Generator, shape: tuple[int, ...], width: float) -> np.ndarray:
+    """float32 unit-variance normal fields of ``shape`` (..., 64, 256) that vary smoothly over
+    ``width`` beams: windows at random places (and signs) of one periodic field per width.
+
+    Filtering a fresh field per ping would cost more than the rest of the ping; the field is
+    drawn once per process from a fixed seed, so a scan's fields depend on ``rng`` only."""
+    field = _FIELDS.get(width)
+    if field is None:
+        white = np.random.default_rng(int(width * 1000)).standard_normal(_FIELD_TILE)
+        field = gaussian_filter(white, width, mode="wrap")
+        field = ((field - field.mean()) / field.std()).astype(np.float32)
+        field = np.tile(field, (2, 2))  # any window of the tile's size is a slice
+        field.setflags(write=False)
+        _FIELDS[width] = field
+    count = int(np.prod(shape[:-2], dtype=np.int64))
+    rows = rng.integers(0, _FIELD_TILE[0], count)
+    cols = rng.integers(0, _FIELD_TILE[1], count)
+    signs = rng.choice(np.array([-1.0, 1.0], np.float32), count)
+    out = np.stack([sign * field[i:i + shape[-2], j:j + shape[-1]]
+                    for i, j, sign in zip(rows.tolist(), cols.tolist(), signs, strict=True)])
+    return out.reshape(shape)
+
+
+def _smooth_uniform(rng: np.random.Generator, shape: tuple[int, ...], width: float) -> np.ndarray:
+    """float32 values in (0, 1) of ``shape`` (..., 64, 256), smooth over ``width`` beams."""
+    return np.float32(0.5) * (np.float32(1.0) + np.tanh(_smooth_normal(rng, shape, width)))
+
+
+def _range_noise(ranges: np.ndarray, model: SonarModel, rng: np.random.Generator) -> np.ndarray:
+    """(64, 256) m: Gaussian range noise growing with range, partly shared by neighbours."""
+    shared = _smooth_normal(rng, ranges.shape, model.noise_correlation)
+    unit = (np.sqrt(model.noise_shared) * shared
+            + np.sqrt(1 - model.noise_shared) * rng.standard_normal(ranges.shape))
+    return unit * model.range_noise * np.maximum(ranges, 0.0) ** model.range_noise_exponent
 
 
 def _echo_level(t: np.ndarray, cos_inc: np.ndarray, reflectivity: np.ndarray,
@@ -125,13 +273,34 @@ def _echo_level(t: np.ndarray, cos_inc: np.ndarray, reflectivity: np.ndarray,
                 - model.absorption_db_per_m * r)
 
 
+# Directions (unit, world frame) and phases of the plane waves of the surface texture: few
+# enough to be cheap, at angles that do not line up, so the pattern does not look periodic.
+_TEXTURE_WAVES = np.array([[0.80, 0.36, 0.48], [-0.28, 0.91, 0.30], [0.45, -0.55, 0.70],
+                           [-0.66, -0.20, 0.72], [0.10, 0.68, -0.73]])
+_TEXTURE_RATIOS = np.array([1.0, 1.37, 0.71, 1.83, 0.53])[:, None]  # wavelength multipliers
+_TEXTURE_PHASES = np.array([0.3, 2.1, 4.0, 5.2, 1.1])[:, None]
+
+
+def _texture_db(T_world_sonar: np.ndarray, t: np.ndarray, model: SonarModel) -> np.ndarray:
+    """(64, 256) dB: a surface's backscatter varies over it (growth, rust, roughness) but not
+    from scan to scan: a sum of plane waves of the hit point's world position."""
+    # k . (origin + t d) = k . origin + t (k R) . d_sonar. Written out instead of matmul:
+    # BLAS's thread pool would spin on the cores open3d needs next (see caster.rotate).
+    k = 2 * np.pi / (model.texture_scale_m * _TEXTURE_RATIOS) * _TEXTURE_WAVES
+    phase = (k * T_world_sonar[:3, 3]).sum(axis=1) + _TEXTURE_PHASES[:, 0]
+    kR = (k[:, :, None] * T_world_sonar[:3, :3][None]).sum(axis=1).astype(np.float32)
+    along = (kR[:, 0:1] * _BEAMS_F32[:, 0] + kR[:, 1:2] * _BEAMS_F32[:, 1]
+             + kR[:, 2:3] * _BEAMS_F32[:, 2])
+    r = np.where(np.isfinite(t), t, 0.0).astype(np.float32).reshape(1, -1)
+    waves = np.sin(along * r + phase.astype(np.float32)[:, None])
+    gain = np.float32(model.texture_db * np.sqrt(2.0 / len(waves)))
+    return (gain * waves.sum(axis=0)).reshape(t.shape)
+
+
 def _speckle(rng: np.random.Generator, model: SonarModel) -> np.ndarray:
-    """(64, 256) dB: log-normal fading, half correlated over a few beams, half per beam."""
-    white = rng.standard_normal((BEAMS_V, BEAMS_H))
-    smooth = gaussian_filter(rng.standard_normal((BEAMS_V, BEAMS_H)), model.speckle_correlation,
-                             mode="wrap")
-    smooth /= max(float(smooth.std()), 1e-9)
-    return model.speckle_db * (0.7 * smooth + 0.7 * white)
+    """(64, 256) dB: log-normal fading correlated over a few beams (the rest of the fading is
+    each echo's own, in ``_strongest_echo``)."""
+    return model.speckle_db * _smooth_normal(rng, (BEAMS_V, BEAMS_H), model.speckle_correlation)
 
 
 def ping_points(ping: Ping) -> tuple[np.ndarray, np.ndarray]:
@@ -149,6 +318,9 @@ def organized_points(ping: Ping) -> np.ndarray:
     return points
 
 
-def intensity_of(strength_db: np.ndarray) -> np.ndarray:
-    """Echo level in dB -> the 0-255 log scale of the sonar's signal strength image."""
-    return np.clip(2.5 * (strength_db + 60.0), 0.0, 255.0).astype(np.float32)
+def intensity_of(strength_db: np.ndarray, model: SonarModel | None = None) -> np.ndarray:
+    """Echo level in dB -> the device's 8-bit signal strength (1 at the detection threshold,
+    whole numbers up to 255), as float32 for the PointCloud2 ``intensity`` field."""
+    model = model or SonarModel()
+    units = 1.0 + model.intensity_per_db * (np.asarray(strength_db) - model.threshold_db)
+    return np.clip(np.round(units), 1.0, 255.0).astype(np.float32)
