@@ -49,12 +49,12 @@ class SonarModel:
     noise_correlation: float = 1.0  # beams, Gaussian width of the shared part
     beam_width_deg: float = 0.6  # -3 dB two-way width of a beam's footprint
     footprint_beams: tuple[int, int] = (1, 1)  # footprint half-size in rows, columns
-    behind_db: float = -8.3  # a multipath echo behind the surface, re the surface's echo
-    in_front_db: float = -6.8  # a side-lobe / water-column echo in front of it
+    behind_db: float = -7.7  # a multipath echo behind the surface, re the surface's echo
+    in_front_db: float = -6.2  # a side-lobe / water-column echo in front of it
     echo_offset_m: tuple[float, float] = (0.35, 3.0)  # range offset of those echoes (log-uniform)
     ghost_db: float = 6.0  # 1 sigma of their strength, shared over patches of ...
     ghost_beams: float = 3.0  # ... this many beams
-    ghost_db_per_m: float = 1.0  # their extra loss per metre of range (a longer bounce path)
+    ghost_db_per_m: float = 1.2  # their extra loss per metre of range (a longer bounce path)
     ghost_path_beams: float = 8.0  # beams over which their extra path changes
     outlier_fraction: float = 0.002  # of the detected beams: a spurious range in the water
     absorption_db_per_m: float = 0.12  # two-way at the 3D-15's 1.2 MHz is ~0.3 dB/m
@@ -134,7 +134,8 @@ def simulate_ping(caster: MeshCaster, T_world_sonar: np.ndarray, reflectivity: n
     echo = np.where(detected, echo, NO_ECHO).astype(np.uint8)
     outlier = detected & (rng.random(ranges.shape) < model.outlier_fraction)
     # An outlier is an echo from the water column (fish, debris) in front of the surface.
-    ranges = np.where(outlier, rng.uniform(0.2, 0.95, ranges.shape) * ranges, ranges)
+    ranges = np.where(outlier, rng.uniform(0.2, 0.95, ranges.shape) * np.where(
+        np.isfinite(t), t, ranges), ranges)
     echo[outlier] = OUTLIER
     quantised = np.round(np.clip(ranges, 0.0, model.range_max) / PIXEL_SCALE) * PIXEL_SCALE
     quantised = np.where(detected, np.maximum(quantised, PIXEL_SCALE), 0.0)

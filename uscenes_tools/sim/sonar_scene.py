@@ -27,7 +27,7 @@ SEABED_REFLECTIVITY = 0.5 * ECHO_SCALE
 ROCK_REFLECTIVITY = 1.0 * ECHO_SCALE
 WALL_REFLECTIVITY = 1.2 * ECHO_SCALE  # steel sheet piling
 SEABED_Z = -2.2  # m, the seabed below the sonar
-SPEED_M_S = 0.2  # closing speed, towards the hull
+SPEED_M_S = 0.1  # closing speed, towards the hull
 TURN_DEG_S = 0.5
 PITCH_DEG = 8.0  # sonar looking down
 
