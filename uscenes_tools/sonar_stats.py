@@ -176,7 +176,9 @@ def noise_correlation(images: RangeImages, axis: int) -> np.ndarray:
         d = np.where(np.abs(d) <= JUMP_M, d - np.nanmedian(d), np.nan)
         a, b = (d[:-1], d[1:]) if axis == 0 else (d[:, :-1], d[:, 1:])
         both = np.isfinite(a) & np.isfinite(b)
-        out.append(np.corrcoef(a[both], b[both])[0, 1] if both.sum() > 20 else np.nan)
+        x, y = a[both], b[both]
+        usable = x.size > 20 and x.std() > 0 and y.std() > 0
+        out.append(np.corrcoef(x, y)[0, 1] if usable else np.nan)
     return np.array(out)
 
 

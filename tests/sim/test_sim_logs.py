@@ -139,7 +139,7 @@ def test_rates(dataset: Dataset) -> None:
     camera = sorted({stamp(m.msg) for m in of(dataset, TOPICS.image)})
     sonar = sorted({stamp(m.msg) for m in of(dataset, TOPICS.sonar)})
     assert 1e9 / np.median(np.diff(camera)) >= 10.0
-    assert 5.0 <= 1e9 / np.median(np.diff(sonar)) <= 6.0
+    assert 5.9 <= 1e9 / np.median(np.diff(sonar)) <= 6.1  # the 3D-15's 166.6 ms
     pose = sorted({stamp(m.msg) for m in of(dataset, TOPICS.pose)})
     assert 1e9 / np.median(np.diff(pose)) >= 15.0
 
@@ -190,12 +190,16 @@ def test_sonar_points_lie_on_the_true_geometry(dataset: Dataset) -> None:
         dirs = (points / r[:, None]) @ T[:3, :3].T
         rays = np.column_stack([np.broadcast_to(T[:3, 3], dirs.shape), dirs]).astype(np.float32)
         t_hit = scene.cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy()
-        sigma = model.range_noise + model.range_noise_relative * t_hit
+        sigma = model.range_noise * t_hit ** model.range_noise_exponent
         tolerance = 5 * sigma + PIXEL_SCALE + 1e-3
         on_surface = np.abs(r - t_hit) <= tolerance
-        assert on_surface.mean() > 0.98
-        # What is off the surface are speckle outliers: echoes in front of it, never behind.
-        assert (r[~on_surface] < t_hit[~on_surface]).all()
+        # The device reports the strongest echo: its own surface, or within the footprint a
+        # neighbour's (a few cm off on a smooth surface, more at an edge), or a ghost 0.35-3 m
+        # behind or in front (~6 % each on the real recording). Was: > 98 % on the surface,
+        # the rest in front only (a first-return model).
+        assert on_surface.mean() > 0.75
+        assert ((r - t_hit) > tolerance).mean() < 0.15  # behind: ghosts and footprint edges
+        assert ((t_hit - r) > tolerance).mean() < 0.15  # in front: ghosts and outliers
         checked += 1
     assert checked >= 2
 

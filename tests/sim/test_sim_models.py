@@ -219,12 +219,33 @@ def test_ping_quantises_adds_noise_and_drops_grazing_returns() -> None:
     valid = ping.valid
     units = ping.ranges[valid] / sonar.PIXEL_SCALE
     np.testing.assert_allclose(units, np.round(units), atol=1e-3)  # on the protocol's grid
-    error = ping.ranges[valid] - exact[valid]
-    sigma = model.range_noise + model.range_noise_relative * exact[valid]
+    # The beam's own surface won: only the range noise is off the exact range.
+    own = ping.echo == sonar.SURFACE
+    error = ping.ranges[own] - exact[own]
+    sigma = model.range_noise * exact[own] ** model.range_noise_exponent
     assert np.abs(error).max() < 5 * sigma.max() + sonar.PIXEL_SCALE
     assert 0.3 < np.std(error / sigma) < 1.5
+    # Strong echoes mostly return, grazing ones mostly not. The real device loses ~19 % of
+    # its returning beams from one scan to the next (P(return | returned) = 0.81), so a
+    # steep echo returns 80-95 % of the time, not > 90 % (the old first-return model).
     steep, grazing = cos_inc > 0.45, (cos_inc > 0) & (cos_inc < 0.2) & np.isfinite(exact)
-    assert valid[steep].mean() > 0.9 and valid[grazing].mean() < valid[steep].mean() - 0.3
+    assert valid[steep].mean() > 0.8 and valid[grazing].mean() < valid[steep].mean() - 0.3
+
+
+def test_strongest_echo_is_the_surface_or_a_competing_echo() -> None:
+    """Most beams report their own surface; the rest a neighbour's surface in the footprint,
+    a ghost behind or in front (0.35-3 m off), or an outlier in the water."""
+    T = _level_sonar(2.0, 20.0)
+    ping = sonar.simulate_ping(_plane(0.0), T, np.array([0.55], np.float32),
+                               np.zeros(2, np.int32), sonar.SonarModel(), np.random.default_rng(4))
+    exact, _, _ = sonar.first_returns(_plane(0.0), T, 15.0)
+    kinds = np.bincount(ping.echo[ping.valid], minlength=len(sonar.ECHO_KINDS))
+    share = kinds / kinds.sum()
+    assert share[sonar.SURFACE] > 0.4 and share[sonar.SURFACE] + share[sonar.FOOTPRINT] > 0.8
+    assert 0.02 < share[sonar.BEHIND] < 0.15 and 0.02 < share[sonar.IN_FRONT] < 0.15
+    behind, in_front = ping.echo == sonar.BEHIND, ping.echo == sonar.IN_FRONT
+    assert (ping.ranges[behind] > exact[behind] + 0.2).all()
+    assert (ping.ranges[in_front] < exact[in_front] - 0.2).all()
 
 
 def test_outliers_lie_in_front_of_the_surface() -> None:
@@ -271,7 +292,9 @@ def test_schedules_rates_latencies_and_faults() -> None:
     image, sonar_stream = timing.streams["image"], timing.streams["sonar"]
     assert abs(np.median(np.diff(image.true_ns)) / 1e9 - 1 / 12) < 1e-3
     rate = 1e9 / np.median(np.diff(sonar_stream.true_ns))
-    assert 5.0 <= rate <= 6.0 and np.diff(sonar_stream.true_ns).std() > 2e6  # jitter
+    # The real 3D-15 scans every 166.6 +- 0.35 ms (6.0 Hz): was 5.0-6.0 Hz with > 2 ms jitter.
+    period = np.diff(sonar_stream.true_ns)
+    assert 5.9 <= rate <= 6.1 and 2e5 < period.std() < 5e5  # jitter
     for s in timing.streams.values():
         assert (s.true_ns >= timing.start_ns).all() and (s.true_ns < timing.end_ns).all()
         assert (s.latency_ns >= 3_000_000).all() and (s.latency_ns <= 150_000_000).all()

@@ -1,4 +1,4 @@
-"""Water Linked Sonar 3D-15 model: 256 x 64 beams over 90 x 40 deg, first return to 15 m.
+"""Water Linked Sonar 3D-15 model: 256 x 64 beams over 90 x 40 deg, strongest echo to 15 m.
 
 Beam layout and axes follow the sonar's Range Image Protocol as ``wlsonar.range_image_to_xyz``
 decodes it: pixel (row i, column j) looks along yaw = j/255 * 90 deg - 45 deg and
@@ -6,14 +6,24 @@ pitch = i/63 * 40 deg - 20 deg; the direction in the driver frame (x forward, y 
 z down) is (cos p cos y, cos p sin y, -sin p). Ranges are quantised to the protocol's pixel
 scale of 25/32768 m.
 
-Per beam: the exact first intersection with the scene mesh (``MeshCaster``) within
-[RANGE_MIN, range_max]; an echo strength from the surface's acoustic reflectivity, the
-incidence angle (Lambert-like ``cos^1.5``), spreading and absorption; spatially correlated
-speckle fading; detection above a threshold. Grazing and far, weak echoes therefore drop out
-the way they do on the device, which reports ~61-67 % of its 16,384 beams in typical scenes
-(10,037-10,976 in the recording in ``shared/data``). Detected ranges get Gaussian noise, a
-few beams become speckle outliers (a spurious range in the water column), then everything
-is quantised.
+The device reports per beam the strongest echo, not the first surface. Per ping:
+
+1. the exact first surface of every beam (``MeshCaster``; the truth and the oracle use
+   only this), and its echo level: reflectivity, incidence (``cos^1.5``), spreading,
+   absorption, and a texture of the surface's backscatter fixed in the world;
+2. competing echoes per beam, each with its own Rayleigh fading this scan: the first surfaces
+   of the beams in its footprint (a Gaussian beam pattern), a multipath echo behind its
+   surface and a side-lobe echo in front of it (ghosts; their extra path and strength vary
+   smoothly over the beams, so they form ghost patches); the strongest wins;
+3. detection: the winner fades again (Rayleigh, per beam and scan) under a speckle shared
+   over a few beams, and returns only above the threshold: dropouts depend on incidence,
+   range and strength and change every scan;
+4. range noise growing as ``range ** 1.35``, three quarters of it shared by neighbouring
+   beams; a few water-column outliers in front of the surface; quantisation.
+
+The parameters (``SonarModel``) are calibrated on the real recording
+(tests/data/real/ship_short.sonar) with ``sonar_scene.hull_scans``; the statistics and
+their tolerance: ``uscenes_tools.sonar_stats`` and docs/sensor_models.md, "Sonar".
 """
 
 from __future__ import annotations
@@ -62,7 +72,7 @@ class SonarModel:
     texture_scale_m: float = 0.35  # its wavelength
     speckle_db: float = 4.0  # 1 sigma of the log-normal fading shared over a few beams
     speckle_correlation: float = 1.5  # beams, of that shared fading
-    threshold_db: float = -32.0  # detection threshold, relative to a normal echo at 1 m
+    threshold_db: float = -39.0  # detection threshold, relative to a normal echo at 1 m
     intensity_per_db: float = 4.0  # device strength units per dB above the threshold
 
     def to_dict(self) -> dict[str, float | list[float]]:

@@ -18,10 +18,10 @@ from . import faults, meshes, sonar
 from .caster import MeshCaster
 from .params import RigParams
 
-# Reflectivities: the world's materials (world._LOOKS) scaled by 0.4 (-8 dB), so that the
+# Reflectivities: the world's materials (world._LOOKS) scaled by 0.18 (-15 dB), so that the
 # echo margin above the detection threshold, and with it the intensity scale and the
 # dropouts, is the real recording's on its hull (intensity median ~50).
-ECHO_SCALE = 0.4
+ECHO_SCALE = 0.18
 HULL_REFLECTIVITY = 1.2 * ECHO_SCALE  # the wreck's
 SEABED_REFLECTIVITY = 0.5 * ECHO_SCALE
 ROCK_REFLECTIVITY = 1.0 * ECHO_SCALE
