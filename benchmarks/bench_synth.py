@@ -21,6 +21,7 @@ import tempfile
 import time
 from pathlib import Path
 
+import cv2
 import numpy as np
 
 from uscenes_tools.config import load_pipeline
@@ -90,25 +91,48 @@ def bench_steps(params: SynthParams, repeat: int) -> None:
                        before[1] + time.perf_counter() - wall)
         return out
 
+    grid = renderer.grid
+    edge_share = 0.0
+
+    def shade(origin, dirs, hits, pixels, lamps):
+        out = np.empty((dirs.shape[0], 3), dtype=np.float32)
+        _shade(origin, dirs, hits.t, hits.primitive_ids, hits.uv, pixels, world.triangles,
+               world.vertex_normals, world.triangle_structure, world.materials, world.lattice,
+               lamps.positions, lamps.axes, lamps.radiance, renderer.water, renderer.scatter,
+               SCATTER_SAMPLES, renderer.footprint_angle, out)
+        return out
+
+    def upsample(samples, t):
+        image = cv2.remap(samples.reshape(*grid.shape, 3), grid.map_x, grid.map_y,
+                          cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+        t_full = cv2.remap(t.reshape(grid.shape), grid.map_x, grid.map_y, cv2.INTER_NEAREST,
+                           borderMode=cv2.BORDER_REPLICATE)
+        return image, t_full
+
     for k, T in enumerate(poses[1:]):
         T_optical = T @ renderer.T_base_optical
         origin = T_optical[:3, 3].astype(np.float32)
-        dirs = timed("rotate rays", rotate, renderer.rays_optical, T_optical[:3, :3])
-        hits = timed("ray cast (open3d)", caster.cast, origin, dirs)
         lamps = renderer._lamps(T_optical)
-        radiance = np.empty((dirs.shape[0], 3), dtype=np.float32)
-        timed("shade (numba)", _shade, origin, dirs, hits.t, hits.primitive_ids, hits.uv,
-              world.triangles, world.vertex_normals, world.triangle_structure, world.materials,
-              world.lattice, lamps.positions, lamps.axes, lamps.radiance, renderer.water,
-              renderer.scatter, SCATTER_SAMPLES, np.float32(1.0 / camera.K[0, 0]), radiance)
-        image = radiance.reshape(camera.height, camera.width, 3)
-        timed("marine snow", renderer._marine_snow, image, hits.t, T_optical, lamps, 1.0)
+        dirs = timed("rotate rays", rotate, renderer.sample_rays, T_optical[:3, :3])
+        hits = timed("cast samples", caster.cast, origin, dirs)
+        samples = timed("shade samples", shade, origin, dirs, hits, grid.pixels, lamps)
+        edges = timed("find edges", renderer.edges, hits)
+        edge_share += edges.size / grid.need.size
+        image, t_full = timed("upsample (remap)", upsample, samples, hits.t)
+        edge_dirs = rotate(renderer.rays_optical[edges], T_optical[:3, :3])
+        edge_hits = timed("cast edges", caster.cast, origin, edge_dirs)
+        exact = timed("shade edges", shade, origin, edge_dirs, edge_hits, edges, lamps)
+        image.reshape(-1, 3)[edges] = exact
+        t_full.reshape(-1)[edges] = edge_hits.t
+        timed("marine snow", renderer._marine_snow, image, t_full, T_optical, lamps, 1.0)
         out = np.empty(image.shape, dtype=np.uint8)
         timed("expose + noise", _expose, image, np.float32(conditions.exposure),
               np.float32(conditions.noise), renderer.gauss, k, renderer.gamma_lut, out)
         timed("jpeg (cv2)", renderer.encode, out)
         timed("sonar ping", sonar.simulate_ping, caster, T @ params.rig.T_base_sonar(),
               world.reflectivity, world.triangle_structure, sonar.SonarModel(), rngs["sonar"])
+    print(f"samples: {grid.pixels.size / grid.need.size:.1%} of the pixels, edges cast in full: "
+          f"{edge_share / repeat:.1%} (mean)")
     cpu = sum(v[0] for k, v in steps.items() if k != "sonar ping")
     wall = sum(v[1] for k, v in steps.items() if k != "sonar ping")
     print(f"one camera frame at {params.width}x{params.height} ({world.triangles.shape[0]} "

@@ -16,6 +16,14 @@ weighted by the upward-facing part of the normal. Surfaces carry procedural text
 moves. Marine snow is a world-fixed particle field lit by the lamps; sensor noise (read +
 shot) is added after a soft-shoulder exposure curve and sRGB-like gamma. Everything heavy is
 in numba kernels; open3d does the ray casting.
+
+Sampling: ray casting and shading are ~80 % of a frame's CPU, so they run on every
+``RENDER_STEP``-th pixel of each axis (the *samples*: a subset of the image's own pixels, the
+last row and column included) and on the pixels around depth discontinuities, silhouettes
+and creases; every other pixel's radiance is bilinear between the samples around it. The
+texture is band-limited to the sample spacing (detail finer than two samples fades out), so
+the interpolated pixels lose nothing that the samples carry, and outlines stay exact to the
+pixel. Marine snow, exposure, noise, gamma and JPEG then run on every pixel of the full grid.
 """
 
 from __future__ import annotations
@@ -30,7 +38,7 @@ import numpy as np
 
 from ..geometry import invert_transform, transform_points
 from .camera import PinholeCamera
-from .caster import INVALID_ID, MeshCaster, rotate
+from .caster import INVALID_ID, Hits, MeshCaster, rotate
 from .textures import albedo
 from .water import SessionConditions
 from .world import WorldMesh
@@ -57,6 +65,11 @@ SCATTER_SAMPLES = np.array([[0.2, 0.25], [0.45, 0.3], [0.8, 0.4], [1.25, 0.55], 
                             [2.8, 1.05], [4.0, 1.6], [6.0, 2.4]], dtype=np.float32)
 SCATTER_GAIN = 0.0015  # scattering coefficient x phase function towards the camera, 1/m/sr
 NOISE_TABLE_BITS = 22  # 4 M normal draws per scene, read at a per-frame offset
+RENDER_STEP = 2  # pixels between the cast and shaded samples along each axis
+# A cell of samples is cast in full where its corners disagree: a hit beside a miss, two
+# structures, depths more than DEPTH_JUMP apart (relative) or face normals at a crease.
+DEPTH_JUMP = 0.08
+CREASE_COS = 0.9  # cos 26 deg
 
 
 @dataclass(frozen=True)
@@ -64,6 +77,61 @@ class Lamps:
     positions: np.ndarray  # (L, 3) float32
     axes: np.ndarray  # (L, 3) float32, unit
     radiance: np.ndarray  # (3,) float32 lamp power x colour
+
+
+FULL_CELL, TOP_EDGE, LEFT_EDGE = 1, 2, 4  # bits of a cell's agreement (see _cell_agreement)
+
+
+@dataclass(frozen=True)
+class SampleGrid:
+    """The pixels cast and shaded on every frame, and how the others are interpolated.
+
+    Samples sit on columns ``columns`` x rows ``rows`` of the image (every ``step``-th, the
+    last one included), (Cy, Cx) of them. Pixel (y, x) lies in the cell of samples whose
+    top-left sample is (cell_y[y], cell_x[x]); between samples it needs the whole cell
+    (FULL_CELL), on a sample row only the cell's top side (TOP_EDGE), on a sample column its
+    left side (LEFT_EDGE); a sample needs nothing (0).
+    """
+
+    columns: np.ndarray  # (Cx,) int64
+    rows: np.ndarray  # (Cy,) int64
+    pixels: np.ndarray  # (Cy * Cx,) int64 flat image index of each sample, row-major
+    map_x: np.ndarray  # (H, W) float32 sample-grid column of each pixel (for cv2.remap)
+    map_y: np.ndarray  # (H, W) float32 sample-grid row of each pixel
+    cell: np.ndarray  # (H * W,) int32 flat index (into Cy x Cx) of each pixel's cell
+    need: np.ndarray  # (H * W,) uint8 the agreement bit each pixel needs, 0 for a sample
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        return self.rows.size, self.columns.size
+
+    @classmethod
+    def of(cls, width: int, height: int, step: int) -> SampleGrid:
+        columns, rows = _sample_lines(width, step), _sample_lines(height, step)
+        pixels = (rows[:, None] * width + columns[None, :]).ravel()
+        kx, wx = _cells(columns, width)
+        ky, wy = _cells(rows, height)
+        map_x, map_y = np.meshgrid((kx + wx).astype(np.float32), (ky + wy).astype(np.float32))
+        cell = (ky[:, None] * columns.size + kx[None, :]).astype(np.int32).ravel()
+        between_x, between_y = np.meshgrid(wx > 0, wy > 0)
+        need = np.select([between_x & between_y, between_x, between_y],
+                         [FULL_CELL, TOP_EDGE, LEFT_EDGE], 0).astype(np.uint8).ravel()
+        return cls(columns, rows, pixels, map_x, map_y, cell, need)
+
+
+def _sample_lines(size: int, step: int) -> np.ndarray:
+    """Every ``step``-th index of ``size`` and the last one (so no pixel is extrapolated)."""
+    return np.unique(np.append(np.arange(0, size, step), size - 1)).astype(np.int64)
+
+
+def _cells(lines: np.ndarray, size: int) -> tuple[np.ndarray, np.ndarray]:
+    """(size,) index k of the cell [lines[k], lines[k + 1]] of each pixel, and its weight
+    towards lines[k + 1] (0 on a sample line)."""
+    pixel = np.arange(size)
+    k = np.searchsorted(lines, pixel, side="right") - 1
+    upper = np.minimum(k + 1, lines.size - 1)
+    span = np.maximum(lines[upper] - lines[k], 1)
+    return k, (pixel - lines[k]) / span
 
 
 class Renderer:
@@ -77,10 +145,17 @@ class Renderer:
         self.T_base_optical = T_base_optical
         self.jpeg_quality = jpeg_quality
         self.rays_optical = camera.pixel_rays()
+        self.grid = SampleGrid.of(camera.width, camera.height, RENDER_STEP)
+        self.sample_rays = np.ascontiguousarray(self.rays_optical[self.grid.pixels])
+        # Texture is band-limited to the sample spacing: detail the samples cannot carry
+        # would alias between them.
+        self.footprint_angle = np.float32(RENDER_STEP / camera.K[0, 0])
         # Per-frame work arrays, reused: fresh multi-megabyte arrays every frame cost CPU in
         # page faults and cache misses. Every element is written before it is read.
-        self._dirs = np.empty(self.rays_optical.shape, dtype=np.float32)
-        self._radiance = np.empty(self.rays_optical.shape, dtype=np.float32)
+        self._dirs = np.empty(self.sample_rays.shape, dtype=np.float32)
+        self._sample_radiance = np.empty(self.sample_rays.shape, dtype=np.float32)
+        self._radiance = np.empty((camera.height, camera.width, 3), dtype=np.float32)
+        self._t = np.empty((camera.height, camera.width), dtype=np.float32)
         self.water = np.array([*conditions.attenuation, *conditions.backscatter,
                                *conditions.ambient, conditions.turbidity], dtype=np.float32)
         self.lamp_radiance = (conditions.lamp_power *
@@ -95,23 +170,60 @@ class Renderer:
     def render(self, T_world_base: np.ndarray, time_s: float, frame_index: int) -> np.ndarray:
         """(H, W, 3) uint8 BGR image seen from ``T_world_base`` (4, 4) at ``time_s``."""
         T_world_optical = T_world_base @ self.T_base_optical
-        origin = T_world_optical[:3, 3].astype(np.float32)
-        dirs = rotate(self.rays_optical, T_world_optical[:3, :3], self._dirs)
-        hits = self.caster.cast(origin, dirs)
         lamps = self._lamps(T_world_optical)
-        w = self.world
-        radiance = self._radiance
-        _shade(origin, dirs, hits.t, hits.primitive_ids, hits.uv, w.triangles, w.vertex_normals,
-               w.triangle_structure, w.materials, w.lattice, lamps.positions, lamps.axes,
-               lamps.radiance, self.water, self.scatter, SCATTER_SAMPLES,
-               np.float32(1.0 / self.camera.K[0, 0]), radiance)
-        image = radiance.reshape(self.camera.height, self.camera.width, 3)
-        self._marine_snow(image, hits.t, T_world_optical, lamps, time_s)
+        image, t_hit = self.radiance(T_world_optical, lamps)
+        self._marine_snow(image, t_hit, T_world_optical, lamps, time_s)
         out = np.empty(image.shape, dtype=np.uint8)
         offset = (frame_index * 7_919_117) % self.gauss.shape[0]
         _expose(image, np.float32(self.conditions.exposure), np.float32(self.conditions.noise),
                 self.gauss, offset, self.gamma_lut, out)
         return out
+
+    def radiance(self, T_world_optical: np.ndarray,
+                 lamps: Lamps) -> tuple[np.ndarray, np.ndarray]:
+        """(H, W, 3) float32 linear radiance and (H, W) hit distances (buffers reused).
+
+        The samples are cast and shaded, every other pixel is interpolated between them,
+        and the pixels of cells whose samples disagree are cast and shaded themselves.
+        """
+        grid, R = self.grid, T_world_optical[:3, :3]
+        hits = self.trace(T_world_optical, lamps, grid.pixels,
+                          rotate(self.sample_rays, R, self._dirs), self._sample_radiance)
+        edges = self.edges(hits)
+        image, t = self._radiance, self._t
+        cv2.remap(self._sample_radiance.reshape(*grid.shape, 3), grid.map_x, grid.map_y,
+                  cv2.INTER_LINEAR, dst=image, borderMode=cv2.BORDER_REPLICATE)
+        cv2.remap(hits.t.reshape(grid.shape), grid.map_x, grid.map_y, cv2.INTER_NEAREST, dst=t,
+                  borderMode=cv2.BORDER_REPLICATE)
+        if edges.size:
+            exact = np.empty((edges.size, 3), dtype=np.float32)
+            edge_hits = self.trace(T_world_optical, lamps, edges,
+                                   rotate(self.rays_optical[edges], R), exact)
+            image.reshape(-1, 3)[edges] = exact
+            t.reshape(-1)[edges] = edge_hits.t
+        return image, t
+
+    def edges(self, sample_hits: Hits) -> np.ndarray:
+        """(E,) int64 image pixels whose samples disagree (silhouette, depth jump, crease)."""
+        grid = self.grid
+        structure = _structure_of(sample_hits.primitive_ids, self.world.triangle_structure)
+        agree = _cell_agreement(sample_hits.t.reshape(grid.shape),
+                                structure.reshape(grid.shape),
+                                sample_hits.normal.reshape(*grid.shape, 3),
+                                np.float32(DEPTH_JUMP), np.float32(CREASE_COS))
+        return _disagreeing(agree.ravel(), grid.cell, grid.need)
+
+    def trace(self, T_world_optical: np.ndarray, lamps: Lamps, pixels: np.ndarray,
+              dirs: np.ndarray, out: np.ndarray) -> Hits:
+        """Cast the rays ``dirs`` (world frame) of image pixels ``pixels``, shade into ``out``."""
+        origin = T_world_optical[:3, 3].astype(np.float32)
+        hits = self.caster.cast(origin, dirs)
+        w = self.world
+        _shade(origin, dirs, hits.t, hits.primitive_ids, hits.uv, pixels, w.triangles,
+               w.vertex_normals, w.triangle_structure, w.materials, w.lattice, lamps.positions,
+               lamps.axes, lamps.radiance, self.water, self.scatter, SCATTER_SAMPLES,
+               self.footprint_angle, out)
+        return hits
 
     def encode(self, image_bgr: np.ndarray) -> bytes:
         """JPEG bytes of a BGR image (OpenCV's libjpeg: same input, same bytes)."""
@@ -226,22 +338,24 @@ def _scatter_at(table: np.ndarray, i: int, s: int, w: float, c: int) -> float:
 
 
 @numba.njit(parallel=True, cache=True, fastmath=True)
-def _shade(origin, dirs, t_hit, triangle, uv, triangles, vnormals, tri_struct, materials,
+def _shade(origin, dirs, t_hit, triangle, uv, pixels, triangles, vnormals, tri_struct, materials,
            lattice, lamp_pos, lamp_axis, lamp_rgb, water, scatter, samples, pixel_angle, out):
-    """Linear radiance (N, 3) of each camera ray; see the module docstring for the model.
+    """Linear radiance (N, 3) of each camera ray into ``out``; ``pixels``: its image pixel.
 
-    ``pixel_angle``: angle of one pixel (rad, 1 / focal length in pixels).
+    See the module docstring for the model. ``pixel_angle``: the angle (rad) over which the
+    texture is band-limited, the sample spacing over the focal length in pixels.
     """
-    for i in numba.prange(dirs.shape[0]):
-        dx, dy, dz = dirs[i, 0], dirs[i, 1], dirs[i, 2]
+    for j in numba.prange(dirs.shape[0]):
+        i = pixels[j]
+        dx, dy, dz = dirs[j, 0], dirs[j, 1], dirs[j, 2]
         up = 0.75 + 0.5 * max(dz, 0.0)  # the veiling light is brighter towards the surface
-        tri = triangle[i]
+        tri = triangle[j]
         if tri == INVALID_ID:
             for c in range(3):
-                out[i, c] = water[3 + c] * up + scatter[i, samples.shape[0] - 1, c]
+                out[j, c] = water[3 + c] * up + scatter[i, samples.shape[0] - 1, c]
             continue
-        t = t_hit[i]
-        u, v = uv[i, 0], uv[i, 1]
+        t = t_hit[j]
+        u, v = uv[j, 0], uv[j, 1]
         a, b, e = triangles[tri, 0], triangles[tri, 1], triangles[tri, 2]
         nx = (1 - u - v) * vnormals[a, 0] + u * vnormals[b, 0] + v * vnormals[e, 0]
         ny = (1 - u - v) * vnormals[a, 1] + u * vnormals[b, 1] + v * vnormals[e, 1]
@@ -267,7 +381,68 @@ def _shade(origin, dirs, t_hit, triangle, uv, triangles, vnormals, tri_struct, m
             transmission = math.exp(-atten * t)
             value = colour[c] * (water[6 + c] * sky + lamp) * transmission
             value += water[3 + c] * up * (1.0 - transmission)
-            out[i, c] = value + _scatter_at(scatter, i, s, w, c)
+            out[j, c] = value + _scatter_at(scatter, i, s, w, c)
+
+
+@numba.njit(cache=True)
+def _structure_of(triangle, tri_struct):
+    """(N,) int32 structure id of each hit triangle, -1 for a miss."""
+    out = np.empty(triangle.shape[0], dtype=np.int32)
+    for j in range(triangle.shape[0]):
+        out[j] = -1 if triangle[j] == INVALID_ID else tri_struct[triangle[j]]
+    return out
+
+
+@numba.njit(cache=True)
+def _disagreeing(agree, cell, need):
+    """Image pixels that need an agreement bit their cell lacks (ascending)."""
+    out = np.empty(cell.shape[0], dtype=np.int64)
+    n = 0
+    for i in range(cell.shape[0]):
+        if need[i] != 0 and agree[cell[i]] & need[i] == 0:
+            out[n] = i
+            n += 1
+    return out[:n]
+
+
+@numba.njit(parallel=True, cache=True)
+def _cell_agreement(t, structure, normal, depth_jump, crease_cos):
+    """(Cy, Cx) uint8 bits: FULL_CELL if the cell's 4 samples agree, TOP_EDGE / LEFT_EDGE
+    if its top / left side's 2 samples do (one smooth surface, or all water)."""
+    rows, cols = t.shape
+    out = np.zeros((rows, cols), dtype=np.uint8)
+    for ky in numba.prange(rows):
+        for kx in range(cols):
+            down, right = ky + 1 < rows, kx + 1 < cols
+            top = right and _pair(t, structure, normal, ky, kx, ky, kx + 1, depth_jump,
+                                  crease_cos)
+            left = down and _pair(t, structure, normal, ky, kx, ky + 1, kx, depth_jump,
+                                  crease_cos)
+            full = (top and left
+                    and _pair(t, structure, normal, ky, kx, ky + 1, kx + 1, depth_jump, crease_cos)
+                    and _pair(t, structure, normal, ky, kx + 1, ky + 1, kx, depth_jump,
+                              crease_cos)
+                    and _pair(t, structure, normal, ky + 1, kx, ky + 1, kx + 1, depth_jump,
+                              crease_cos)
+                    and _pair(t, structure, normal, ky, kx + 1, ky + 1, kx + 1, depth_jump,
+                              crease_cos))
+            out[ky, kx] = (FULL_CELL if full else 0) | (TOP_EDGE if top else 0) | (
+                LEFT_EDGE if left else 0)
+    return out
+
+
+@numba.njit(cache=True, inline="always")
+def _pair(t, structure, normal, ya, xa, yb, xb, depth_jump, crease_cos):
+    """Whether two samples see the same structure (or both water) without a jump or crease."""
+    s = structure[ya, xa]
+    if structure[yb, xb] != s:
+        return False
+    if s < 0:
+        return True
+    near, far = min(t[ya, xa], t[yb, xb]), max(t[ya, xa], t[yb, xb])
+    cos = (normal[ya, xa, 0] * normal[yb, xb, 0] + normal[ya, xa, 1] * normal[yb, xb, 1]
+           + normal[ya, xa, 2] * normal[yb, xb, 2])
+    return far <= near * (1.0 + depth_jump) and cos >= crease_cos
 
 
 @numba.njit(cache=True, fastmath=True)
@@ -304,16 +479,21 @@ def _expose(image, exposure, noise, gauss, offset, gamma_lut, out):
     """Exposure, shoulder, read + shot noise and gamma -> uint8 BGR ``out`` (H, W, 3).
 
     ``gauss`` is a table of standard normal draws (power-of-two length) read from ``offset``:
-    the noise of a frame is fixed by the frame, whatever the number of threads.
+    the noise of a frame is fixed by the frame, whatever the number of threads. All float32
+    (a float64 literal would promote the exp and sqrt to double: 2.7x the CPU).
     """
     height, width = image.shape[0], image.shape[1]
     mask = gauss.shape[0] - 1
-    top = gamma_lut.shape[0] - 1
+    top = np.float32(gamma_lut.shape[0] - 1)
+    zero, one, half, shot = np.float32(0.0), np.float32(1.0), np.float32(0.5), np.float32(0.6)
     for y in numba.prange(height):
+        row = image[y].ravel()
+        level = np.empty(row.shape[0], dtype=np.float32)
+        start = offset + y * width * 3
+        for k in range(row.shape[0]):
+            v = one - math.exp(-exposure * max(row[k], zero))
+            v += gauss[(start + k) & mask] * noise * (one + shot * math.sqrt(v))
+            level[k] = min(max(v, zero), one)
         for x in range(width):
             for ch in range(3):
-                level = 1.0 - math.exp(-exposure * max(image[y, x, ch], 0.0))
-                g = gauss[(offset + (y * width + x) * 3 + ch) & mask]
-                level += g * noise * (1.0 + 0.6 * math.sqrt(level))
-                level = min(max(level, 0.0), 1.0)
-                out[y, x, 2 - ch] = gamma_lut[int(level * top + 0.5)]
+                out[y, x, 2 - ch] = gamma_lut[int(level[3 * x + ch] * top + half)]
