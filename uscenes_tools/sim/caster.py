@@ -14,6 +14,15 @@ import numpy as np
 from .._open3d import o3d
 
 INVALID_ID = np.uint32(0xFFFFFFFF)  # open3d's primitive id of a ray that hit nothing
+# open3d threads per cast (0: all cores). A process pool of one worker per core sets 1: the
+# workers' casts would otherwise fight over the cores, and idle threads spin (CPU, no work).
+_threads = 0
+
+
+def set_cast_threads(threads: int) -> None:
+    """Threads of every later ``MeshCaster.cast`` in this process (0 = open3d's choice)."""
+    global _threads
+    _threads = max(0, int(threads))
 
 
 @dataclass(frozen=True)
@@ -40,7 +49,7 @@ class MeshCaster:
 
     def __init__(self, vertices: np.ndarray, triangles: np.ndarray) -> None:
         """``vertices`` (V, 3) float32, ``triangles`` (T, 3) int."""
-        self._rays = np.empty((0, 6), dtype=np.float32)  # reused between casts of one size
+        self._rays = np.empty((0, 6), dtype=np.float32)  # reused between casts, grown as needed
         self._scene = o3d.t.geometry.RaycastingScene()
         self._scene.add_triangles(
             o3d.core.Tensor(np.ascontiguousarray(vertices, dtype=np.float32)),
@@ -55,12 +64,13 @@ class MeshCaster:
         # A fresh 5.5 MB ray array per camera frame, and open3d's copy of it, cost more CPU
         # in page faults than the packing itself: fill one buffer in place and lend it to
         # open3d without a copy (cast_rays reads it before returning).
-        if self._rays.shape[0] != dirs.shape[0]:
+        # The camera alternates casts of two sizes (samples, edges): keep the largest buffer.
+        if self._rays.shape[0] < dirs.shape[0]:
             self._rays = np.empty((dirs.shape[0], 6), dtype=np.float32)
-        rays = self._rays
+        rays = self._rays[:dirs.shape[0]]
         rays[:, :3] = origins
         rays[:, 3:] = dirs
-        out = self._scene.cast_rays(o3d.core.Tensor.from_numpy(rays))
+        out = self._scene.cast_rays(o3d.core.Tensor.from_numpy(rays), nthreads=_threads)
         return Hits(out["t_hit"].numpy(), out["primitive_ids"].numpy(),
                     out["primitive_uvs"].numpy(), out["primitive_normals"].numpy())
 

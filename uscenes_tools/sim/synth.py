@@ -195,8 +195,12 @@ def _init_worker(frames: multiprocessing.Queue, workers: int) -> None:
     global _WORKER_QUEUE
     import numba
 
+    from .caster import set_cast_threads
+
     _WORKER_QUEUE = frames
-    numba.set_num_threads(max(1, numba.config.NUMBA_NUM_THREADS // workers))
+    threads = max(1, numba.config.NUMBA_NUM_THREADS // workers)
+    numba.set_num_threads(threads)
+    set_cast_threads(threads)
 
 
 def _worker_scene(out: Path, spec: SceneSpec, params: SynthParams) -> SceneEntry:
