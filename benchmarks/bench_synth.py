@@ -5,8 +5,9 @@
 
 The first part times the whole job (world, trajectory, rendering, sonar, JPEG, writing the
 MCAP and the truth) through ``synthesize``; the second times one camera frame's steps on one
-scene (ray cast, shading, marine snow, exposure/noise, JPEG) and one sonar ping. Numba
-kernels are compiled (or loaded from the cache) before timing.
+scene (cast and shade the samples, find the pixels whose samples disagree, interpolate, cast
+and shade those, marine snow, exposure/noise, JPEG; see ``render.Renderer.radiance``) and one
+sonar ping. Numba kernels are compiled (or loaded from the cache) before timing.
 
 Every figure is given as CPU time (user + sys of all threads of this process, and of the
 worker processes for ``--workers``) next to wall time: on a shared machine the wall time

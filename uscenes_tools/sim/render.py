@@ -17,7 +17,7 @@ moves. Marine snow is a world-fixed particle field lit by the lamps; sensor nois
 shot) is added after a soft-shoulder exposure curve and sRGB-like gamma. Everything heavy is
 in numba kernels; open3d does the ray casting.
 
-Sampling: ray casting and shading are ~80 % of a frame's CPU, so they run on every
+Sampling: ray casting and shading were ~85 % of a frame's CPU, so they run on every
 ``RENDER_STEP``-th pixel of each axis (the *samples*: a subset of the image's own pixels, the
 last row and column included) and on the pixels around depth discontinuities, silhouettes
 and creases; every other pixel's radiance is bilinear between the samples around it. The
