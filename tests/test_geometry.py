@@ -51,3 +51,15 @@ def test_flu_reference_for_water_linked_mount():
 def test_flu_reference_is_identity_for_flu_sensor(pitch):
     T_base_sensor = make_transform([0, 0, 0], rpy_to_quat(0, pitch, 0))
     np.testing.assert_allclose(flu_reference_rotation(T_base_sensor), np.eye(4))
+
+
+def test_split_transforms_equals_split_transform_per_matrix():
+    from uscenes_tools.geometry import split_transform, split_transforms
+
+    Ts = np.tile(np.eye(4), (50, 1, 1))
+    Ts[:, :3, :3] = Rotation.random(50, random_state=3).as_matrix()
+    Ts[:, :3, 3] = np.random.default_rng(3).normal(size=(50, 3))
+    translations, quaternions = split_transforms(Ts)
+    for T, t, q in zip(Ts, translations, quaternions, strict=True):
+        t1, q1 = split_transform(T)
+        assert np.array_equal(t, t1) and np.array_equal(q, q1) and q[3] >= 0

@@ -34,6 +34,14 @@ def split_transform(T: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return T[:3, 3].copy(), q
 
 
+def split_transforms(Ts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(N, 4, 4) -> translations (N, 3), quaternions (N, 4) xyzw with w >= 0, in one scipy call
+    (the per-matrix ``split_transform`` costs ~0.5 ms of call overhead each)."""
+    q = Rotation.from_matrix(Ts[:, :3, :3]).as_quat()
+    q[q[:, 3] < 0] *= -1
+    return Ts[:, :3, 3].copy(), q
+
+
 def invert_transform(T: np.ndarray) -> np.ndarray:
     """Inverse of a rigid (4, 4) transform, without a general matrix inverse."""
     R, t = T[:3, :3], T[:3, 3]

@@ -14,7 +14,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..config import PipelineConfig
-from ..geometry import split_transform
+from ..geometry import split_transform, split_transforms
 from ..records import ImageFrame, PoseSample, SonarScan, Transform
 from . import dvl, faults, sonar
 from .camera import PinholeCamera
@@ -220,8 +220,9 @@ def _poses(published: np.ndarray, stream: faults.StreamTiming, cfg: PipelineConf
     """Odometry (``kind`` pose) or /tf odom -> base_link (``kind`` tf) of the published pose."""
     frames, out = cfg.frames, []
     topic = cfg.topics.pose if kind == "pose" else cfg.topics.tf
+    translations, rotations = split_transforms(published)
     for index, log_ns in _copies(stream):
-        translation, rotation = split_transform(published[index])
+        translation, rotation = translations[index], rotations[index]
         stamp = int(stream.header_ns[index])
         if kind == "pose":
             record = PoseSample(stamp, log_ns, frames.world, frames.base, translation, rotation)
