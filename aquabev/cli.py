@@ -42,12 +42,13 @@ def cli(verbose: int) -> None:
 @click.option("--shards", type=click.Path(path_type=Path, file_okay=False), required=True,
               help="Directory holding session_NN/ (output of uscenes-tools build-targets).")
 @click.option("--config", "config", default="paper", show_default=True,
-              help="Bundled config (paper, tiny, prior, cartesian, polar, polar_survival, "
+              help="Bundled config (paper, tiny, tiny_pretrained, prior, cartesian, polar, polar_survival, "
                    "polar_metric_angular, polar_full_context, aquabev) or a TOML path.")
 @click.option("--out", type=click.Path(path_type=Path, file_okay=False), required=True, help="Run directory.")
 @click.option("--seed", type=int, default=None, help="Random seed (default: the config's).")
 @click.option("--device", default=None, help="cpu, cuda, cuda:1 ... (default: cuda if available).")
-@click.option("--pretrained", default=None, help="Encoder weights: none, hub, or a local checkpoint file.")
+@click.option("--pretrained", default=None, help="Encoder weights: none, hub, package:NAME (e.g. package:efficientnet_lite0, "
+                   "from the [pretrained] extra), or a local checkpoint file.")
 @click.option("--resume", is_flag=True, help="Continue the run in --out from its last.pt.")
 @click.option("--set", "overrides", multiple=True, help=OVERRIDE_HELP)
 @click.option("--no-progress", is_flag=True, help="No progress bar.")

@@ -2,7 +2,9 @@
 
 Pretrained weights never come from the network unless asked for: ``pretrained="none"`` is a
 random init, a path loads a local checkpoint file through timm's ``pretrained_cfg_overlay``,
-``"hub"`` downloads through timm and fails with a clear message when the machine is offline.
+``"package:NAME"`` loads weights that a pip package ships (``aquabev.model.pretrained``: no
+download), ``"hub"`` downloads through timm and fails with a clear message when the machine is
+offline.
 """
 
 from __future__ import annotations
@@ -18,25 +20,45 @@ from torch import nn
 from uscenes_tools.errors import ConfigError
 
 from .posenc import sincos_2d
+from .pretrained import INPUT_SCALING, packaged_backbone, parse_package_source
 
 log = logging.getLogger(__name__)
 
 INPUT_NORMS = ("dataset", "per_image", "retinex", "luminance")
+IMAGENET_MEAN, IMAGENET_STD = (0.485, 0.456, 0.406), (0.229, 0.224, 0.225)
+
+
+def backbone_scaling(timm_name: str, backbone: nn.Module) -> tuple[torch.Tensor, torch.Tensor]:
+    """Per-channel (mean, std) in pixel units that the backbone's weights expect: the TF ports'
+    (pixel - 127) / 128 where ``INPUT_SCALING`` names the architecture, else timm's
+    ``pretrained_cfg`` (ImageNet mean and std by default)."""
+    if timm_name in INPUT_SCALING:
+        mean, std = INPUT_SCALING[timm_name]
+        return torch.full((3,), mean), torch.full((3,), std)
+    cfg = getattr(backbone, "pretrained_cfg", None) or {}
+    return torch.tensor(cfg.get("mean", IMAGENET_MEAN)) * 255.0, torch.tensor(cfg.get("std", IMAGENET_STD)) * 255.0
 
 
 def create_backbone(timm_name: str, pretrained: str, image_size: tuple[int, int],
                     levels: tuple[int, ...] = (-1,)) -> nn.Module:
     """A timm feature-pyramid model returning pyramid ``levels`` with the requested weights.
 
-    timm prunes the stages after the deepest requested level, so no parameter goes unused
-    (DDP requires that).
+    No parameter may go unused (DDP requires that): timm prunes the stages after the deepest
+    requested level for most backbones, ``prune_unused_stages`` does it for the rest.
     """
+    return prune_unused_stages(_backbone(timm_name, pretrained, image_size, levels))
+
+
+def _backbone(timm_name: str, pretrained: str, image_size: tuple[int, int], levels: tuple[int, ...]) -> nn.Module:
     kwargs: dict = {"features_only": True, "out_indices": tuple(sorted(set(levels), key=levels.index))}
     if "vit" in timm_name or "dinov2" in timm_name:
         # ViTs have a fixed token grid unless told otherwise; pad to the patch size.
         kwargs.update(img_size=image_size, dynamic_img_size=True, dynamic_img_pad=True)
     if pretrained == "none":
         return _create(timm_name, False, kwargs)
+    package = parse_package_source(pretrained)
+    if package is not None:
+        return packaged_backbone(package, timm_name, kwargs)
     if pretrained == "hub":
         try:
             return _create(timm_name, True, kwargs)
@@ -47,8 +69,20 @@ def create_backbone(timm_name: str, pretrained: str, image_size: tuple[int, int]
             ) from exc
     path = Path(pretrained)
     if not path.is_file():
-        raise ConfigError(f"model.pretrained: {path} is not a file (expected 'none', 'hub' or a checkpoint path)")
+        raise ConfigError(f"model.pretrained: {path} is not a file (expected 'none', 'hub', "
+                          "'package:NAME' or a checkpoint path)")
     return _create(timm_name, True, {**kwargs, "pretrained_cfg_overlay": {"file": str(path)}})
+
+
+def prune_unused_stages(backbone: nn.Module) -> nn.Module:
+    """Drop the blocks after the deepest requested level of timm's ``EfficientNetFeatures``,
+    which keeps and runs them (measured: ``blocks.5`` and ``.6`` of EfficientNet-Lite0 got no
+    gradient for levels at stride 8 and 16). Other backbones are returned as they are."""
+    stage_out = getattr(backbone, "_stage_out_idx", None)
+    blocks = getattr(backbone, "blocks", None)
+    if isinstance(stage_out, dict) and isinstance(blocks, nn.Sequential) and stage_out:
+        backbone.blocks = blocks[: max(stage_out)]  # forward taps block i for stage i + 1
+    return backbone
 
 
 def _create(timm_name: str, pretrained: bool, kwargs: dict) -> nn.Module:
@@ -108,11 +142,16 @@ class ImageEncoder(nn.Module):
         self.level_embed = nn.Parameter(torch.zeros(len(channels), embed_dim))
         self.norm = nn.LayerNorm(embed_dim)
         self.embed_dim = embed_dim
-        cfg = getattr(self.backbone, "pretrained_cfg", None) or {}
-        mean = torch.tensor(cfg.get("mean", (0.485, 0.456, 0.406))) * 255.0
-        std = torch.tensor(cfg.get("std", (0.229, 0.224, 0.225))) * 255.0
+        mean, std = backbone_scaling(timm_name, self.backbone)
         self.register_buffer("pixel_mean", mean.view(1, 3, 1, 1), persistent=False)
         self.register_buffer("pixel_std", std.view(1, 3, 1, 1), persistent=False)
+        # Where a natural (ImageNet) image lands in the backbone's input space, per channel:
+        # the per-image modes normalise into this range, so a backbone whose weights expect
+        # (pixel - 127) / 128 gets inputs of the spread it was trained on. For ImageNet-
+        # normalised backbones it is exactly mean 0, std 1 (the per-image modes unchanged).
+        imagenet_mean, imagenet_std = torch.tensor(IMAGENET_MEAN) * 255.0, torch.tensor(IMAGENET_STD) * 255.0
+        self.register_buffer("range_mean", ((imagenet_mean - mean) / std).view(1, 3, 1, 1), persistent=False)
+        self.register_buffer("range_std", (imagenet_std / std).view(1, 3, 1, 1), persistent=False)
         self.register_buffer("luma", torch.tensor([0.299, 0.587, 0.114]).view(1, 3, 1, 1), persistent=False)  # Rec. 601
 
     def forward(self, images: torch.Tensor) -> torch.Tensor:
@@ -128,7 +167,10 @@ class ImageEncoder(nn.Module):
     def normalise(self, images: torch.Tensor) -> torch.Tensor:
         """``(B, 3, H, W)`` in [0, 255] -> the backbone's input.
 
-        "dataset": the backbone's (ImageNet) mean and std. "per_image": every image's own
+        "dataset": the backbone's mean and std (ImageNet's, or the TF ports' 127 and 128).
+        The other modes normalise per image and then map mean 0 / std 1 to where an ImageNet
+        image lies in the backbone's input space (``range_mean`` / ``range_std``: exactly 0 / 1
+        for ImageNet-normalised backbones). "per_image": every image's own
         per-channel mean and std (grey-world colour constancy): removes the colour cast and
         brightness of the water, which differ from dive to dive and are the first shortcut a
         model trained from scratch takes. "retinex": ``retinex`` first, then per image.
@@ -147,7 +189,10 @@ class ImageEncoder(nn.Module):
             x = (x * self.luma.to(x.dtype)).sum(dim=1, keepdim=True)
         mean = x.mean(dim=(2, 3), keepdim=True)
         std = x.std(dim=(2, 3), keepdim=True).clamp(min=1e-3 if self.input_norm == "retinex" else 1.0)
-        return ((x - mean) / std).expand(-1, 3, -1, -1)
+        z = (x - mean) / std
+        if self.input_norm == "luminance":  # one grey image in all three channels
+            return z.expand(-1, 3, -1, -1) * self.range_std.mean() + self.range_mean.mean()
+        return z * self.range_std + self.range_mean
 
     def _tokens(self, k: int, feature: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """One level ``(B, c, h, w)`` -> tokens ``(B, h * w, C)`` with position and level
