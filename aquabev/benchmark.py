@@ -3,9 +3,12 @@
 Layout under ``out``::
 
     <entry>/seed_<s>/run/       the training run (best.pt, last.pt, metrics.csv, ...)
-    <entry>/seed_<s>/eval/      ``aquabev eval`` output on the test sessions
-    results.json                every entry x seed: test metrics, validation Visible IoU, params
-    table.md, table.tex         one row per entry, mean and sample std over seeds
+    <entry>/seed_<s>/eval/      ``aquabev eval --shuffle-images`` output on the test sessions
+    results.json                every entry x seed: test metrics, validation Visible / Observed
+                                IoU, logit spread, the image-shuffle test, params
+    table.md, table.tex         one row per entry, mean and sample std over seeds; table.md
+                                adds the checks (validation, logit spread, shuffle drop) per
+                                entry and per seed
 
 Entries are configs (Table 2: the ablation variants) or, with ``encoders``, one config with
 its encoder replaced (Table 3: the encoder study, with parameter counts and validation IoU).
@@ -25,7 +28,8 @@ from .checkpoint import load_model
 from .config import load_config
 from .evaluate import EvalReport, evaluate, json_safe
 from .model.aquabev import VARIANTS
-from .tables import ENCODER_COLUMNS, METRIC_COLUMNS, results_table
+from .model.pretrained import published_params_m
+from .tables import CHECK_COLUMNS, ENCODER_COLUMNS, METRIC_COLUMNS, SEED_COLUMNS, results_table
 from .train import train
 
 log = logging.getLogger(__name__)
@@ -48,9 +52,15 @@ def config_entries(configs: Sequence[str], overrides: Sequence[str] = ()) -> lis
 
 
 def encoder_entries(config: str, encoders: Sequence[str], overrides: Sequence[str] = ()) -> list[BenchEntry]:
-    """One entry per encoder of the encoder study, on top of ``config``."""
-    return [BenchEntry(f"{Path(config).stem}-{enc}", enc, config, (*overrides, f'model.encoder="{enc}"'))
-            for enc in encoders]
+    """One entry per encoder of the encoder study, on top of ``config``. ``ENCODER@WEIGHTS``
+    also sets ``model.pretrained`` (``tf_efficientnet_lite0@package:efficientnet_lite0``)."""
+    entries = []
+    for spec in encoders:
+        enc, _, weights = spec.partition("@")
+        extra = (f'model.encoder="{enc}"', *((f'model.pretrained="{weights}"',) if weights else ()))
+        name = f"{Path(config).stem}-{enc}" + (f"-{weights.replace(':', '_')}" if weights else "")
+        entries.append(BenchEntry(name, f"{enc} ({weights})" if weights else enc, config, (*overrides, *extra)))
+    return entries
 
 
 def run_entry(entry: BenchEntry, seed: int, shards: Path, out: Path, device: str | None,
@@ -58,16 +68,19 @@ def run_entry(entry: BenchEntry, seed: int, shards: Path, out: Path, device: str
     """Train (or resume) and evaluate one entry at one seed; returns its result record."""
     where = out / entry.name / f"seed_{seed}"
     metrics_path = where / "eval" / "metrics.json"
-    if not metrics_path.exists():
-        cfg = load_config(entry.config, [*entry.overrides, f"train.seed={seed}"])
+    cfg = load_config(entry.config, [*entry.overrides, f"train.seed={seed}"])
+    if not metrics_path.exists() or EvalReport.from_dict(json.loads(metrics_path.read_text())).shuffle is None:
         best = train(cfg, shards, where / "run", device=device, resume=True, progress=progress)
-        evaluate(best, shards, sessions, where / "eval", device=device, num_workers=cfg.data.num_workers)
+        evaluate(best, shards, sessions, where / "eval", device=device, num_workers=cfg.data.num_workers,
+                 shuffle_images=True)
     report = EvalReport.from_dict(json.loads(metrics_path.read_text()))
     model, _, payload = load_model(where / "run" / "best.pt")
     val = payload.get("val_metrics") or {}
     return {"entry": entry.name, "label": entry.label, "seed": seed, **report.metrics,
-            "val_visible_iou": val.get("visible_iou"),
-            "params_m": sum(p.numel() for p in model.parameters()) / 1e6}
+            **{f"shuffle_{k}": v for k, v in (report.shuffle or {}).items()},
+            **{f"val_{k}": val.get(k) for k in ("visible_iou", "observed_iou", "logit_spread")},
+            "params_m": sum(p.numel() for p in model.parameters()) / 1e6,
+            "backbone_params_m": None if cfg.model.variant == "prior" else published_params_m(cfg.model.timm_name)}
 
 
 def benchmark(shards: Path, entries: Sequence[BenchEntry], seeds: Sequence[int], out: Path,
@@ -85,9 +98,26 @@ def benchmark(shards: Path, entries: Sequence[BenchEntry], seeds: Sequence[int],
     columns = ENCODER_COLUMNS if table == "encoders" else METRIC_COLUMNS
     caption = f"Test sessions {list(sessions) if sessions else 'of the config'}; mean ± sample std over seeds {list(seeds)}"
     markdown, latex = results_table(rows, columns, caption)
+    if table != "encoders":
+        markdown += "\n" + _checks_tables(entries, records, rows, caption)
     (out / "table.md").write_text(markdown)
     (out / "table.tex").write_text(latex)
     return out / "table.md"
+
+
+def _checks_tables(entries: Sequence[BenchEntry], records: Sequence[dict[str, Any]],
+                   rows: Sequence[tuple[str, dict[str, list[float]]]], caption: str) -> str:
+    """Markdown: validation scores, logit spread and the image-shuffle drop per entry (mean ±
+    std), then every entry x seed on its own row."""
+    checks, _ = results_table(rows, CHECK_COLUMNS, caption)
+    per_seed = [(f"{entry.label}, seed {r['seed']}", _by_metric([r]))
+                for entry in entries for r in records if r["entry"] == entry.name]
+    seeds, _ = results_table(per_seed, SEED_COLUMNS, "per seed", bold=False)
+    return (f"Validation (the checkpoint's {VAL_NOTE}), logit spread and the image-shuffle test "
+            f"(test sessions, every frame given an image of another scene):\n\n{checks}\nPer seed:\n\n{seeds}")
+
+
+VAL_NOTE = "validation metrics, on train.val_max_frames frames of the validation sessions"
 
 
 def _by_metric(records: Sequence[dict[str, Any]]) -> dict[str, list[float]]:

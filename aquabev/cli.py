@@ -75,18 +75,28 @@ def train_command(shards: Path, config: str, out: Path, seed: int | None, device
 @click.option("--batch-size", type=int, default=None, help="Default: the config's eval_batch_size.")
 @click.option("--workers", type=int, default=2, show_default=True, help="Loader worker processes.")
 @click.option("--figure-frames", type=int, default=6, show_default=True, help="Frames in qualitative.png.")
+@click.option("--shuffle-images", is_flag=True,
+              help="Also evaluate with every frame given an image of another scene of its session; "
+                   "metrics.json gets the result and the drop ('shuffle').")
 def eval_command(checkpoint: Path, shards: Path, session_spec: str | None, out: Path, device: str | None,
-                 batch_size: int | None, workers: int, figure_frames: int) -> None:
+                 batch_size: int | None, workers: int, figure_frames: int, shuffle_images: bool) -> None:
     """Evaluate a checkpoint: metrics.json, frames.parquet, table.md/.tex, qualitative.png."""
     from .evaluate import evaluate
 
     sessions = parse_sessions(session_spec) if session_spec else None
-    report = evaluate(checkpoint, shards, sessions, out, device, batch_size, workers, figure_frames)
+    report = evaluate(checkpoint, shards, sessions, out, device, batch_size, workers, figure_frames,
+                      shuffle_images)
     m = report.metrics
     click.echo(f"{report.label} on session(s) {report.sessions}, {m['frames']} frames:")
     for key in ("visible_iou", "observed_iou", "near_iou", "mid_iou", "far_iou", "range_macro", "bf1"):
         click.echo(f"  {key:13s} {100 * m[key]:6.2f}")
     click.echo(f"  {'chamfer_m':13s} {m['chamfer_m']:6.3f}")
+    click.echo(f"  {'logit_spread':13s} {m['logit_spread']:6.3f}")
+    if report.shuffle is not None:
+        s = report.shuffle
+        click.echo(f"images shuffled ({s['pairing']}): Visible IoU {100 * s['visible_iou']:.2f} "
+                   f"(drop {100 * s['visible_iou_drop']:+.2f}), Observed IoU {100 * s['observed_iou']:.2f} "
+                   f"(drop {100 * s['observed_iou_drop']:+.2f}), logit_spread {s['logit_spread']:.3f}")
     click.echo(f"written to {out}")
 
 
@@ -109,7 +119,8 @@ def predict_command(checkpoint: Path, images: tuple[Path, ...], out: Path, devic
 @click.option("--configs", default="cartesian,polar,polar_survival,polar_metric_angular,polar_full_context,aquabev",
               show_default=True, help="Comma-separated configs, one table row each.")
 @click.option("--encoders", default=None,
-              help="Encoder study instead: comma-separated encoders (e.g. resnet50,convnext_tiny,dinov2_small) "
+              help="Encoder study instead: comma-separated encoders (e.g. resnet50,convnext_tiny,dinov2_small; "
+                   "ENCODER@WEIGHTS sets model.pretrained too: tf_efficientnet_lite0@package:efficientnet_lite0) "
                    "on top of the first of --configs.")
 @click.option("--seeds", default="0,1,2", show_default=True, help="Comma-separated seeds.")
 @click.option("--session", "session_spec", default=None, help="Test sessions (default: the config's).")

@@ -4,7 +4,9 @@
 ``evaluate`` writes into its output directory::
 
     metrics.json       dataset metrics (plus ``logit_spread``, see ``LogitSpread``), the
-                       checkpoint, sessions and metric definitions
+                       checkpoint, sessions and metric definitions; with ``shuffle_images``
+                       also ``shuffle``: the same model with every frame given an image of
+                       another scene (``aquabev.shuffle``) and what that costs
     frames.parquet     one row per frame: identity, TP/FP/FN and IoU per region, bF1, Chamfer
     table.md/.tex      a Table-1-style row for this model
     qualitative.png    RGB | prediction | target for a few frames
@@ -169,21 +171,49 @@ class EvalReport:
     epoch: int | None
     metrics: dict[str, float]  # MetricAccumulator.summary() plus logit_spread
     definitions: str  # the metric definitions (aquabev.metrics' docstring)
+    shuffle: dict[str, Any] | None = None  # the image-shuffle test (``shuffle_summary``)
 
     def to_dict(self) -> dict[str, Any]:
         return json_safe(asdict(self))
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> EvalReport:
-        metrics = {k: float("nan") if v is None else v for k, v in data["metrics"].items()}
-        return cls(**{**data, "metrics": metrics})
+        nan = lambda d: {k: float("nan") if v is None else v for k, v in d.items()}  # noqa: E731
+        shuffle = data.get("shuffle")
+        return cls(**{**data, "metrics": nan(data["metrics"]), "shuffle": None if shuffle is None else nan(shuffle)})
+
+
+SHUFFLE_KEYS = ("visible_iou", "observed_iou", "logit_spread")
+
+
+def shuffle_summary(normal: dict[str, float], shuffled: dict[str, float], pairing: str) -> dict[str, Any]:
+    """The shuffled run's Visible / Observed IoU and logit spread, and the IoU drops
+    (normal - shuffled: positive when the model needs its own image)."""
+    out: dict[str, Any] = {"pairing": pairing, **{key: shuffled[key] for key in SHUFFLE_KEYS}}
+    for key in ("visible_iou", "observed_iou"):
+        out[f"{key}_drop"] = normal[key] - shuffled[key]
+    return out
+
+
+def evaluate_shuffled(model: BevModel, dataset: ShardDataset, normal: dict[str, float], batch_size: int,
+                      device: torch.device, num_workers: int, amp: bool) -> dict[str, Any]:
+    """The image-shuffle test of ``aquabev.shuffle`` on all of ``dataset``."""
+    from .shuffle import HALF_SESSION, ImageSwapDataset, dataset_partners
+
+    partners, pairing = dataset_partners(dataset)
+    if pairing == HALF_SESSION:
+        log.warning("image-shuffle test: a session has one scene; its frames get the frame half the session away")
+    swapped = ImageSwapDataset(dataset, partners)
+    result = evaluate_model(model, swapped, None, batch_size, device, num_workers, amp)  # type: ignore[arg-type]
+    return shuffle_summary(normal, result.summary, pairing)
 
 
 def evaluate(checkpoint: Path, shards: Path, sessions: Sequence[int] | None, out: Path,
              device: str | None = None, batch_size: int | None = None, num_workers: int = 2,
-             figure_frames: int = 6) -> EvalReport:
+             figure_frames: int = 6, shuffle_images: bool = False) -> EvalReport:
     """Evaluate a checkpoint on ``sessions`` (default: the config's test sessions); write
-    ``out/metrics.json``, ``frames.parquet``, ``table.md``, ``table.tex``, ``qualitative.png``."""
+    ``out/metrics.json``, ``frames.parquet``, ``table.md``, ``table.tex``, ``qualitative.png``.
+    ``shuffle_images`` adds the image-shuffle test to ``metrics.json``."""
     dev = pick_device(device)
     model, cfg, payload = load_model(checkpoint, dev)
     sessions = tuple(sessions or cfg.data.test_sessions)
@@ -195,10 +225,12 @@ def evaluate(checkpoint: Path, shards: Path, sessions: Sequence[int] | None, out
     _identity_columns(dataset, result.rows)
     pq.write_table(pa.Table.from_pylist(result.rows), out / "frames.parquet", compression="zstd")
     label = VARIANTS[cfg.model.variant].label
+    shuffle = evaluate_shuffled(model, dataset, result.summary, batch_size or cfg.train.eval_batch_size, dev,
+                                num_workers, cfg.train.amp) if shuffle_images else None
     report = EvalReport(checkpoint=str(checkpoint), config=cfg.name, variant=cfg.model.variant,
                         label=label, sessions=list(sessions), threshold=THRESHOLD,
                         epoch=payload.get("epoch"), metrics=result.summary,
-                        definitions=metrics_mod.__doc__ or "")
+                        definitions=metrics_mod.__doc__ or "", shuffle=shuffle)
     (out / "metrics.json").write_text(json.dumps(report.to_dict(), indent=2) + "\n")
     markdown, latex = results_table([(label, {k: [v] for k, v in result.summary.items()})])
     (out / "table.md").write_text(markdown)

@@ -29,9 +29,26 @@ METRIC_COLUMNS = (
     Column("range_macro", "R Macro", 100, 1), Column("bf1", "bF1@2", 100, 1),
     Column("chamfer_m", "Chamfer", 1, 3, higher_is_better=False),
 )
+# Table 3: the backbone's published parameter count (timm's full ImageNet model, classifier
+# included, as the paper's 25.6 M for ResNet-50) beside the whole BEV model's.
 ENCODER_COLUMNS = (
-    Column("params_m", "Params (M)", 1, 1, higher_is_better=False), Column("val_visible_iou", "Val.", 100, 1),
+    Column("backbone_params_m", "Params (M)", 1, 1, higher_is_better=False),
+    Column("params_m", "Model (M)", 1, 2, higher_is_better=False), Column("val_visible_iou", "Val.", 100, 1),
     Column("visible_iou", "Vis.", 100, 1), Column("near_iou", "Near", 100, 1),
+)
+# Does the model read the image? Validation scores (what every choice is made on), the spread
+# of its logits over frames, and what giving every test frame another scene's image costs.
+CHECK_COLUMNS = (
+    Column("val_visible_iou", "Val. Vis.", 100, 1), Column("val_observed_iou", "Val. Obs.", 100, 1),
+    Column("logit_spread", "Logit spread", 1, 3), Column("shuffle_visible_iou", "Shuffled Vis.", 100, 1),
+    Column("shuffle_visible_iou_drop", "Shuffle drop Vis.", 100, 2),
+    Column("shuffle_observed_iou_drop", "Shuffle drop Obs.", 100, 2),
+)
+SEED_COLUMNS = (
+    Column("visible_iou", "Vis.", 100, 2), Column("observed_iou", "Obs.", 100, 2),
+    Column("val_visible_iou", "Val. Vis.", 100, 2), Column("val_observed_iou", "Val. Obs.", 100, 2),
+    Column("logit_spread", "Logit spread", 1, 3), Column("shuffle_visible_iou_drop", "Shuffle drop Vis.", 100, 2),
+    Column("shuffle_observed_iou_drop", "Shuffle drop Obs.", 100, 2),
 )
 
 Row = tuple[str, dict[str, Sequence[float]]]
@@ -67,9 +84,9 @@ def _best_rows(rows: Sequence[Row], col: Column) -> set[int]:
 
 
 def results_table(rows: Sequence[Row], columns: Sequence[Column] = METRIC_COLUMNS,
-                  caption: str = "AquaBEV results") -> tuple[str, str]:
-    """(Markdown, LaTeX) tables of ``rows``."""
-    best = {c.key: _best_rows(rows, c) for c in columns}
+                  caption: str = "AquaBEV results", bold: bool = True) -> tuple[str, str]:
+    """(Markdown, LaTeX) tables of ``rows``; ``bold`` marks each column's best mean."""
+    best = {c.key: _best_rows(rows, c) if bold else set() for c in columns}
     arrows = {True: "↑", False: "↓"}
     head = ["Method", *(f"{c.title} {arrows[c.higher_is_better]}" for c in columns)]
     md = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]

@@ -119,6 +119,13 @@ def test_benchmark_tabulates_mean_and_sample_std_over_seeds(shard_root: Path, tm
     # The prior ignores the seed: its spread is exactly zero; the trained model's is not.
     prior_row = next(line for line in text.splitlines() if line.startswith("| Prior"))
     assert "± 0.0" in prior_row
+    # The checks: validation, logit spread and the image-shuffle drop, per entry and per seed.
+    assert "Shuffle drop Vis." in text and "| AquaBEV, seed 1 |" in text and "| Prior (per-cell frequency), seed 0 |" in text
+    for r in records:
+        assert {"val_visible_iou", "val_observed_iou", "logit_spread", "shuffle_visible_iou_drop",
+                "shuffle_observed_iou_drop"} <= set(r)
+    assert records[0]["shuffle_visible_iou_drop"] == 0 and records[0]["backbone_params_m"] is None
+    assert round(records[2]["backbone_params_m"], 1) == 5.4  # resnet10t with its classifier
     first = (tmp_path / "bench" / "tiny" / "seed_0" / "eval" / "metrics.json").stat().st_mtime
     benchmark(shard_root, entries[1:], [0], tmp_path / "bench", device="cpu", progress=False)
     assert (tmp_path / "bench" / "tiny" / "seed_0" / "eval" / "metrics.json").stat().st_mtime == first  # reused
@@ -133,3 +140,7 @@ def test_encoder_study_entries_override_only_the_encoder() -> None:
     cfg = load_config(entries[1].config, list(entries[1].overrides))
     assert cfg.model.encoder == "dinov2_small" and cfg.model.timm_name == "vit_small_patch14_dinov2"
     assert cfg.model.embed_dim == load_config("paper").model.embed_dim
+    weighted = encoder_entries("tiny", ["tf_efficientnet_lite0@package:efficientnet_lite0"])[0]
+    assert weighted.name == "tiny-tf_efficientnet_lite0-package_efficientnet_lite0"
+    cfg = load_config(weighted.config, list(weighted.overrides))
+    assert cfg.model.encoder == "tf_efficientnet_lite0" and cfg.model.pretrained == "package:efficientnet_lite0"
