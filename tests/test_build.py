@@ -369,8 +369,8 @@ def test_targets_agree_with_the_oracle(simulated) -> None:
     The oracle is the builder's definition with everything imperfect removed (true poses, all
     16,384 beams of each scan, no noise or dropouts, no subsampling); it is given the scans the
     builder used (``max_scans`` = ``scans_used``). Measured on this scene: occupied IoU
-    0.61-0.69, 98 % of occupied cells within one cell of an oracle-occupied one, 4-6 % of free
-    cells holding a true structure return. The thresholds leave room for the differences that
+    0.53-0.58, 88-90 % of occupied cells within one cell of an oracle-occupied one (98 % before
+    the strongest-echo sonar of issue 14), 5-6 % of free cells holding a true structure return. The thresholds leave room for the differences that
     are the data's, not the builder's: subsampling keeps about half of two scans' returns (a
     sparsely hit seabed ring at long range becomes free), range noise and DVL drift move returns
     by up to a cell.
@@ -394,5 +394,8 @@ def test_targets_agree_with_the_oracle(simulated) -> None:
         near_truth = (occupied & binary_dilation(truth_bev.occupied)).sum() / occupied.sum()
         structure = _structure_cells(oracle, truth, stamp, matched)
         assert iou > 0.45, f"frame {i}: occupied IoU {iou:.3f}"
-        assert near_truth > 0.95, f"frame {i}: {near_truth:.3f} of occupied cells near the truth"
+        # The simulated 3D-15 reports the strongest echo (issue 14): a side-lobe echo in front
+        # of a surface puts an occupied cell in open water, as the real device does (6 % of
+        # its beams lie > 0.3 m in front of their 7 x 7 median). Measured: 0.875-0.904.
+        assert near_truth > 0.82, f"frame {i}: {near_truth:.3f} of occupied cells near the truth"
         assert (free & structure).sum() / free.sum() < 0.10, f"frame {i}: free cells on structures"
