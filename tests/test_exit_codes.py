@@ -100,7 +100,7 @@ def test_few_frames_written_warns_in_the_summary_line(tmp_path: Path, capsys: py
     first = out.splitlines()[0]
     assert first.startswith("session_04: 10 of 40 frames written")
     assert first.endswith("; warning: only 25 % written, under store.min_written_fraction = 0.5 "
-                          "(see the drops below)")
+                          "(the drops say why)")
     code, out, _ = _build_cli(tmp_path, capsys)  # the warning stays when up to date
     assert "up to date" in out and "warning: only 25 % written" in out
 
