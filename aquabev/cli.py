@@ -95,11 +95,27 @@ def eval_command(checkpoint: Path, shards: Path, session_spec: str | None, out: 
 @click.option("--out", type=click.Path(path_type=Path, file_okay=False), default=Path("predictions"),
               show_default=True)
 @click.option("--device", default=None, help="cpu, cuda, ... (default: cuda if available).")
-def predict_command(checkpoint: Path, images: tuple[Path, ...], out: Path, device: str | None) -> None:
+@click.option("--calibration", type=click.Path(path_type=Path, dir_okay=False), default=None,
+              help="Camera of the images: CameraInfo-style YAML/JSON plus T_ref_camera (4x4, camera "
+                   "optical frame -> BEV frame). Required by projection-based models.")
+@click.option("--shard-frame", default=None, metavar="SESSION_DIR:ROW",
+              help="Take the camera from a frame of a built session instead of --calibration.")
+def predict_command(checkpoint: Path, images: tuple[Path, ...], out: Path, device: str | None,
+                    calibration: Path | None, shard_frame: str | None) -> None:
     """BEV occupancy of IMAGE... as <stem>_bev.png and <stem>_bev.npz."""
-    from .predict import predict_images
+    from uscenes_tools.errors import ConfigError
 
-    for path in predict_images(checkpoint, list(images), out, device):
+    from .predict import predict_images, read_calibration, shard_calibration
+
+    if calibration is not None and shard_frame is not None:
+        raise ConfigError("predict: pass --calibration or --shard-frame, not both")
+    camera = read_calibration(calibration) if calibration is not None else None
+    if shard_frame is not None:
+        where, _, row = shard_frame.rpartition(":")
+        if not where or not row.isdigit():
+            raise ConfigError(f"--shard-frame {shard_frame!r}: expected SESSION_DIR:ROW, e.g. data/targets/session_04:12")
+        camera = shard_calibration(Path(where), int(row))
+    for path in predict_images(checkpoint, list(images), out, device, calibration=camera):
         click.echo(str(path))
 
 

@@ -6,15 +6,23 @@
     occupied  (X, Y)    bool    target: occupied cells (everything else is free or unknown)
     observed  (X, Y)    bool    observation mask M (occupied or observed free)
     visible   (X, Y)    bool    camera-visible mask V
+    camera_K  (3, 3)    float32 intrinsics at the model's input size (``aquabev.geometry``)
+    T_ref_camera (4, 4) float32 camera optical frame -> BEV reference frame
     session, row        int64   identity of the frame (row of the session's store)
+
+Distortion is removed here: an image of a distorted camera is undistorted to its own K with
+one cached ``cv2.remap`` per camera (at the decoded size, before the resize), so every
+projection in the models is the plain pinhole, the one the visible mask was computed with.
 
 It opens the stores itself in every process (``TargetsReader`` is never pickled into loader
 workers) and fetches a batch with one ``read_block`` per run of consecutive rows: batches from
 ``BlockShuffleSampler`` consist of runs of consecutive frames, so reads are fast.
 
 Augmentation: the BEV flip (``flip_prob``) mirrors the image horizontally together with the
-lateral BEV axis (grid index j -> Y - 1 - j) of target and masks; it needs a grid symmetric
-about y = 0. MixUp is batch-level (``mixup``), applied in the training loop.
+lateral BEV axis (grid index j -> Y - 1 - j) of target and masks, and the geometry with them
+(``geometry.flip_geometry``); it needs a grid symmetric about y = 0. MixUp is batch-level
+(``mixup``), applied in the training loop; for models that use the geometry it only mixes
+frames of equal geometry (``geometry_partners``).
 """
 
 from __future__ import annotations
@@ -38,18 +46,49 @@ from uscenes_tools.sessions import session_dirname
 from uscenes_tools.store import TargetsBlock, TargetsReader, decode_image
 from uscenes_tools.targets_format import OCCUPIED
 
+from .geometry import CameraGeometry, flip_geometry, rescale_intrinsics, undistort_maps
+
 log = logging.getLogger(__name__)
 
 _REDUCED_FLAGS = ((8, cv2.IMREAD_REDUCED_COLOR_8), (4, cv2.IMREAD_REDUCED_COLOR_4),
                   (2, cv2.IMREAD_REDUCED_COLOR_2))
 
 
-def decode_resized(data: bytes, encoding: str, width: int, height: int, size: tuple[int, int]) -> np.ndarray:
+@dataclass(frozen=True)
+class Lens:
+    """A camera's intrinsics at its stored image size and its distortion (what undistorts)."""
+
+    K: np.ndarray  # (3, 3) at the stored image's pixel size
+    D: np.ndarray
+    model: str  # "" when the camera has no distortion
+
+
+class Undistorter:
+    """``cv2.remap`` maps per (camera, decoded size), built once: undistorting is one remap."""
+
+    def __init__(self) -> None:
+        self._maps: dict[tuple, tuple[np.ndarray, np.ndarray] | None] = {}
+
+    def __call__(self, rgb: np.ndarray, lens: Lens, stored_wh: tuple[int, int]) -> np.ndarray:
+        size_wh = (rgb.shape[1], rgb.shape[0])
+        key = (lens.K.tobytes(), lens.D.tobytes(), lens.model, size_wh)
+        if key not in self._maps:
+            self._maps[key] = undistort_maps(rescale_intrinsics(lens.K, stored_wh, size_wh), lens.D,
+                                             lens.model, size_wh)
+        maps = self._maps[key]
+        if maps is None:
+            return rgb
+        return cv2.remap(rgb, maps[0], maps[1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
+
+
+def decode_resized(data: bytes, encoding: str, width: int, height: int, size: tuple[int, int],
+                   lens: Lens | None = None, undistorter: Undistorter | None = None) -> np.ndarray:
     """Image bytes -> ``(H, W, 3)`` uint8 RGB at ``size = (H, W)``.
 
     JPEG (and PNG) are decoded at the largest power-of-two reduction that still covers the
     output size (libjpeg's DCT scaling makes that several times cheaper than a full decode),
-    then area-resized. Aspect ratio is not preserved: the model learns from what it is given.
+    undistorted when ``lens`` has distortion (to its own K, at the decoded size), then
+    area-resized. Aspect ratio is not preserved: the model learns from what it is given.
     """
     out_h, out_w = size
     if encoding in ("jpeg", "png"):
@@ -61,6 +100,8 @@ def decode_resized(data: bytes, encoding: str, width: int, height: int, size: tu
         rgb = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
     else:
         rgb = decode_image(data, encoding, width, height)
+    if lens is not None and lens.model:
+        rgb = (undistorter or Undistorter())(rgb, lens, (width, height))
     if rgb.shape[:2] != (out_h, out_w):
         rgb = cv2.resize(rgb, (out_w, out_h), interpolation=cv2.INTER_AREA)
     return rgb
@@ -97,6 +138,7 @@ class ShardDataset(Dataset):
         self.offsets = np.cumsum([0, *(s.num_frames for s in self.sessions)])
         self._readers: dict[int, TargetsReader] = {k: r for k, r in enumerate(readers)}
         self._pid = os.getpid()
+        self._undistort = Undistorter()
 
     def _open(self, session: int) -> TargetsReader:
         path = self.root / session_dirname(session)
@@ -143,13 +185,21 @@ class ShardDataset(Dataset):
         return [samples[int(i)] for i in indices]
 
     def _sample(self, k: int, block: TargetsBlock, offset: int) -> dict[str, torch.Tensor]:
-        image = decode_resized(block.rgb(offset), block.rgb_encoding[offset], int(block.rgb_width[offset]),
-                               int(block.rgb_height[offset]), self.image_size)
+        stored_wh = (int(block.rgb_width[offset]), int(block.rgb_height[offset]))
+        lens = Lens(block.camera_K[offset], block.camera_D[offset],
+                    self.reader(k).camera_distortion_model[block.start + offset])
+        image = decode_resized(block.rgb(offset), block.rgb_encoding[offset], *stored_wh, self.image_size,
+                               lens, self._undistort)
+        K = rescale_intrinsics(lens.K, stored_wh, (self.image_size[1], self.image_size[0]))
+        T = block.T_ref_camera[offset]
         occupied = block.grid[offset] == OCCUPIED
         observed, visible = block.observed[offset], block.visible[offset]
         if self.flip_prob > 0 and float(torch.rand(())) < self.flip_prob:
             image, occupied, observed, visible = bev_flip(image, occupied, observed, visible)
+            K, T = flip_geometry(K, T, self.image_size[1])
         return {
+            "camera_K": torch.from_numpy(K.astype(np.float32)),
+            "T_ref_camera": torch.from_numpy(np.asarray(T, dtype=np.float32)),
             "image": torch.from_numpy(np.ascontiguousarray(image.transpose(2, 0, 1))),
             "occupied": torch.from_numpy(np.ascontiguousarray(occupied)),
             "observed": torch.from_numpy(np.ascontiguousarray(observed)),
@@ -253,6 +303,12 @@ class TrainBatch:
     target: torch.Tensor  # (B, X, Y) float occupancy in [0, 1]
     weight: torch.Tensor  # (B, X, Y) float observation weight (M, soft under MixUp)
     visible: torch.Tensor  # (B, X, Y) float
+    geometry: CameraGeometry  # per frame, at the input size (after the flip)
+
+
+def batch_geometry(batch: dict[str, torch.Tensor], device: torch.device) -> CameraGeometry:
+    """The ``CameraGeometry`` of a loaded batch, on ``device``."""
+    return CameraGeometry(batch["camera_K"], batch["T_ref_camera"]).to(device)
 
 
 def to_train_batch(batch: dict[str, torch.Tensor], device: torch.device) -> TrainBatch:
@@ -261,7 +317,26 @@ def to_train_batch(batch: dict[str, torch.Tensor], device: torch.device) -> Trai
         target=batch["occupied"].to(device, non_blocking=True).float(),
         weight=batch["observed"].to(device, non_blocking=True).float(),
         visible=batch["visible"].to(device, non_blocking=True).float(),
+        geometry=batch_geometry(batch, device),
     )
+
+
+def geometry_partners(geometry: CameraGeometry, rng: np.random.Generator, tol: float = 1e-4) -> torch.Tensor:
+    """MixUp partners among frames of equal geometry: a random permutation within every group
+    of frames whose K and T_ref_camera agree (to ``tol``); a frame alone in its group is its
+    own partner (mixing it with itself leaves it unchanged).
+
+    A blend of two images seen through different cameras has no single right geometry, so
+    projection-based models only mix frames that share one (a rig's camera is fixed, but the
+    BEV flip changes the geometry, so flipped frames mix with flipped frames)."""
+    keys = torch.cat([geometry.K.flatten(1), geometry.T_ref_camera.flatten(1)], dim=1).cpu().double()
+    keys = np.round(keys.numpy() / tol).astype(np.int64)
+    partner = np.arange(len(keys))
+    _, group = np.unique(keys, axis=0, return_inverse=True)
+    for g in np.unique(group):
+        members = np.flatnonzero(group == g)
+        partner[members] = members[rng.permutation(len(members))]
+    return torch.from_numpy(partner).to(geometry.K.device)
 
 
 def photometric_jitter(images: torch.Tensor, strength: float, generator: torch.Generator) -> torch.Tensor:
@@ -322,4 +397,5 @@ def mixup(batch: TrainBatch, lam: float, partner: torch.Tensor) -> TrainBatch:
         images=lam * batch.images + (1 - lam) * other(batch.images),
         target=target, weight=weight,
         visible=lam * batch.visible + (1 - lam) * other(batch.visible),
+        geometry=batch.geometry,  # the frame's own: equal to its partner's where that matters
     )

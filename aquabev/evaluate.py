@@ -31,7 +31,7 @@ from uscenes_tools.targets_format import encode_cells
 
 from . import metrics as metrics_mod
 from .checkpoint import load_model
-from .data import ShardDataset, sequential_batches
+from .data import ShardDataset, batch_geometry, sequential_batches
 from .metrics import MetricAccumulator
 from .model.aquabev import VARIANTS, BevModel
 from .tables import results_table
@@ -71,7 +71,8 @@ def predict_batches(model: BevModel, dataset: ShardDataset, indices: Sequence[in
     with torch.inference_mode():
         for batch in loader:
             with autocast_for(device, amp):
-                logits = model(batch["image"].to(device, non_blocking=True).float()).logits
+                logits = model(batch["image"].to(device, non_blocking=True).float(),
+                               batch_geometry(batch, device)).logits
             yield batch, torch.sigmoid(logits.float()).cpu().numpy()
 
 

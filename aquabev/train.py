@@ -43,6 +43,7 @@ from .data import (
     BlockShuffleSampler,
     ShardDataset,
     TrainBatch,
+    geometry_partners,
     mixup,
     photometric_jitter,
     strided_subset,
@@ -240,7 +241,7 @@ def _optimise(model: BevModel, cfg: ExperimentConfig, train_set: ShardDataset, v
         bar = tqdm(loader, desc=f"epoch {epoch + 1}/{tc.epochs}", disable=not (progress and info.is_main),
                    leave=False, dynamic_ncols=True)
         for raw in bar:
-            batch = _augment(to_train_batch(raw, dev), cfg, mix_rng, photo_rng)
+            batch = _augment(to_train_batch(raw, dev), cfg, mix_rng, photo_rng, model.uses_geometry)
             parts = _train_step(net, model, batch, optimizer, scheduler, cfg)
             step += 1
             for key, value in parts.items():
@@ -261,14 +262,17 @@ def _optimise(model: BevModel, cfg: ExperimentConfig, train_set: ShardDataset, v
 
 
 def _augment(batch: TrainBatch, cfg: ExperimentConfig, rng: np.random.Generator,
-             photo_rng: torch.Generator) -> TrainBatch:
+             photo_rng: torch.Generator, equal_geometry: bool = False) -> TrainBatch:
     """Batch-level augmentation: random water (``photometric``), then MixUp with probability
-    ``mixup_prob`` (one Beta(alpha, alpha) weight, a random partner)."""
+    ``mixup_prob`` (one Beta(alpha, alpha) weight, a random partner; with ``equal_geometry``,
+    for projection-based models, a partner of the same camera geometry)."""
     if cfg.data.photometric > 0:
         batch = dataclasses.replace(batch, images=photometric_jitter(batch.images, cfg.data.photometric, photo_rng))
     if cfg.data.mixup_prob <= 0 or rng.random() >= cfg.data.mixup_prob:
         return batch
     lam = float(rng.beta(cfg.data.mixup_alpha, cfg.data.mixup_alpha))
+    if equal_geometry:
+        return mixup(batch, lam, geometry_partners(batch.geometry, rng))
     partner = torch.from_numpy(rng.permutation(len(batch.images))).to(batch.images.device)
     return mixup(batch, lam, partner)
 
@@ -277,7 +281,7 @@ def _train_step(net: torch.nn.Module, model: BevModel, batch: TrainBatch, optimi
                 scheduler: torch.optim.lr_scheduler.LRScheduler, cfg: ExperimentConfig) -> dict[str, float]:
     """Forward (autocast on CUDA), loss, backward, clip, step; the loss parts as floats."""
     with autocast_for(batch.images.device, cfg.train.amp):
-        output = net(batch.images)
+        output = net(batch.images, batch.geometry)
     parts = model.loss(output, batch.target, batch.weight)
     optimizer.zero_grad(set_to_none=True)
     parts["loss"].backward()

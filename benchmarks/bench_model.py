@@ -1,7 +1,8 @@
 """Model speed on CPU: training samples/s (forward + masked BCE + backward + AdamW step) and
 inference ms per frame (batch 1, no grad), for bundled configs at their own input size.
 
-Inputs are random (speed does not depend on the pixels); the BEV grid is the default 100 x 150.
+Inputs are random (speed does not depend on the pixels); the BEV grid is the default 100 x 150,
+the camera the demo rig's kind (``aquabev.geometry.pinhole_camera``).
 One warm-up step is excluded. Wall clock and process CPU time are both printed: on a machine
 shared with other work the wall clock also counts time given to others.
 
@@ -17,6 +18,7 @@ import time
 import torch
 
 from aquabev.config import load_config
+from aquabev.geometry import synthetic_geometry
 from aquabev.model.aquabev import build_model
 from aquabev.train import make_optimizer
 from uscenes_tools.config import GridConfig, PolarConfig
@@ -40,20 +42,21 @@ def bench(name: str, train_batch: int, steps: int) -> str:
     images = torch.rand(batch, 3, *cfg.data.image_size) * 255
     target = (torch.rand(batch, *grid.shape) > 0.95).float()
     weight = (torch.rand(batch, *grid.shape) > 0.5).float()
+    geometry = synthetic_geometry(batch, cfg.data.image_size)
     optimizer = make_optimizer(model, cfg)
 
     def train_step() -> None:
         model.train()
-        loss = model.loss(model(images), target, weight)["loss"]
+        loss = model.loss(model(images, geometry), target, weight)["loss"]
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
         optimizer.step()
 
     train_wall, train_cpu = timed(train_step, steps)
     model.eval()
-    one = images[:1]
+    one, one_geometry = images[:1], geometry.index(slice(0, 1))
     with torch.inference_mode():
-        infer_wall, infer_cpu = timed(lambda: model(one), max(steps, 10))
+        infer_wall, infer_cpu = timed(lambda: model(one, one_geometry), max(steps, 10))
     return (f"{name}: {cfg.model.encoder}, C={cfg.model.embed_dim}, polar {cfg.model.num_azimuth}x"
             f"{cfg.model.num_range}, input {cfg.data.image_height}x{cfg.data.image_width}, {params:.1f}M params | "
             f"train batch {batch}: {batch / train_wall:.1f} samples/s ({train_wall:.2f} s/step wall, "

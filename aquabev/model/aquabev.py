@@ -1,7 +1,10 @@
 """The assembled models and the variant registry.
 
-Every variant is a ``BevModel``: ``forward(images)`` maps RGB ``(B, 3, H, W)`` float in
-[0, 255] to a ``BevOutput`` with Cartesian logits ``(B, X, Y)``; ``loss(output, target,
+Every variant is a ``BevModel``: ``forward(images, geometry)`` maps RGB ``(B, 3, H, W)``
+float in [0, 255] and the batch's ``CameraGeometry`` (intrinsics at the input size and the
+camera pose in the BEV frame, ``aquabev.geometry``) to a ``BevOutput`` with Cartesian logits
+``(B, X, Y)``; calibration-free variants ignore the geometry, projection-based ones
+(``uses_geometry``) require it; ``loss(output, target,
 weight)`` returns the training objective; ``valid`` ``(X, Y)`` bool marks the cells inside the
 polar sector (the only cells that enter loss and metrics). Training, evaluation and the
 benchmark only use this interface, so a new method (one of the seven transferred baselines
@@ -30,6 +33,7 @@ from uscenes_tools.config import GridConfig, PolarConfig
 from uscenes_tools.errors import ConfigError
 
 from ..config import ModelConfig
+from ..geometry import CameraGeometry
 from ..losses import masked_bce, survival_loss
 from .decoders import OccupancyHead, RangeDecoder, SpatialDecoder, prior_logits
 from .encoder import ImageEncoder
@@ -54,6 +58,7 @@ class BevModel(nn.Module):
     """Interface of every variant. Subclasses set ``valid`` and implement ``forward``."""
 
     trainable = True
+    uses_geometry = False  # projection-based variants: forward needs the batch geometry
 
     def __init__(self, grid: GridConfig, polar: PolarConfig) -> None:
         super().__init__()
@@ -69,6 +74,15 @@ class BevModel(nn.Module):
     def init_from_prior(self, frequency: torch.Tensor) -> None:
         """Start the per-cell output bias at the training set's occupancy frequency ``(X, Y)``
         (``train.init_from_prior``); variants without one ignore it."""
+
+    def require_geometry(self, geometry: CameraGeometry | None, images: torch.Tensor) -> CameraGeometry:
+        """The geometry of a projection-based variant's batch, checked."""
+        if geometry is None:
+            raise ConfigError(f"{type(self).__name__} projects BEV cells into the image and needs the camera "
+                              "geometry (K and T_ref_camera) of every frame")
+        if len(geometry) != images.shape[0]:
+            raise ValueError(f"geometry of {len(geometry)} frames for a batch of {images.shape[0]}")
+        return geometry
 
 
 class PolarBEVModel(BevModel):
@@ -99,7 +113,7 @@ class PolarBEVModel(BevModel):
         with torch.no_grad():
             self.cartesian_bias.copy_(prior_logits(frequency))
 
-    def forward(self, images: torch.Tensor) -> BevOutput:
+    def forward(self, images: torch.Tensor, geometry: CameraGeometry | None = None) -> BevOutput:
         tokens, columns = self.encoder.tokens_and_columns(images)
         prior = None if self.attention_prior is None else self.attention_prior(columns)
         polar_logits = self.head(self.decoder(self.field(tokens, prior)))
@@ -135,7 +149,7 @@ class CartesianBEVModel(BevModel):
         coarse = F.avg_pool2d(frequency.float()[None, None], s, s, ceil_mode=True, count_include_pad=False)
         self.head.set_cell_prior(coarse[0, 0])
 
-    def forward(self, images: torch.Tensor) -> BevOutput:
+    def forward(self, images: torch.Tensor, geometry: CameraGeometry | None = None) -> BevOutput:
         coarse = self.head(self.decoder(self.field(self.encoder(images))))
         if self.stride == 1:
             return BevOutput(logits=coarse)
@@ -165,7 +179,7 @@ class PriorModel(BevModel):
         self.frequency.copy_(torch.from_numpy(freq).float())
         self.threshold.fill_(float(threshold))
 
-    def forward(self, images: torch.Tensor) -> BevOutput:
+    def forward(self, images: torch.Tensor, geometry: CameraGeometry | None = None) -> BevOutput:
         eps = 1e-4
         p = self.frequency.clamp(eps, 1 - eps)
         t = self.threshold.clamp(eps, 1 - eps)
