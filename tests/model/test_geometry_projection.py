@@ -1,0 +1,137 @@
+"""The camera geometry the projection-based models use: projection, masking, flip, undistortion,
+and the loader's per-frame geometry."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import torch
+
+from aquabev.data import Lens, ShardDataset, Undistorter, bev_flip
+from aquabev.geometry import (
+    CameraGeometry,
+    flip_geometry,
+    normalised_to_pixels,
+    pinhole_camera,
+    project_points,
+    rescale_intrinsics,
+    unproject_pixels,
+)
+from aquabev.model.lifting import DeformableSampler, record_sampling
+
+SIZE = (64, 112)  # (H, W)
+
+
+def _cv2_pixels(points_ref: np.ndarray, K: np.ndarray, T_ref_camera: np.ndarray, D=None) -> np.ndarray:
+    T = np.linalg.inv(T_ref_camera)
+    rvec, _ = cv2.Rodrigues(T[:3, :3])
+    pixels, _ = cv2.projectPoints(points_ref.reshape(-1, 1, 3), rvec, T[:3, 3], K,
+                                  np.zeros(5) if D is None else D)
+    return pixels.reshape(-1, 2)
+
+
+def test_a_known_point_projects_to_the_pixel_of_cv2_project_points() -> None:
+    K, T = pinhole_camera(SIZE, hfov_deg=75.0, pitch_deg=20.0, position=(-0.3, 0.2, 0.5))
+    K[0, 2] += 3.5  # an off-centre principal point
+    points = np.array([[4.0, 1.0, -1.0], [2.5, -0.7, -0.9], [7.0, 0.0, 0.3]])
+    uv, in_view, depth = project_points(torch.tensor(points), CameraGeometry.stack(K[None], T[None]), SIZE)
+    pixels = normalised_to_pixels(uv, SIZE)[0].numpy()
+    np.testing.assert_allclose(pixels, _cv2_pixels(points, K, T), atol=1e-3)
+    assert in_view.all() and (depth > 0).all()
+
+
+def test_points_behind_the_camera_are_masked_before_the_division() -> None:
+    K, T = pinhole_camera(SIZE, pitch_deg=0.0, position=(0.0, 0.0, 0.0))
+    # Directly behind (would project to the image centre after a sign flip), on the camera
+    # plane (division by zero) and in front.
+    points = torch.tensor([[-3.0, 0.0, 0.0], [0.0, 0.5, 0.0], [3.0, 0.0, 0.0]])
+    uv, in_view, depth = project_points(points, CameraGeometry.stack(K[None], T[None]), SIZE)
+    assert in_view.tolist() == [[False, False, True]]
+    assert torch.isfinite(uv).all()
+    assert (uv[0, :2].abs() > 1).all()  # pushed outside the image: grid_sample reads zeros there
+    assert depth[0, 0] < 0
+
+
+def test_unprojection_inverts_projection() -> None:
+    K, T = pinhole_camera(SIZE)
+    geometry = CameraGeometry.stack(K[None], T[None])
+    pixels = torch.tensor([[10.0, 20.0], [56.0, 40.5], [100.0, 60.0]])
+    points = unproject_pixels(pixels, torch.tensor([1.5, 6.0]), geometry)  # (1, 2, 3, 3)
+    uv, in_view, depth = project_points(points.reshape(1, -1, 3), geometry, SIZE)
+    assert in_view.all()
+    torch.testing.assert_close(normalised_to_pixels(uv, SIZE)[0], pixels.repeat(2, 1), atol=1e-3, rtol=0)
+    torch.testing.assert_close(depth[0], torch.tensor([1.5, 1.5, 1.5, 6.0, 6.0, 6.0]), atol=1e-4, rtol=0)
+
+
+def _render_points(points: np.ndarray, K: np.ndarray, T: np.ndarray) -> np.ndarray:
+    """A synthetic frame: one bright pixel per 3-D point (pixel k covers [k, k + 1))."""
+    image = np.zeros((*SIZE, 3), np.uint8)
+    for u, v in _cv2_pixels(points, K, T):
+        image[int(np.floor(v)), int(np.floor(u))] = 255
+    return image
+
+
+def test_flipped_geometry_is_the_geometry_of_the_flipped_image() -> None:
+    K, T = pinhole_camera(SIZE, pitch_deg=15.0, position=(-0.2, 0.35, 0.4))  # off-axis: not symmetric
+    points = np.array([[3.0, 1.2, -1.0], [5.0, -2.0, -0.5], [2.0, 0.3, -1.2], [6.0, 2.5, 0.5]])
+    flipped_image, = bev_flip(_render_points(points, K, T))
+    K2, T2 = flip_geometry(K, T, SIZE[1])
+    # The flipped world (y -> -y) seen through the flipped geometry is the flipped image.
+    mirrored = points * np.array([1.0, -1.0, 1.0])
+    np.testing.assert_array_equal(_render_points(mirrored, K2, T2), flipped_image)
+    np.testing.assert_allclose(np.linalg.det(T2[:3, :3]), 1.0, atol=1e-9)  # still a rotation
+    # And through the model's projection helper: u' = W - u for every point.
+    uv, _, _ = project_points(torch.tensor(points), CameraGeometry.stack(K[None], T[None]), SIZE)
+    uv2, _, _ = project_points(torch.tensor(mirrored), CameraGeometry.stack(K2[None], T2[None]), SIZE)
+    p, p2 = normalised_to_pixels(uv, SIZE)[0], normalised_to_pixels(uv2, SIZE)[0]
+    torch.testing.assert_close(p2[:, 0], SIZE[1] - p[:, 0], atol=1e-3, rtol=0)
+    torch.testing.assert_close(p2[:, 1], p[:, 1], atol=1e-3, rtol=0)
+
+
+def test_the_loader_undistorts_to_the_pinhole_of_the_same_K() -> None:
+    K, T = pinhole_camera((180, 320))
+    D = np.array([-0.25, 0.08, 0.001, -0.002, 0.0])
+    point = np.array([[3.0, 1.6, -0.9]])
+    u_d, v_d = _cv2_pixels(point, K, T, D)[0]
+    u, v = _cv2_pixels(point, K, T)[0]
+    assert np.hypot(u - u_d, v - v_d) > 5  # the distortion moves it visibly
+    image = np.zeros((180, 320, 3), np.uint8)
+    cv2.circle(image, (round(u_d - 0.5), round(v_d - 0.5)), 2, (255, 255, 255), -1)
+    out = Undistorter()(image, Lens(K, D, "plumb_bob"), (320, 180))
+    rows, cols = np.nonzero(out[..., 0] > 60)
+    weights = out[rows, cols, 0].astype(float)
+    centre = np.array([(cols * weights).sum(), (rows * weights).sum()]) / weights.sum() + 0.5
+    np.testing.assert_allclose(centre, [u, v], atol=0.6)
+
+
+def test_the_loader_yields_geometry_at_the_input_size_and_flips_it(shard_root) -> None:
+    size = (32, 56)
+    plain = ShardDataset(shard_root, [5], size)[0]
+    flipped = ShardDataset(shard_root, [5], size, flip_prob=1.0)[0]
+    from uscenes_tools.store import TargetsReader
+
+    camera = TargetsReader(shard_root / "session_05").camera(0)
+    K = rescale_intrinsics(camera.K, (camera.width, camera.height), (size[1], size[0]))
+    np.testing.assert_allclose(plain["camera_K"].numpy(), K, rtol=1e-6)
+    np.testing.assert_allclose(plain["T_ref_camera"].numpy(), camera.T_ref_camera, atol=1e-6)
+    K2, T2 = flip_geometry(K, camera.T_ref_camera, size[1])
+    np.testing.assert_allclose(flipped["camera_K"].numpy(), K2, rtol=1e-6)
+    np.testing.assert_allclose(flipped["T_ref_camera"].numpy(), T2, atol=1e-6)
+    torch.testing.assert_close(flipped["image"], plain["image"].flip(-1))
+
+
+def test_deformable_sampler_reads_at_its_reference_points_with_zero_offsets() -> None:
+    torch.manual_seed(0)
+    sampler = DeformableSampler(8, heads=2, levels=2, anchors=3, points=2)
+    sampler.zero_offsets()
+    values = [torch.randn(1, 8, 6, 10), torch.randn(1, 8, 3, 5)]
+    reference = torch.rand(1, 4, 3, 2) * 2 - 1
+    with record_sampling() as calls:
+        out = sampler(torch.randn(1, 4, 8), reference, torch.ones(1, 4, 3, dtype=torch.bool), values)
+    assert out.shape == (1, 4, 8)
+    for _, loc in calls:  # (B * heads, N, Z * P, 2)
+        expected = reference[:, :, :, None].expand(1, 4, 3, 2, 2).reshape(1, 4, 6, 2)
+        torch.testing.assert_close(loc, expected.expand(2, -1, -1, -1))
+    # An invalid anchor contributes nothing: all invalid -> only the output bias remains.
+    none = sampler(torch.randn(1, 4, 8), reference, torch.zeros(1, 4, 3, dtype=torch.bool), values)
+    torch.testing.assert_close(none, sampler.out.bias.expand(1, 4, 8))
