@@ -62,6 +62,24 @@ class ModelConfig:
     # Polar variants: learned attention logits that start each azimuth's queries on the image
     # columns of that azimuth (``aquabev.model.polar.AzimuthAttentionPrior``).
     azimuth_attention_prior: bool = False
+    # The transferred baselines of Table 1 (``aquabev.model.baselines``): a BEV volume at
+    # 1 / bev_stride of the target grid with height_bins bins over z in [z_min_m, z_max_m] of
+    # the reference frame (never supervised: the targets are 2-D), collapsed to BEV by a max
+    # over z; num_cross_layers is their number of attention layers.
+    bev_stride: int = 2
+    height_bins: int = 8
+    z_min_m: float = -3.0
+    z_max_m: float = 3.0
+    num_points: int = 4  # deformable sampling points per head, level and reference point
+    num_scales: int = 3  # SurroundOcc: volumes at bev_stride * 2^k, k < num_scales
+    depth_bins: int = 48  # lift-splat (OccFormer, VoxFormer stage 1): depth bins ...
+    depth_min_m: float = 0.5  # ... uniform over [depth_min_m, depth_max_m] of camera depth
+    depth_max_m: float = 12.0
+    num_proposals: int = 512  # VoxFormer: voxels proposed by stage 1 per frame (fixed count)
+    window: int = 5  # OccFormer: window of the per-slice attention (cells)
+    num_gaussians: int = 512  # GaussianFormer
+    splat_radius: int = 6  # GaussianFormer: each Gaussian is splatted into a (2r + 1)^2 window
+    aux_weight: float = 1.0  # weight of a method's own auxiliary losses
 
     def __post_init__(self) -> None:
         if self.embed_dim % self.num_heads:
@@ -70,6 +88,11 @@ class ModelConfig:
             raise ValueError("model: num_azimuth, num_range, decoder_kernel, cartesian_stride must be >= 1")
         if not self.feature_levels:
             raise ValueError("model.feature_levels must name at least one level")
+        if min(self.bev_stride, self.height_bins, self.num_points, self.num_scales, self.depth_bins,
+               self.num_proposals, self.window, self.num_gaussians, self.splat_radius) < 1:
+            raise ValueError("model: the baselines' sizes (bev_stride, height_bins, ...) must be >= 1")
+        if not (self.z_min_m < self.z_max_m and 0 < self.depth_min_m < self.depth_max_m):
+            raise ValueError("model: z_min_m < z_max_m and 0 < depth_min_m < depth_max_m required")
         if not 0.0 < self.prior_threshold < 1.0:
             raise ValueError("model.prior_threshold must be in (0, 1)")
 

@@ -52,6 +52,7 @@ from .warp import PolarToCartesian, cartesian_to_polar, sector_mask
 class BevOutput:
     logits: torch.Tensor  # (B, X, Y) Cartesian logits
     polar_logits: torch.Tensor | None = None  # (B, A, R) for polar variants
+    aux: dict[str, torch.Tensor] | None = None  # a method's intermediate outputs for its own losses
 
 
 class BevModel(nn.Module):

@@ -1,0 +1,164 @@
+"""OccFormer (Zhang et al., ICCV 2023), transferred to one camera and a 2-D BEV output.
+
+Kept: lift-splat with a depth net conditioned on the camera parameters (the intrinsics and
+the camera pose scale the image features' channels before the depth and context heads, as
+the BEVDepth-style camera-aware depth net of OccFormer), the outer product of depth
+distribution and context features splatted into the voxels of the volume (sum pooling); a
+dual-path transformer encoder: per block a local path (window self-attention inside every
+height slice), a global path (the BEV, collapsed over height, through dilated convolutions,
+OccFormer's ASPP-like BEV path) and a learned per-voxel gate that fuses the two.
+Changed: the voxel pooling is ``index_add_`` (not the CUDA bev-pool kernel); the
+Mask2Former-style mask-classification decoder becomes a binary per-voxel head (one class,
+occupied, needs no set of masks), collapsed to BEV by the max over z. Dropped: the depth
+supervision (no depth ground truth), the multi-camera frustums and the semantic classes.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from ...geometry import CameraGeometry, unproject_pixels
+from ..aquabev import register_variant
+from ..lifting import record
+from .common import (
+    ChannelNorm3d,
+    ProjectionBaseline,
+    VoxelHead,
+    fused_feature_map,
+    image_feature_maps,
+)
+
+
+def camera_vector(geometry: CameraGeometry, image_size: tuple[int, int]) -> torch.Tensor:
+    """``(B, 16)``: fx / W, fy / H, cx / W, cy / H, the camera rotation and position in the BEV
+    frame (what the camera-aware depth net is conditioned on)."""
+    h, w = image_size
+    K, T = geometry.K, geometry.T_ref_camera
+    intr = torch.stack([K[:, 0, 0] / w, K[:, 1, 1] / h, K[:, 0, 2] / w, K[:, 1, 2] / h], -1)
+    return torch.cat([intr, T[:, :3, :3].flatten(1), T[:, :3, 3]], -1)
+
+
+class LiftSplat(nn.Module):
+    """Image features ``(B, C, h, w)`` -> voxel features ``(B, C, Z, X, Y)`` by a depth
+    distribution over ``depth_bins`` per feature pixel, camera-conditioned."""
+
+    def __init__(self, dim: int, depth_bins: int, depth_range: tuple[float, float], image_size: tuple[int, int],
+                 volume: tuple[int, int, int], origin: tuple[float, float, float], voxel: tuple[float, float, float]
+                 ) -> None:
+        super().__init__()
+        self.image_size, self.volume, self.depth_bins = image_size, volume, depth_bins
+        self.register_buffer("origin", torch.tensor(origin), persistent=False)
+        self.register_buffer("voxel", torch.tensor(voxel), persistent=False)
+        step = (depth_range[1] - depth_range[0]) / depth_bins
+        self.register_buffer("depths", depth_range[0] + (torch.arange(depth_bins) + 0.5) * step, persistent=False)
+        self.camera_mlp = nn.Sequential(nn.Linear(16, dim), nn.GELU(), nn.Linear(dim, dim))
+        self.depth_net = nn.Sequential(nn.Conv2d(dim, dim, 3, padding=1), nn.GELU(), nn.Conv2d(dim, depth_bins + dim, 1))
+
+    def frustum(self, shape: tuple[int, int], geometry: CameraGeometry) -> tuple[torch.Tensor, torch.Tensor]:
+        """Pixels of the feature map's cell centres in input pixels ``(P, 2)`` and their points
+        at every depth bin in the BEV frame ``(B, D, P, 3)``."""
+        (h, w), (H, W) = shape, self.image_size
+        v, u = torch.meshgrid((torch.arange(h, device=self.depths.device) + 0.5) * H / h,
+                              (torch.arange(w, device=self.depths.device) + 0.5) * W / w, indexing="ij")
+        pixels = torch.stack([u.flatten(), v.flatten()], -1)
+        return pixels, unproject_pixels(pixels, self.depths, geometry)
+
+    def voxel_index(self, points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Flat voxel index (z, x, y order) of points ``(..., 3)`` and whether it is inside."""
+        nz, nx, ny = self.volume
+        ijk = torch.floor((points - self.origin) / self.voxel).long()  # (x, y, z) indices
+        inside = (ijk[..., 0] >= 0) & (ijk[..., 0] < nx) & (ijk[..., 1] >= 0) & (ijk[..., 1] < ny) & \
+            (ijk[..., 2] >= 0) & (ijk[..., 2] < nz)
+        return (ijk[..., 2] * nx + ijk[..., 0]) * ny + ijk[..., 1], inside
+
+    def forward(self, feature: torch.Tensor, geometry: CameraGeometry) -> tuple[torch.Tensor, torch.Tensor]:
+        """Voxel features ``(B, C, Z, X, Y)`` and the depth distribution ``(B, D, h, w)``."""
+        b, c, h, w = feature.shape
+        scaled = feature * torch.sigmoid(self.camera_mlp(camera_vector(geometry, self.image_size)))[:, :, None, None]
+        out = self.depth_net(scaled)
+        depth = out[:, : self.depth_bins].softmax(1)
+        context = out[:, self.depth_bins:]
+        pixels, points = self.frustum((h, w), geometry)
+        record("splat_pixels", pixels)
+        record("splat_points", points)
+        lifted = depth.flatten(2)[..., None] * context.flatten(2).transpose(1, 2)[:, None]  # (B, D, P, C)
+        index, inside = self.voxel_index(points)
+        voxels = math.prod(self.volume)
+        flat = (index + torch.arange(b, device=index.device).view(b, 1, 1) * voxels)[inside]
+        pooled = lifted.new_zeros(b * voxels, c).index_add_(0, flat, lifted[inside])
+        return pooled.view(b, *self.volume, c).permute(0, 4, 1, 2, 3), depth
+
+
+def lift_splat_for(model: ProjectionBaseline, feature_dim: int) -> LiftSplat:
+    """The ``LiftSplat`` of ``model``'s BEV volume."""
+    cfg, g = model.cfg, model.grid_spec
+    voxel = (g.resolution * model.stride, g.resolution * model.stride, (cfg.z_max_m - cfg.z_min_m) / cfg.height_bins)
+    return LiftSplat(feature_dim, cfg.depth_bins, (cfg.depth_min_m, cfg.depth_max_m), model.image_size,
+                     (cfg.height_bins, *model.bev_shape), (g.x_min, g.y_min, cfg.z_min_m), voxel)
+
+
+class WindowAttention(nn.Module):
+    """Self-attention inside non-overlapping ``window x window`` cells of every height slice."""
+
+    def __init__(self, dim: int, heads: int, window: int) -> None:
+        super().__init__()
+        self.heads, self.window = heads, window
+        self.qkv = nn.Linear(dim, 3 * dim)
+        self.out = nn.Linear(dim, dim)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        b, c, nz, nx, ny = x.shape
+        s = self.window
+        px, py = (-nx) % s, (-ny) % s
+        x = F.pad(x, (0, py, 0, px))
+        gx, gy = (nx + px) // s, (ny + py) // s
+        tokens = x.view(b, c, nz, gx, s, gy, s).permute(0, 2, 3, 5, 4, 6, 1).reshape(-1, s * s, c)
+        q, k, v = self.qkv(tokens).view(tokens.shape[0], s * s, 3, self.heads, c // self.heads).permute(2, 0, 3, 1, 4)
+        y = F.scaled_dot_product_attention(q, k, v).transpose(1, 2).reshape(-1, s * s, c)
+        y = self.out(y).view(b, nz, gx, gy, s, s, c).permute(0, 6, 1, 2, 4, 3, 5).reshape(b, c, nz, gx * s, gy * s)
+        return y[..., :nx, :ny]
+
+
+class DualPathBlock(nn.Module):
+    """OccFormer's dual-path block: local window attention per slice + global BEV path, gated."""
+
+    def __init__(self, dim: int, heads: int, window: int) -> None:
+        super().__init__()
+        self.norm = ChannelNorm3d(dim)
+        self.local = WindowAttention(dim, heads, window)
+        self.bev = nn.ModuleList(nn.Conv2d(dim, dim, 3, padding=d, dilation=d) for d in (1, 2, 4))
+        self.gate = nn.Conv3d(dim, 1, 1)
+        self.norm2 = ChannelNorm3d(dim)
+        self.ffn = nn.Sequential(nn.Conv3d(dim, 2 * dim, 1), nn.GELU(), nn.Conv3d(2 * dim, dim, 1))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        h = self.norm(x)
+        local = self.local(h)
+        bev = h.mean(dim=2)
+        glob = sum(F.gelu(conv(bev)) for conv in self.bev)[:, :, None]
+        g = torch.sigmoid(self.gate(h))
+        x = x + g * local + (1 - g) * glob
+        return x + self.ffn(self.norm2(x))
+
+
+class OccFormer(ProjectionBaseline):
+    def __init__(self, cfg, grid, polar, image_size) -> None:
+        super().__init__(cfg, grid, polar, image_size)
+        c = cfg.embed_dim
+        self.lift = lift_splat_for(self, c)
+        self.blocks = nn.Sequential(*(DualPathBlock(c, cfg.num_heads, cfg.window) for _ in range(cfg.num_cross_layers)))
+        self.head = VoxelHead(c)
+
+    def bev_logits(self, images: torch.Tensor, geometry: CameraGeometry):
+        feature = fused_feature_map(image_feature_maps(self.encoder, images))
+        volume, _ = self.lift(feature, geometry)
+        return self.head(self.blocks(volume)), {}
+
+
+@register_variant("occformer", "OccFormer")
+def _build(cfg, grid, polar, image_size):
+    return OccFormer(cfg, grid, polar, image_size)
