@@ -7,28 +7,37 @@ Layout under ``out``::
     results.json                every entry x seed: test metrics, validation Visible IoU, params
     table.md, table.tex         one row per entry, mean and sample std over seeds
 
-Entries are configs (Table 2: the ablation variants) or, with ``encoders``, one config with
-its encoder replaced (Table 3: the encoder study, with parameter counts and validation IoU).
-Finished pieces are reused, so an interrupted benchmark continues where it stopped.
+Entries are configs (Table 2: the ablation variants), or, with ``encoders``, one config with
+its encoder replaced (Table 3: the encoder study, with parameter counts and validation IoU),
+or ``table1_entries`` (Table 1: the prior, the seven transferred baselines and AquaBEV, each
+with its own seeds: 0 for the transferred methods, 0-2 for AquaBEV, as the paper does; written
+to ``table1.md`` / ``table1.tex`` with Representation, Geometry, the metrics, parameters and
+inference ms per frame). Finished pieces are reused per entry and seed, so an interrupted
+benchmark continues where it stopped.
 """
 
 from __future__ import annotations
 
 import json
 import logging
+import time
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import torch
+
 from .checkpoint import load_model
 from .config import load_config
-from .evaluate import EvalReport, evaluate, json_safe
+from .data import ShardDataset, batch_geometry
+from .evaluate import EvalReport, evaluate, json_safe, pick_device
 from .model.aquabev import VARIANTS
-from .tables import ENCODER_COLUMNS, METRIC_COLUMNS, results_table
+from .tables import ENCODER_COLUMNS, METRIC_COLUMNS, TABLE1_COLUMNS, results_table
 from .train import train
 
 log = logging.getLogger(__name__)
+
 
 @dataclass(frozen=True)
 class BenchEntry:
@@ -36,6 +45,39 @@ class BenchEntry:
     label: str  # table row label
     config: str  # bundled config name or TOML path
     overrides: tuple[str, ...] = ()
+    seeds: tuple[int, ...] | None = None  # this entry's own seeds (Table 1); None: the benchmark's
+    representation: str = ""  # Table 1's descriptive columns
+    geometry: str = ""
+
+
+# Table 1: (entry, paper config, tiny config, representation, geometry, seeds), in the paper's order.
+TABLE1 = (
+    ("prior", "prior", "prior", "Per-cell frequency", "None (no image)", (0,)),
+    ("surroundocc", "surroundocc", "tiny_surroundocc", "Dense voxel", "Projection based", (0,)),
+    ("bevformer", "bevformer", "tiny_bevformer", "BEV queries", "Projection based", (0,)),
+    ("voxformer", "voxformer", "tiny_voxformer", "Sparse voxel", "Projection based", (0,)),
+    ("monoscene", "monoscene", "tiny_monoscene", "Dense voxel", "Projection based", (0,)),
+    ("tpvformer", "tpvformer", "tiny_tpvformer", "Tri perspective", "Projection based", (0,)),
+    ("occformer", "occformer", "tiny_occformer", "Dual path voxel", "Projection based", (0,)),
+    ("gaussianformer", "gaussianformer", "tiny_gaussianformer", "Sparse Gaussian", "Calibration free", (0,)),
+    ("aquabev", "paper", "tiny", "Polar latent field", "Calibration free", (0, 1, 2)),
+)
+SCALES = ("paper", "tiny")
+
+
+def table1_entries(scale: str = "paper", overrides: Sequence[str] = (), seeds: Sequence[int] | None = None
+                   ) -> list[BenchEntry]:
+    """The nine rows of Table 1 at ``scale`` ("paper" or "tiny": the CPU configs, one
+    protocol for every row); ``seeds`` replaces every row's own seeds when given."""
+    if scale not in SCALES:
+        raise ValueError(f"scale {scale!r}, expected one of {SCALES}")
+    entries = []
+    for name, paper, tiny, representation, geometry, own_seeds in TABLE1:
+        config = paper if scale == "paper" else tiny
+        variant = load_config(config, list(overrides)).model.variant
+        entries.append(BenchEntry(name, VARIANTS[variant].label, config, tuple(overrides),
+                                  tuple(seeds) if seeds else own_seeds, representation, geometry))
+    return entries
 
 
 def config_entries(configs: Sequence[str], overrides: Sequence[str] = ()) -> list[BenchEntry]:
@@ -63,11 +105,38 @@ def run_entry(entry: BenchEntry, seed: int, shards: Path, out: Path, device: str
         best = train(cfg, shards, where / "run", device=device, resume=True, progress=progress)
         evaluate(best, shards, sessions, where / "eval", device=device, num_workers=cfg.data.num_workers)
     report = EvalReport.from_dict(json.loads(metrics_path.read_text()))
-    model, _, payload = load_model(where / "run" / "best.pt")
+    model, cfg, payload = load_model(where / "run" / "best.pt")
     val = payload.get("val_metrics") or {}
+    timing_path = where / "eval" / "inference.json"
+    if not timing_path.exists():
+        ms = inference_ms_per_frame(model, ShardDataset(shards, sessions or cfg.data.test_sessions,
+                                                        cfg.data.image_size), device)
+        timing_path.write_text(json.dumps({"inference_ms": ms, "device": str(pick_device(device))}) + "\n")
     return {"entry": entry.name, "label": entry.label, "seed": seed, **report.metrics,
             "val_visible_iou": val.get("visible_iou"),
-            "params_m": sum(p.numel() for p in model.parameters()) / 1e6}
+            "params_m": sum(p.numel() for p in model.parameters()) / 1e6,
+            "inference_ms": json.loads(timing_path.read_text())["inference_ms"]}
+
+
+def inference_ms_per_frame(model, dataset: ShardDataset, device: str | None, frames: int = 8) -> float:
+    """Median wall ms of one forward pass at batch 1 over ``frames`` test frames (after one
+    warm-up), in eval mode without gradients, on ``device``; loading is not timed."""
+    dev = pick_device(device)
+    model = model.to(dev).eval()
+    times = []
+    with torch.inference_mode():
+        for k, index in enumerate([0, *range(min(frames, len(dataset)))]):
+            batch = torch.utils.data.default_collate([dataset[index]])
+            images, geometry = batch["image"].to(dev).float(), batch_geometry(batch, dev)
+            if dev.type == "cuda":
+                torch.cuda.synchronize()
+            t0 = time.perf_counter()
+            model(images, geometry)
+            if dev.type == "cuda":
+                torch.cuda.synchronize()
+            if k:  # the first pass is the warm-up
+                times.append(1e3 * (time.perf_counter() - t0))
+    return float(sorted(times)[len(times) // 2])
 
 
 def benchmark(shards: Path, entries: Sequence[BenchEntry], seeds: Sequence[int], out: Path,
@@ -77,13 +146,24 @@ def benchmark(shards: Path, entries: Sequence[BenchEntry], seeds: Sequence[int],
     out.mkdir(parents=True, exist_ok=True)
     records = []
     for entry in entries:
-        for seed in seeds:
+        for seed in entry.seeds or seeds:
             log.info("benchmark: %s seed %d", entry.name, seed)
             records.append(run_entry(entry, seed, shards, out, device, sessions, progress))
             (out / "results.json").write_text(json.dumps(json_safe(records), indent=2) + "\n")
     rows = [(entry.label, _by_metric([r for r in records if r["entry"] == entry.name])) for entry in entries]
+    where = f"Test sessions {list(sessions) if sessions else 'of the config'}"
+    if table == "table1":
+        texts = [(e.representation, e.geometry) for e in entries]
+        seed_note = "; ".join(f"{e.label}: {list(e.seeds or seeds)}" for e in entries if len(e.seeds or seeds) > 1)
+        caption = (f"{where}; seeds 0 unless noted ({seed_note}: mean ± sample std); inference ms per frame at "
+                   f"batch 1 on {pick_device(device).type}")
+        markdown, latex = results_table(rows, TABLE1_COLUMNS, caption, texts=texts,
+                                        text_titles=("Representation", "Geometry"))
+        (out / "table1.md").write_text(markdown)
+        (out / "table1.tex").write_text(latex)
+        return out / "table1.md"
     columns = ENCODER_COLUMNS if table == "encoders" else METRIC_COLUMNS
-    caption = f"Test sessions {list(sessions) if sessions else 'of the config'}; mean ± sample std over seeds {list(seeds)}"
+    caption = f"{where}; mean ± sample std over seeds {list(seeds)}"
     markdown, latex = results_table(rows, columns, caption)
     (out / "table.md").write_text(markdown)
     (out / "table.tex").write_text(latex)

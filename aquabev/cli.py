@@ -126,19 +126,32 @@ def predict_command(checkpoint: Path, images: tuple[Path, ...], out: Path, devic
 @click.option("--encoders", default=None,
               help="Encoder study instead: comma-separated encoders (e.g. resnet50,convnext_tiny,dinov2_small) "
                    "on top of the first of --configs.")
-@click.option("--seeds", default="0,1,2", show_default=True, help="Comma-separated seeds.")
+@click.option("--table", "table_number", type=click.Choice(["1"]), default=None,
+              help="Table 1: the prior, the seven transferred baselines and AquaBEV, each with the paper's "
+                   "seeds (0; AquaBEV 0-2); writes table1.md / table1.tex. Ignores --configs.")
+@click.option("--scale", type=click.Choice(["paper", "tiny"]), default="paper", show_default=True,
+              help="With --table 1: the paper configs or the tiny CPU configs (one protocol for all rows).")
+@click.option("--seeds", default=None, help="Comma-separated seeds (default 0,1,2; with --table 1 each "
+                                             "row's own seeds).")
 @click.option("--session", "session_spec", default=None, help="Test sessions (default: the config's).")
 @click.option("--out", type=click.Path(path_type=Path, file_okay=False), required=True)
 @click.option("--device", default=None)
 @click.option("--set", "overrides", multiple=True, help=OVERRIDE_HELP + " Applies to every entry.")
 @click.option("--no-progress", is_flag=True)
-def benchmark_command(shards: Path, configs: str, encoders: str | None, seeds: str, session_spec: str | None,
-                      out: Path, device: str | None, overrides: tuple[str, ...], no_progress: bool) -> None:
+def benchmark_command(shards: Path, configs: str, encoders: str | None, table_number: str | None, scale: str,
+                      seeds: str | None, session_spec: str | None, out: Path, device: str | None,
+                      overrides: tuple[str, ...], no_progress: bool) -> None:
     """Train and evaluate variants x seeds; table of mean ± sample std (Tables 1-3 in form)."""
-    from .benchmark import benchmark, config_entries, encoder_entries
+    from .benchmark import benchmark, config_entries, encoder_entries, table1_entries
 
     names = [c.strip() for c in configs.split(",") if c.strip()]
-    seed_list = [int(s) for s in seeds.split(",") if s.strip()]
+    seed_list = [int(s) for s in (seeds or "0,1,2").split(",") if s.strip()]
+    if table_number == "1":
+        entries = table1_entries(scale, overrides, seed_list if seeds else None)
+        table = benchmark(shards, entries, seed_list, out, device, parse_sessions(session_spec) if session_spec
+                          else None, "table1", not no_progress)
+        click.echo(table.read_text())
+        return
     if encoders:
         entries = encoder_entries(names[0], [e.strip() for e in encoders.split(",") if e.strip()], overrides)
     else:

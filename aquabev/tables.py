@@ -29,6 +29,12 @@ METRIC_COLUMNS = (
     Column("range_macro", "R Macro", 100, 1), Column("bf1", "bF1@2", 100, 1),
     Column("chamfer_m", "Chamfer", 1, 3, higher_is_better=False),
 )
+TABLE1_COLUMNS = (
+    Column("visible_iou", "Visible", 100, 1), Column("observed_iou", "Observed", 100, 1),
+    *METRIC_COLUMNS[2:],
+    Column("params_m", "Params (M)", 1, 1, higher_is_better=False),
+    Column("inference_ms", "ms/frame", 1, 0, higher_is_better=False),
+)
 ENCODER_COLUMNS = (
     Column("params_m", "Params (M)", 1, 1, higher_is_better=False), Column("val_visible_iou", "Val.", 100, 1),
     Column("visible_iou", "Vis.", 100, 1), Column("near_iou", "Near", 100, 1),
@@ -67,21 +73,27 @@ def _best_rows(rows: Sequence[Row], col: Column) -> set[int]:
 
 
 def results_table(rows: Sequence[Row], columns: Sequence[Column] = METRIC_COLUMNS,
-                  caption: str = "AquaBEV results") -> tuple[str, str]:
-    """(Markdown, LaTeX) tables of ``rows``."""
+                  caption: str = "AquaBEV results", texts: Sequence[Sequence[str]] = (),
+                  text_titles: Sequence[str] = ()) -> tuple[str, str]:
+    """(Markdown, LaTeX) tables of ``rows``; ``texts`` (one tuple per row) fill descriptive
+    columns ``text_titles`` between the method and the metrics (Table 1's Representation and
+    Geometry)."""
+    texts = texts or [()] * len(rows)
     best = {c.key: _best_rows(rows, c) for c in columns}
     arrows = {True: "↑", False: "↓"}
-    head = ["Method", *(f"{c.title} {arrows[c.higher_is_better]}" for c in columns)]
+    head = ["Method", *text_titles, *(f"{c.title} {arrows[c.higher_is_better]}" for c in columns)]
     md = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     tex_arrows = {True: r"$\uparrow$", False: r"$\downarrow$"}
-    tex = [r"\begin{tabular}{@{}l" + "c" * len(columns) + "@{}}", r"\toprule",
-           " & ".join([r"\textbf{Method}", *(rf"\textbf{{{c.title}}} {tex_arrows[c.higher_is_better]}"
-                                            for c in columns)]) + r" \\", r"\midrule"]
-    for i, (label, metrics) in enumerate(rows):
-        md.append("| " + " | ".join([label, *(_cell(metrics.get(c.key, []), c, i in best[c.key], False)
-                                            for c in columns)]) + " |")
-        tex.append(" & ".join([_latex_escape(label), *(_cell(metrics.get(c.key, []), c, i in best[c.key], True)
-                                                       for c in columns)]) + r" \\")
+    tex = [r"\begin{tabular}{@{}l" + "l" * len(text_titles) + "c" * len(columns) + "@{}}", r"\toprule",
+           " & ".join([r"\textbf{Method}", *(rf"\textbf{{{t}}}" for t in text_titles),
+                       *(rf"\textbf{{{c.title}}} {tex_arrows[c.higher_is_better]}" for c in columns)]) + r" \\",
+           r"\midrule"]
+    for i, ((label, metrics), text) in enumerate(zip(rows, texts, strict=True)):
+        md.append("| " + " | ".join([label, *text, *(_cell(metrics.get(c.key, []), c, i in best[c.key], False)
+                                                   for c in columns)]) + " |")
+        tex.append(" & ".join([_latex_escape(label), *map(_latex_escape, text),
+                               *(_cell(metrics.get(c.key, []), c, i in best[c.key], True)
+                                 for c in columns)]) + r" \\")
     tex += [r"\bottomrule", r"\end{tabular}"]
     latex = "\n".join([r"\begin{table}[t]", r"\centering", *tex, rf"\caption{{{_latex_escape(caption)}}}",
                        r"\end{table}"]) + "\n"
@@ -91,4 +103,4 @@ def results_table(rows: Sequence[Row], columns: Sequence[Column] = METRIC_COLUMN
 def _latex_escape(text: str) -> str:
     for char in ("&", "%", "_", "#"):
         text = text.replace(char, "\\" + char)
-    return text
+    return text.replace("†", r"$^{\dagger}$")

@@ -17,13 +17,14 @@ import tomllib
 from dataclasses import dataclass, field
 from functools import cache
 from pathlib import Path
-from typing import Any, Self
-
-import jsonschema
+from typing import TYPE_CHECKING, Any, Self
 
 from ._package_data import data_dir, load_schema
 from .errors import ConfigError
 from .records import tf2_frame_id
+
+if TYPE_CHECKING:
+    import jsonschema
 
 PIPELINES_PACKAGE = "uscenes_tools.pipelines"  # pipelines/ of the repository, as package data
 
@@ -376,6 +377,10 @@ def _strict_integer(_checker: Any, value: Any) -> bool:
 
 @cache
 def _validator() -> Any:
+    # Imported here: the model package reads GridConfig / PolarConfig from this module on
+    # machines without the data stack (the GPU check), where jsonschema is not installed.
+    import jsonschema
+
     cls = jsonschema.validators.extend(
         jsonschema.Draft202012Validator,
         type_checker=jsonschema.Draft202012Validator.TYPE_CHECKER.redefine("integer", _strict_integer))
