@@ -69,9 +69,9 @@ def read_calibration(path: Path) -> Calibration:
     if Path(path).suffix.lower() == ".json":
         data = json.loads(text)
     else:
-        import yaml
+        from ruamel.yaml import YAML
 
-        data = yaml.safe_load(text)
+        data = YAML(typ="safe").load(text)
     if not isinstance(data, dict):
         raise FormatError(f"{path}: expected a mapping of calibration keys")
     missing = [k for k in ("T_ref_camera",) if k not in data]
