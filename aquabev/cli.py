@@ -43,7 +43,9 @@ def cli(verbose: int) -> None:
               help="Directory holding session_NN/ (output of uscenes-tools build-targets).")
 @click.option("--config", "config", default="paper", show_default=True,
               help="Bundled config (paper, tiny, prior, cartesian, polar, polar_survival, "
-                   "polar_metric_angular, polar_full_context, aquabev) or a TOML path.")
+                   "polar_metric_angular, polar_full_context, aquabev; the Table-1 baselines surroundocc, "
+                   "bevformer, voxformer, monoscene, tpvformer, occformer, gaussianformer and their tiny_* "
+                   "versions) or a TOML path.")
 @click.option("--out", type=click.Path(path_type=Path, file_okay=False), required=True, help="Run directory.")
 @click.option("--seed", type=int, default=None, help="Random seed (default: the config's).")
 @click.option("--device", default=None, help="cpu, cuda, cuda:1 ... (default: cuda if available).")

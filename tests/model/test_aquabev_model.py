@@ -14,6 +14,7 @@ import torch
 
 from aquabev.checkpoint import load_model, save_checkpoint
 from aquabev.config import ModelConfig, load_config
+from aquabev.geometry import synthetic_geometry
 from aquabev.model.aquabev import VARIANTS, PriorCounts, PriorModel, build_model
 from aquabev.model.encoder import ImageEncoder
 from aquabev.train import make_optimizer
@@ -34,7 +35,7 @@ def test_variant_contract(variant: str) -> None:
     torch.manual_seed(0)
     model = build_model(_tiny(variant), GRID, POLAR, IMAGE)
     images = torch.rand(2, 3, *IMAGE) * 255
-    out = model(images)
+    out = model(images, synthetic_geometry(2, IMAGE))  # every caller passes the batch geometry
     assert out.logits.shape == (2, *GRID.shape) and torch.isfinite(out.logits).all()
     assert model.valid.shape == GRID.shape and model.valid.dtype == torch.bool
     target = (torch.rand(2, *GRID.shape) > 0.9).float()
@@ -291,7 +292,7 @@ def test_luminance_normalisation_ignores_the_water_colour() -> None:
 
 def test_unknown_variant_and_bad_config_are_refused(tmp_path: Path) -> None:
     with pytest.raises(ConfigError, match="registered"):
-        build_model(ModelConfig(variant="bevformer"), GRID, POLAR, IMAGE)
+        build_model(ModelConfig(variant="no_such_method"), GRID, POLAR, IMAGE)
     bad = tmp_path / "bad.toml"
     bad.write_text('base = "tiny"\n[model]\nembed_dims = 3\n')
     with pytest.raises(ConfigError, match="embed_dims"):

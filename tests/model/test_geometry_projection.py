@@ -135,3 +135,18 @@ def test_deformable_sampler_reads_at_its_reference_points_with_zero_offsets() ->
     # An invalid anchor contributes nothing: all invalid -> only the output bias remains.
     none = sampler(torch.randn(1, 4, 8), reference, torch.zeros(1, 4, 3, dtype=torch.bool), values)
     torch.testing.assert_close(none, sampler.out.bias.expand(1, 4, 8))
+
+
+def test_mixup_partners_of_projection_models_share_the_geometry() -> None:
+    from aquabev.data import geometry_partners
+
+    K, T = pinhole_camera(SIZE, position=(-0.1, 0.3, 0.3))  # off the axis: its flip is another camera
+    K2, T2 = flip_geometry(K, T, SIZE[1])
+    which = np.array([0, 1, 1, 0, 0, 1, 0, 1])
+    geometry = CameraGeometry.stack(np.where(which[:, None, None], K2, K), np.where(which[:, None, None], T2, T))
+    for seed in range(5):
+        partner = geometry_partners(geometry, np.random.default_rng(seed)).numpy()
+        assert (which[partner] == which).all()
+        assert sorted(partner) == list(range(8))  # a permutation: every frame is used once
+    alone = CameraGeometry.stack(np.stack([K, K2]), np.stack([T, T2]))
+    assert geometry_partners(alone, np.random.default_rng(0)).tolist() == [0, 1]  # mixed with itself
