@@ -32,7 +32,7 @@ def image_feature_maps(encoder: ImageEncoder, images: torch.Tensor) -> list[torc
     maps = []
     for k, f in enumerate(features):
         x = encoder.proj[k](f) + encoder.level_embed[k].to(f.dtype)[:, None, None]
-        maps.append(encoder.norm(x.movedim(1, -1)).movedim(-1, 1))
+        maps.append(encoder.norm(x.movedim(1, -1)).movedim(-1, 1).contiguous())
     return maps
 
 
@@ -54,14 +54,16 @@ def sincos_features(values: torch.Tensor, dim: int, scale: float) -> torch.Tenso
 
 
 class ChannelNorm3d(nn.Module):
-    """LayerNorm over channels of ``(B, C, Z, X, Y)``."""
+    """LayerNorm over channels of ``(B, C, Z, X, Y)``; the output is contiguous (as
+    ``decoders.ChannelNorm``: a channels-last tensor gives the next convolution's weight a
+    gradient of other strides, which DDP copies every step)."""
 
     def __init__(self, dim: int) -> None:
         super().__init__()
         self.norm = nn.LayerNorm(dim)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return self.norm(x.movedim(1, -1)).movedim(-1, 1)
+        return self.norm(x.movedim(1, -1)).movedim(-1, 1).contiguous()
 
 
 class ConvBlock3d(nn.Module):

@@ -25,6 +25,7 @@ from ...losses import masked_bce
 from ..aquabev import BevOutput, register_variant
 from ..lifting import DeformableSampler
 from .common import (
+    ChannelNorm3d,
     ConvBlock3d,
     ProjectionBaseline,
     VoxelHead,
@@ -46,15 +47,15 @@ class NeighbourhoodAttention3d(nn.Module):
     def __init__(self, dim: int, heads: int) -> None:
         super().__init__()
         self.heads = heads
-        self.norm = nn.LayerNorm(dim)
+        self.norm = ChannelNorm3d(dim)
         self.qkv = nn.Conv3d(dim, 3 * dim, 1)
         self.out = nn.Conv3d(dim, dim, 1)
         self.ffn = nn.Sequential(nn.Conv3d(dim, 2 * dim, 1), nn.GELU(), nn.Conv3d(2 * dim, dim, 1))
-        self.norm2 = nn.LayerNorm(dim)
+        self.norm2 = ChannelNorm3d(dim)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         b, c, nz, nx, ny = x.shape
-        h = self.norm(x.movedim(1, -1)).movedim(-1, 1)
+        h = self.norm(x)
         q, k, v = self.qkv(h).chunk(3, dim=1)
         q = q.view(b, self.heads, c // self.heads, nz, nx, ny) * (c // self.heads) ** -0.5
         k, v = (F.pad(t, (1, 1, 1, 1, 1, 1)).view(b, self.heads, c // self.heads, nz + 2, nx + 2, ny + 2) for t in (k, v))
@@ -66,7 +67,7 @@ class NeighbourhoodAttention3d(nn.Module):
         weights = scores.masked_fill(mask == 0, float("-inf")).softmax(2)
         y = sum(weights[:, :, n:n + 1] * crop(v, *s) for n, s in enumerate(shifted))
         x = x + self.out(y.reshape(b, c, nz, nx, ny))
-        return x + self.ffn(self.norm2(x.movedim(1, -1)).movedim(-1, 1))
+        return x + self.ffn(self.norm2(x))
 
 
 class VoxFormer(ProjectionBaseline):
