@@ -56,7 +56,9 @@ def _only_rank0_talks() -> None:
               help="Directory holding session_NN/ (output of uscenes-tools build-targets).")
 @click.option("--config", "config", default="paper", show_default=True,
               help="Bundled config (paper, tiny, tiny_pretrained, prior, cartesian, polar, polar_survival, "
-                   "polar_metric_angular, polar_full_context, aquabev) or a TOML path.")
+                   "polar_metric_angular, polar_full_context, aquabev; the Table-1 baselines surroundocc, "
+                   "bevformer, voxformer, monoscene, tpvformer, occformer, gaussianformer and their tiny_* "
+                   "versions) or a TOML path.")
 @click.option("--out", type=click.Path(path_type=Path, file_okay=False), required=True, help="Run directory.")
 @click.option("--seed", type=int, default=None, help="Random seed (default: the config's).")
 @click.option("--device", default=None, help="cpu, cuda, cuda:1 ... (default: cuda if available).")
@@ -119,11 +121,27 @@ def eval_command(checkpoint: Path, shards: Path, session_spec: str | None, out: 
 @click.option("--out", type=click.Path(path_type=Path, file_okay=False), default=Path("predictions"),
               show_default=True)
 @click.option("--device", default=None, help="cpu, cuda, ... (default: cuda if available).")
-def predict_command(checkpoint: Path, images: tuple[Path, ...], out: Path, device: str | None) -> None:
+@click.option("--calibration", type=click.Path(path_type=Path, dir_okay=False), default=None,
+              help="Camera of the images: CameraInfo-style YAML/JSON plus T_ref_camera (4x4, camera "
+                   "optical frame -> BEV frame). Required by projection-based models.")
+@click.option("--shard-frame", default=None, metavar="SESSION_DIR:ROW",
+              help="Take the camera from a frame of a built session instead of --calibration.")
+def predict_command(checkpoint: Path, images: tuple[Path, ...], out: Path, device: str | None,
+                    calibration: Path | None, shard_frame: str | None) -> None:
     """BEV occupancy of IMAGE... as <stem>_bev.png and <stem>_bev.npz."""
-    from .predict import predict_images
+    from uscenes_tools.errors import ConfigError
 
-    for path in predict_images(checkpoint, list(images), out, device):
+    from .predict import predict_images, read_calibration, shard_calibration
+
+    if calibration is not None and shard_frame is not None:
+        raise ConfigError("predict: pass --calibration or --shard-frame, not both")
+    camera = read_calibration(calibration) if calibration is not None else None
+    if shard_frame is not None:
+        where, _, row = shard_frame.rpartition(":")
+        if not where or not row.isdigit():
+            raise ConfigError(f"--shard-frame {shard_frame!r}: expected SESSION_DIR:ROW, e.g. data/targets/session_04:12")
+        camera = shard_calibration(Path(where), int(row))
+    for path in predict_images(checkpoint, list(images), out, device, calibration=camera):
         click.echo(str(path))
 
 
@@ -135,19 +153,32 @@ def predict_command(checkpoint: Path, images: tuple[Path, ...], out: Path, devic
               help="Encoder study instead: comma-separated encoders (e.g. resnet50,convnext_tiny,dinov2_small; "
                    "ENCODER@WEIGHTS sets model.pretrained too: tf_efficientnet_lite0@package:efficientnet_lite0) "
                    "on top of the first of --configs.")
-@click.option("--seeds", default="0,1,2", show_default=True, help="Comma-separated seeds.")
+@click.option("--table", "table_number", type=click.Choice(["1"]), default=None,
+              help="Table 1: the prior, the seven transferred baselines and AquaBEV, each with the paper's "
+                   "seeds (0; AquaBEV 0-2); writes table1.md / table1.tex. Ignores --configs.")
+@click.option("--scale", type=click.Choice(["paper", "tiny"]), default="paper", show_default=True,
+              help="With --table 1: the paper configs or the tiny CPU configs (one protocol for all rows).")
+@click.option("--seeds", default=None, help="Comma-separated seeds (default 0,1,2; with --table 1 each "
+                                             "row's own seeds).")
 @click.option("--session", "session_spec", default=None, help="Test sessions (default: the config's).")
 @click.option("--out", type=click.Path(path_type=Path, file_okay=False), required=True)
 @click.option("--device", default=None)
 @click.option("--set", "overrides", multiple=True, help=OVERRIDE_HELP + " Applies to every entry.")
 @click.option("--no-progress", is_flag=True)
-def benchmark_command(shards: Path, configs: str, encoders: str | None, seeds: str, session_spec: str | None,
-                      out: Path, device: str | None, overrides: tuple[str, ...], no_progress: bool) -> None:
+def benchmark_command(shards: Path, configs: str, encoders: str | None, table_number: str | None, scale: str,
+                      seeds: str | None, session_spec: str | None, out: Path, device: str | None,
+                      overrides: tuple[str, ...], no_progress: bool) -> None:
     """Train and evaluate variants x seeds; table of mean ± sample std (Tables 1-3 in form)."""
-    from .benchmark import benchmark, config_entries, encoder_entries
+    from .benchmark import benchmark, config_entries, encoder_entries, table1_entries
 
     names = [c.strip() for c in configs.split(",") if c.strip()]
-    seed_list = [int(s) for s in seeds.split(",") if s.strip()]
+    seed_list = [int(s) for s in (seeds or "0,1,2").split(",") if s.strip()]
+    if table_number == "1":
+        entries = table1_entries(scale, overrides, seed_list if seeds else None)
+        table = benchmark(shards, entries, seed_list, out, device, parse_sessions(session_spec) if session_spec
+                          else None, "table1", not no_progress)
+        click.echo(table.read_text())
+        return
     if encoders:
         entries = encoder_entries(names[0], [e.strip() for e in encoders.split(",") if e.strip()], overrides)
     else:
