@@ -178,7 +178,7 @@ def test_cartesian_cell_bias_starts_at_the_prior_at_full_resolution() -> None:
     bias = model.cartesian_bias.detach()
     torch.testing.assert_close(bias, torch.logit(frequency.clamp(0.02, 0.98)))
     assert ((bias > 0) == (frequency > 0.5)).all()
-    assert float(model.head.cell_bias.abs().max()) == 0.0
+    assert float(model.head.cell_bias.detach().abs().max()) == 0.0
     with torch.no_grad():
         out = model(torch.rand(1, 3, *IMAGE) * 255)
     torch.testing.assert_close(out.logits[0] - bias, model.warp(out.polar_logits)[0])
