@@ -10,6 +10,7 @@ the ``tiny`` AquaBEV (``cartesian_cell_bias``): one output-bias initialisation f
 from __future__ import annotations
 
 import math
+from abc import ABC, abstractmethod
 
 import torch
 import torch.nn.functional as F
@@ -158,7 +159,7 @@ def upsample_to_grid(coarse: torch.Tensor, shape: tuple[int, int]) -> torch.Tens
     return fine[:, 0, :nx, :ny]
 
 
-class ProjectionBaseline(BevModel):
+class ProjectionBaseline(BevModel, ABC):
     """A transferred method: encoder, a lifting and decoder of its own (``bev_logits``), and
     the shared output stage (upsampling, full-resolution cell bias)."""
 
@@ -197,9 +198,17 @@ class ProjectionBaseline(BevModel):
         upsampling by the integer factor that covers the grid, cropped, plus the cell bias)."""
         return upsample_to_grid(coarse, self.grid_spec.shape) + self.cartesian_bias
 
+    def register_voxel_centres(self, height_bins: int) -> torch.Tensor:
+        """The reference-frame centres of this model's voxel volume ``(Z, X', Y', 3)``; sets
+        ``volume_shape`` and the flat ``(Z * X' * Y', 3)`` buffer ``centres``."""
+        centres = volume_centres(self.grid_spec, self.stride, height_bins, self.z_range)
+        self.volume_shape = tuple(centres.shape[:3])
+        self.register_buffer("centres", centres.reshape(-1, 3), persistent=False)
+        return centres
+
+    @abstractmethod
     def bev_logits(self, images: torch.Tensor, geometry: CameraGeometry) -> tuple[torch.Tensor, dict]:
         """Coarse BEV logits ``(B, X', Y')`` and the method's auxiliary outputs."""
-        raise NotImplementedError
 
     def forward(self, images: torch.Tensor, geometry: CameraGeometry | None = None) -> BevOutput:
         geometry = self.require_geometry(geometry, images)

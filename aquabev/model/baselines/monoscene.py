@@ -28,7 +28,6 @@ from .common import (
     VoxelHead,
     image_feature_maps,
     pooled_targets,
-    volume_centres,
 )
 
 RELATIONS = ("free-free", "occupied-occupied", "different")
@@ -90,9 +89,7 @@ class MonoScene(ProjectionBaseline):
     def __init__(self, cfg, grid, polar, image_size) -> None:
         super().__init__(cfg, grid, polar, image_size)
         c = cfg.embed_dim
-        centres = volume_centres(grid, self.stride, cfg.height_bins, self.z_range)
-        self.volume_shape = tuple(centres.shape[:3])
-        self.register_buffer("centres", centres.reshape(-1, 3), persistent=False)
+        self.register_voxel_centres(cfg.height_bins)
         zf = 2 if cfg.height_bins >= 2 else 1
         self.bottleneck_heights = cfg.height_bins // zf
         self.enc1 = nn.Sequential(ConvBlock3d(c), ConvBlock3d(c))

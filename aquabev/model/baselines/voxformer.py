@@ -33,7 +33,6 @@ from .common import (
     image_feature_maps,
     pooled_targets,
     sincos_features,
-    volume_centres,
 )
 from .occformer import lift_splat_for
 
@@ -74,9 +73,7 @@ class VoxFormer(ProjectionBaseline):
     def __init__(self, cfg, grid, polar, image_size) -> None:
         super().__init__(cfg, grid, polar, image_size)
         c = cfg.embed_dim
-        centres = volume_centres(grid, self.stride, cfg.height_bins, self.z_range)
-        self.volume_shape = tuple(centres.shape[:3])
-        self.register_buffer("centres", centres.reshape(-1, 3), persistent=False)
+        self.register_voxel_centres(cfg.height_bins)
         self.register_buffer("position", sincos_features(self.centres, c, scale=1.0), persistent=False)
         self.num_proposals = min(cfg.num_proposals, self.centres.shape[0])
         # Stage 1: depth -> lifted volume -> class-agnostic occupancy.
