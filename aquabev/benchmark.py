@@ -71,7 +71,7 @@ TABLE1 = (
     ("tpvformer", "tpvformer", "tiny_tpvformer", "Tri perspective", "Projection based", (0,)),
     ("occformer", "occformer", "tiny_occformer", "Dual path voxel", "Projection based", (0,)),
     ("gaussianformer", "gaussianformer", "tiny_gaussianformer", "Sparse Gaussian", "Calibration free", (0,)),
-    ("aquabev", "paper", "tiny", "Polar latent field", "Calibration free", (0, 1, 2)),
+    ("aquabev", "paper", "tiny_pretrained", "Polar latent field", "Calibration free", (0, 1, 2)),
 )
 SCALES = ("paper", "tiny")
 

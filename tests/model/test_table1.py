@@ -11,8 +11,8 @@ import pytest
 from aquabev.benchmark import table1_entries
 from aquabev.cli import main
 
-SMALL = ["train.epochs=1", "train.max_steps_per_epoch=2", 'model.encoder="resnet10t"', "model.embed_dim=16",
-         "model.num_heads=2", "model.num_cross_layers=1", "data.image_height=32", "data.image_width=48",
+SMALL = ["train.epochs=1", "train.max_steps_per_epoch=2", 'model.encoder="resnet10t"', 'model.pretrained="none"',
+         "model.embed_dim=16", "model.num_heads=2", "model.num_cross_layers=1", "data.image_height=32", "data.image_width=48",
          "data.num_workers=0", "train.batch_size=4", "train.eval_batch_size=8", "data.train_sessions=[2, 3]",
          "train.val_max_frames=4"]
 
@@ -26,12 +26,13 @@ def test_table1_rows_use_the_paper_seeds_and_one_protocol_per_scale() -> None:
         "surroundocc", "bevformer", "voxformer", "monoscene", "tpvformer", "occformer", "gaussianformer", "paper"]
     from aquabev.config import load_config
 
-    tiny = load_config("tiny")
+    tiny = load_config("tiny_pretrained")  # the tiny AquaBEV row: its encoder is the pretrained one
+    assert entries[-1].config == "tiny_pretrained"
     for e in entries[1:]:  # the tiny protocol: encoder, input, normalisation, optimiser, steps, bias init
         cfg = load_config(e.config)
-        assert (cfg.model.encoder, cfg.model.input_norm, cfg.model.embed_dim, cfg.data.image_size, cfg.train,
-                cfg.data.photometric) == (tiny.model.encoder, tiny.model.input_norm, tiny.model.embed_dim,
-                                          tiny.data.image_size, tiny.train, tiny.data.photometric)
+        protocol = [(c.model.encoder, c.model.pretrained, c.model.input_norm, c.model.embed_dim, c.data.image_size,
+                     c.train, c.data.photometric) for c in (cfg, tiny)]
+        assert protocol[0] == protocol[1], e.config
 
 
 @pytest.mark.slow
