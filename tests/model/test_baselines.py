@@ -25,7 +25,8 @@ CAMERA = {"hfov_deg": 80.0, "pitch_deg": 14.0, "position": (-0.1, 0.05, 0.3)}
 
 def _model(name: str):
     torch.manual_seed(0)
-    cfg = load_config(f"tiny_{name}", ["data.image_height=32", "data.image_width=56"])  # half size: fast
+    # half size, random weights: fast, and geometry does not need the ImageNet weights
+    cfg = load_config(f"tiny_{name}", ["data.image_height=32", "data.image_width=56", 'model.pretrained="none"'])
     return build_model(cfg.model, GRID, PolarConfig(), cfg.data.image_size), cfg.data.image_size
 
 
@@ -131,3 +132,41 @@ def test_projection_methods_see_the_camera() -> None:
         a = model(images, _geometry(size, batch=1)).logits
         b = model(images, _geometry(size, batch=1, pitch_deg=25.0)).logits
     assert (a - b).abs().max() > 1e-4
+
+
+def test_gaussian_scales_stay_inside_their_bounds_and_keep_their_gradient() -> None:
+    """A hard clamp stopped the gradient of every Gaussian at a bound, and at the upper one it
+    kept them there: the two-frame overfit reached Observed IoU 0 with every scale at the cap."""
+    model, size = _model("gaussianformer")
+    with torch.no_grad():
+        model.scale_logit[:8].fill_(50.0)  # far past the upper bound
+        model.scale_logit[8:16].fill_(-50.0)
+    gs = model.gaussians(model.encoder(torch.rand(1, 3, *size) * 255))
+    assert float(gs["scale"].min()) >= 0.05 - 1e-6 and float(gs["scale"].max()) <= model.max_scale + 1e-6
+    gs["scale"][0, 16:].sum().backward()
+    assert model.scale_logit.grad[16:].abs().min() > 0
+
+
+@pytest.mark.slow
+def test_gaussianformer_overfits_two_frames(shard_root) -> None:
+    """Visible IoU also scores the never-supervised unknown cells, so it is not the target here.
+    200 steps: Gaussians must move onto the 1.7 % occupied cells, slower than a dense decoder."""
+    from aquabev.config import ModelConfig
+    from aquabev.data import ShardDataset, to_train_batch
+    from aquabev.evaluate import evaluate_model
+
+    torch.manual_seed(0)
+    ds = ShardDataset(shard_root, [2], (48, 80))
+    cfg = ModelConfig(variant="gaussianformer", encoder="resnet10t", embed_dim=32, num_heads=2, num_cross_layers=1,
+                      feature_levels=(-1,))
+    model = build_model(cfg, ds.grid, ds.polar, (48, 80))
+    batch = to_train_batch(torch.utils.data.default_collate(ds.__getitems__([0, 1])), torch.device("cpu"))
+    optimizer = torch.optim.AdamW(model.parameters(), lr=5e-3)
+    model.train()
+    for _ in range(200):
+        loss = model.loss(model(batch.images, batch.geometry), batch.target, batch.weight)["loss"]
+        optimizer.zero_grad()
+        loss.backward()
+        optimizer.step()
+    summary = evaluate_model(model, ds, [0, 1], batch_size=2).summary
+    assert summary["observed_iou"] > 0.95, summary

@@ -17,7 +17,7 @@ def test_torchrun_trains_a_projection_baseline(shard_root: Path, tmp_path: Path)
     command = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2",
                "-m", "aquabev.cli", "train", "--shards", str(shard_root), "--config", "tiny_monoscene",
                "--out", str(tmp_path / "run"), "--device", "cpu", "--no-progress",
-               "--set", 'model.encoder="resnet10t"', "--set", "model.embed_dim=16", "--set", "model.num_heads=2",
+               "--set", 'model.encoder="resnet10t"', "--set", 'model.pretrained="none"', "--set", "model.embed_dim=16", "--set", "model.num_heads=2",
                "--set", "data.image_height=32", "--set", "data.image_width=48", "--set", "data.num_workers=0",
                "--set", "train.batch_size=2", "--set", "train.epochs=1", "--set", "train.max_steps_per_epoch=2",
                "--set", "data.train_sessions=[2, 3]", "--set", "data.mixup_prob=1.0", "--set", "train.val_max_frames=4"]

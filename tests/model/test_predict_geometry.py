@@ -19,7 +19,7 @@ from aquabev.model.aquabev import build_model
 from aquabev.predict import read_calibration
 from uscenes_tools.config import GridConfig, PolarConfig
 
-SMALL = ['model.encoder="resnet10t"', "model.embed_dim=16", "model.num_heads=2", "model.num_cross_layers=1",
+SMALL = ['model.encoder="resnet10t"', 'model.pretrained="none"', "model.embed_dim=16", "model.num_heads=2", "model.num_cross_layers=1",
          "data.image_height=32", "data.image_width=48"]
 
 

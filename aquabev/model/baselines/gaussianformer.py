@@ -38,7 +38,7 @@ from .common import sincos_features
 
 INITIAL_SCALE_M = 0.25  # a Gaussian starts covering a few 0.1 m cells
 MIN_SCALE_M = 0.05
-WINDOW_SIGMAS = 2.5  # the splat window holds +-2.5 sigma: scales are capped to fit it
+WINDOW_SIGMAS = 2.5  # the splat window holds +-2.5 sigma: scales are bounded to fit it
 
 
 def quaternion_to_matrix(q: torch.Tensor) -> torch.Tensor:
@@ -60,7 +60,7 @@ class RefinementBlock(nn.Module):
         hidden = int(dim * mlp_ratio)
         self.ffn = nn.Sequential(nn.Linear(dim, hidden), nn.GELU(), nn.Linear(hidden, dim))
         self.norms = nn.ModuleList(nn.LayerNorm(dim) for _ in range(3))
-        self.refine = nn.Linear(dim, 3 + 3 + 4 + 1 + 1)  # mean, log scale, rotation, opacity, logit
+        self.refine = nn.Linear(dim, 3 + 3 + 4 + 1 + 1)  # mean, scale (logit), rotation, opacity, logit
         nn.init.zeros_(self.refine.weight)
         nn.init.zeros_(self.refine.bias)
 
@@ -84,7 +84,11 @@ class GaussianFormer(BevModel):
         self.register_buffer("high", torch.tensor([grid.x_max, grid.y_max, cfg.z_max_m]), persistent=False)
         g = torch.Generator().manual_seed(0)
         self.mean_logit = nn.Parameter(torch.logit(torch.rand(n, 3, generator=g) * 0.96 + 0.02))
-        self.log_scale = nn.Parameter(torch.full((n, 3), math.log(min(INITIAL_SCALE_M, cfg.splat_radius * grid.resolution / WINDOW_SIGMAS))))
+        self.max_scale = max(cfg.splat_radius * grid.resolution / WINDOW_SIGMAS, 2 * MIN_SCALE_M)
+        # Scales live in (MIN_SCALE_M, max_scale) through a sigmoid: a hard clamp would stop the
+        # gradient of every Gaussian that reached a bound, and at the upper one it kept them there.
+        start = min(INITIAL_SCALE_M, (MIN_SCALE_M + self.max_scale) / 2)
+        self.scale_logit = nn.Parameter(torch.full((n, 3), math.log((start - MIN_SCALE_M) / (self.max_scale - start))))
         self.rotation = nn.Parameter(torch.tensor([1.0, 0.0, 0.0, 0.0]).repeat(n, 1))
         self.opacity_logit = nn.Parameter(torch.zeros(n))
         self.features = nn.Parameter(torch.randn(n, c) * 0.02)
@@ -96,7 +100,6 @@ class GaussianFormer(BevModel):
         self.background = nn.Parameter(torch.tensor(-2.0))
         self.cartesian_bias = nn.Parameter(torch.zeros(grid.shape))
         self.radius = cfg.splat_radius
-        self.max_scale = max(cfg.splat_radius * grid.resolution / WINDOW_SIGMAS, 2 * MIN_SCALE_M)
         self.dim = c
 
     def init_from_prior(self, frequency: torch.Tensor) -> None:
@@ -109,7 +112,7 @@ class GaussianFormer(BevModel):
         rotations ``(B, N, 3, 3)``, opacities ``(B, N)``, occupancy logits ``(B, N)``."""
         b = tokens.shape[0]
         expand = lambda p: p.unsqueeze(0).expand(b, *p.shape)  # noqa: E731
-        mean, log_scale, rot, opacity = (expand(p) for p in (self.mean_logit, self.log_scale, self.rotation,
+        mean, scale_logit, rot, opacity = (expand(p) for p in (self.mean_logit, self.scale_logit, self.rotation,
                                                              self.opacity_logit))
         q, logit = expand(self.features), expand(self.logit_init)
         for block in self.blocks:
@@ -117,11 +120,11 @@ class GaussianFormer(BevModel):
             pos = self.pos_mlp(sincos_features(box, self.dim, scale=1.0))
             q, delta = block(q, pos, tokens)
             mean = mean + delta[..., 0:3]
-            log_scale = log_scale + delta[..., 3:6]
+            scale_logit = scale_logit + delta[..., 3:6]
             rot = rot + delta[..., 6:10]
             opacity = opacity + delta[..., 10]
             logit = logit + delta[..., 11]
-        scale = log_scale.exp().clamp(MIN_SCALE_M, self.max_scale)
+        scale = MIN_SCALE_M + (self.max_scale - MIN_SCALE_M) * torch.sigmoid(scale_logit)
         return {"mean": self.low + (self.high - self.low) * torch.sigmoid(mean), "scale": scale,
                 "rotation": quaternion_to_matrix(rot), "opacity": torch.sigmoid(opacity), "logit": logit}
 
