@@ -33,9 +33,9 @@ def wall_world(distance: float, session: int = 2) -> WorldMesh:
 
 
 def render(world: WorldMesh, session: int = 2, pose: np.ndarray | None = None,
-           frame: int = 0) -> np.ndarray:
+           frame: int = 0, **step: int) -> np.ndarray:
     renderer = Renderer(world, MeshCaster(world.vertices, world.triangles), CAMERA,
-                        conditions_for(session), RIG.T_base_optical(), np.random.default_rng(2), 90)
+                        conditions_for(session), RIG.T_base_optical(), np.random.default_rng(2), 90, **step)
     level = make_transform(np.zeros(3), rpy_to_quat(0.0, -np.deg2rad(RIG.camera_pitch_deg), 0.0))
     return renderer.render(level if pose is None else pose, 1.0, frame)
 
@@ -76,10 +76,8 @@ def test_texture_and_noise() -> None:
     assert detail.std() > 2.0  # block joints, stains and grain: something to see
 
 
-@pytest.fixture(scope="module")
-def rocky_scene() -> tuple[np.ndarray, np.ndarray]:
-    """A flat seabed with a row of rocks in front of the camera; image and structure mask."""
-
+def rocky_world() -> tuple[WorldMesh, np.ndarray]:
+    """A flat seabed with a row of rocks in front of the camera, and the camera's pose."""
     rng = np.random.default_rng(4)
     plan = plan_path("transect", rng, 5.0)
     rocks = tuple(StructureSpec(k + 1, "rock", (4.0 + 0.6 * k, -1.5 + 1.5 * k), 0.3 * k,
@@ -88,7 +86,13 @@ def rocky_scene() -> tuple[np.ndarray, np.ndarray]:
     layout = SceneLayout(plan, rocks, "rock_pile")
     seabed = Seabed((0.0, 0.0), (), 0.05, (), make_lattice(rng))
     world = build_world(layout, seabed, conditions_for(2), rng)
-    pose = make_transform(np.array([0.0, 0.0, 2.0]), rpy_to_quat(0.0, 0.0, 0.0))
+    return world, make_transform(np.array([0.0, 0.0, 2.0]), rpy_to_quat(0.0, 0.0, 0.0))
+
+
+@pytest.fixture(scope="module")
+def rocky_scene() -> tuple[np.ndarray, np.ndarray]:
+    """The rocky world's image and structure mask."""
+    world, pose = rocky_world()
     image = render(world, pose=pose)
     T_world_optical = pose @ RIG.T_base_optical()
     hits = MeshCaster(world.vertices, world.triangles).cast(
@@ -143,3 +147,18 @@ def test_caster_hits_survive_later_casts() -> None:
     np.testing.assert_array_equal(few.t, expected[0][:10])
     for got, want in zip((ahead.t, ahead.primitive_ids, ahead.uv), expected, strict=True):
         np.testing.assert_array_equal(got, want)
+
+
+def test_interpolated_render_stays_close_to_casting_every_pixel() -> None:
+    """The shipped camera casts every second pixel per axis, plus every cell whose samples
+    disagree (silhouettes, depth jumps, creases), and interpolates the rest. On rocks in front
+    of a seabed it stays within a grey level of casting every pixel on average, less than the
+    JPEG q90 error every stored frame carries (benchmarks/camera_interpolation.py measures the
+    demo's frames, also at the model's input)."""
+    world, pose = rocky_world()
+    shipped = render(world, pose=pose).astype(float)
+    every_pixel = render(world, pose=pose, step=1).astype(float)
+    _, jpeg = cv2.imencode(".jpg", shipped.astype(np.uint8), [cv2.IMWRITE_JPEG_QUALITY, 90])
+    jpeg_error = np.abs(cv2.imdecode(jpeg, cv2.IMREAD_COLOR) - shipped).mean()
+    interpolation_error = np.abs(shipped - every_pixel).mean()
+    assert 0 < interpolation_error < min(1.0, jpeg_error), (interpolation_error, jpeg_error)

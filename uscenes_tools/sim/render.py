@@ -139,17 +139,19 @@ class Renderer:
 
     def __init__(self, world: WorldMesh, caster: MeshCaster, camera: PinholeCamera,
                  conditions: SessionConditions, T_base_optical: np.ndarray,
-                 rng: np.random.Generator, jpeg_quality: int) -> None:
+                 rng: np.random.Generator, jpeg_quality: int, step: int = RENDER_STEP) -> None:
+        """``step``: pixels between cast samples (1 casts every pixel: the camera before the
+        speed work, kept for ``benchmarks/camera_interpolation.py``)."""
         self.world, self.caster, self.camera = world, caster, camera
         self.conditions = conditions
         self.T_base_optical = T_base_optical
         self.jpeg_quality = jpeg_quality
         self.rays_optical = camera.pixel_rays()
-        self.grid = SampleGrid.of(camera.width, camera.height, RENDER_STEP)
+        self.grid = SampleGrid.of(camera.width, camera.height, step)
         self.sample_rays = np.ascontiguousarray(self.rays_optical[self.grid.pixels])
         # Texture is band-limited to the sample spacing: detail the samples cannot carry
         # would alias between them.
-        self.footprint_angle = np.float32(RENDER_STEP / camera.K[0, 0])
+        self.footprint_angle = np.float32(step / camera.K[0, 0])
         # Per-frame work arrays, reused: fresh multi-megabyte arrays every frame cost CPU in
         # page faults and cache misses. Every element is written before it is read.
         self._dirs = np.empty(self.sample_rays.shape, dtype=np.float32)
