@@ -142,7 +142,8 @@ def test_gaussian_scales_stay_inside_their_bounds_and_keep_their_gradient() -> N
         model.scale_logit[:8].fill_(50.0)  # far past the upper bound
         model.scale_logit[8:16].fill_(-50.0)
     gs = model.gaussians(model.encoder(torch.rand(1, 3, *size) * 255))
-    assert float(gs["scale"].min()) >= 0.05 - 1e-6 and float(gs["scale"].max()) <= model.max_scale + 1e-6
+    scale = gs["scale"].detach()
+    assert float(scale.min()) >= 0.05 - 1e-6 and float(scale.max()) <= model.max_scale + 1e-6
     gs["scale"][0, 16:].sum().backward()
     assert model.scale_logit.grad[16:].abs().min() > 0
 
