@@ -92,12 +92,11 @@ def table1_entries(scale: str = "paper", overrides: Sequence[str] = (), seeds: S
 
 
 def config_entries(configs: Sequence[str], overrides: Sequence[str] = ()) -> list[BenchEntry]:
-    """One entry per config, labelled with its variant's table label."""
-    entries = []
-    for name in configs:
-        cfg = load_config(name, list(overrides))
-        entries.append(BenchEntry(Path(name).stem, VARIANTS[cfg.model.variant].label, name, tuple(overrides)))
-    return entries
+    """One entry per config, labelled with its variant's table label, and with the config's
+    name beside it where two entries share a variant (``tiny`` and ``tiny_pretrained``)."""
+    labels = [VARIANTS[load_config(name, list(overrides)).model.variant].label for name in configs]
+    return [BenchEntry(Path(name).stem, label if labels.count(label) == 1 else f"{label} ({Path(name).stem})",
+                       name, tuple(overrides)) for name, label in zip(configs, labels, strict=True)]
 
 
 def encoder_entries(config: str, encoders: Sequence[str], overrides: Sequence[str] = ()) -> list[BenchEntry]:

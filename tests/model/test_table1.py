@@ -56,3 +56,11 @@ def test_benchmark_table1_trains_every_row_and_writes_the_table(shard_root: Path
     first = (out / "voxformer" / "seed_0" / "eval" / "metrics.json").stat().st_mtime
     main(args)  # resumes: every entry and seed is reused
     assert (out / "voxformer" / "seed_0" / "eval" / "metrics.json").stat().st_mtime == first
+
+
+def test_benchmark_rows_of_one_variant_are_told_apart_by_their_config() -> None:
+    from aquabev.benchmark import config_entries
+
+    labels = [e.label for e in config_entries(["tiny_pretrained", "tiny", "prior"])]
+    assert labels == ["AquaBEV (tiny_pretrained)", "AquaBEV (tiny)", "Prior (per-cell frequency)"]
+    assert [e.label for e in config_entries(["tiny", "prior"])] == ["AquaBEV", "Prior (per-cell frequency)"]
