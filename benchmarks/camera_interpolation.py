@@ -5,6 +5,12 @@ compared at full size and at the model's input (JPEG, decoded, undistorted and a
 as ``aquabev.data`` does).
 
     PYTHONPATH=. python benchmarks/camera_interpolation.py [--session 4] [--scenes 2] [--frames 12]
+    PYTHONPATH=. python benchmarks/camera_interpolation.py --synth RAW [--session 4]
+
+``--synth RAW`` instead writes the demo's logs of ``--session`` rendered with every pixel cast
+(one process, in ``RAW/session_NN/``), the same scenes, sonar and poses as the demo's: build
+their targets and evaluate a trained checkpoint on them and on the demo's to see what the
+interpolation costs a model.
 
 Both renderers get the same generator state, so noise, marine snow and lamps are identical:
 every difference is the interpolation and the texture band limit that goes with it. For scale,
@@ -15,14 +21,17 @@ already carries) and the difference between consecutive compared frames of a sce
 from __future__ import annotations
 
 import argparse
+from pathlib import Path
 
 import cv2
 import numpy as np
 
 from aquabev.data import Lens, Undistorter, decode_resized
+from uscenes_tools.sim import scene as scene_module
 from uscenes_tools.sim.params import SynthParams
 from uscenes_tools.sim.render import RENDER_STEP, Renderer
 from uscenes_tools.sim.scene import SceneSpec, _build, scene_rngs
+from uscenes_tools.sim.synth import synthesize_report
 
 MODEL_INPUT = (64, 112)  # (H, W) of the tiny configs
 
@@ -42,6 +51,21 @@ def render_pair(spec: SceneSpec, params: SynthParams, frames: int) -> tuple[list
         images[step] = [renderer.render(pose, (int(stream.true_ns[i]) - scene.timing.start_ns) * 1e-9, int(i))
                         for pose, i in zip(poses, chosen, strict=True)]
     return images[1], images[RENDER_STEP], scene.camera
+
+
+class EveryPixelRenderer(Renderer):
+    """The camera before the speed work: every pixel cast and shaded."""
+
+    def __init__(self, *args, **kwargs) -> None:
+        super().__init__(*args, **{**kwargs, "step": 1})
+
+
+def synth_every_pixel(out, params: SynthParams) -> None:
+    """The demo's logs of ``params.sessions`` with the every-pixel camera (in this process:
+    the scene module's renderer is swapped here, which spawned workers would not see)."""
+    scene_module.Renderer = EveryPixelRenderer
+    report = synthesize_report(out, params, progress=False, workers=1)
+    print(f"wrote {report.frames} RGB frames rendered at every pixel: {report.manifest_path}")
 
 
 def model_input(bgr: np.ndarray, camera, quality: int, undistorter: Undistorter) -> np.ndarray:
@@ -66,8 +90,12 @@ def main() -> None:
     parser.add_argument("--frames", type=int, default=12, help="frames per scene")
     parser.add_argument("--seconds", type=float, default=30.0, help="scene length (the demo's)")
     parser.add_argument("--seed", type=int, default=0, help="the demo's seed")
+    parser.add_argument("--synth", type=Path, metavar="RAW", help="write the session's logs rendered at every pixel")
     args = parser.parse_args()
     params = SynthParams(sessions=(args.session,), seconds=args.seconds, seed=args.seed)
+    if args.synth:
+        synth_every_pixel(args.synth, params)
+        return
     neighbours_a, neighbours_b = [], []
     undistorter = Undistorter()
     rows = {"full size (640 x 360, uint8)": [], f"model input ({MODEL_INPUT[1]} x {MODEL_INPUT[0]})": []}
