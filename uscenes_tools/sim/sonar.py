@@ -33,10 +33,13 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.ndimage import gaussian_filter
 
+from ..sonar_stats import BeamGrid
 from .caster import MeshCaster, rotate
 
-BEAMS_H, BEAMS_V = 256, 64
-FOV_H_DEG, FOV_V_DEG = 90.0, 40.0
+# The 3D-15's beam layout has one definition, shared with the realism statistics that read it back.
+DEVICE_BEAMS = BeamGrid()
+BEAMS_H, BEAMS_V = DEVICE_BEAMS.width, DEVICE_BEAMS.height
+FOV_H_DEG, FOV_V_DEG = DEVICE_BEAMS.fov_h_deg, DEVICE_BEAMS.fov_v_deg
 RANGE_MIN = 0.3  # m, the transducer's blanking distance
 PIXEL_SCALE = 25.0 / 32768.0  # m per range unit of the Range Image Protocol
 
