@@ -15,7 +15,7 @@ its encoder replaced (Table 3: the encoder study, with parameter counts and vali
 or ``table1_entries`` (Table 1: the prior, the seven transferred baselines and AquaBEV, each
 with its own seeds: 0 for the transferred methods, 0-2 for AquaBEV, as the paper does; written
 to ``table1.md`` / ``table1.tex`` with Representation, Geometry, the metrics, parameters and
-inference ms per frame). Finished pieces are reused per entry and seed, so an interrupted
+inference ms per frame; table1.md adds the same checks). Finished pieces are reused per entry and seed, so an interrupted
 benchmark continues where it stopped.
 """
 
@@ -178,6 +178,9 @@ def benchmark(shards: Path, entries: Sequence[BenchEntry], seeds: Sequence[int],
                    f"batch 1 on {pick_device(device).type}")
         markdown, latex = results_table(rows, TABLE1_COLUMNS, caption, texts=texts,
                                         text_titles=("Representation", "Geometry"))
+        # The checks say what the table cannot: the validation scores the selection saw, and
+        # whether a row reads the image at all (the shuffle drop).
+        markdown += "\n" + _checks_tables(entries, records, rows, caption)
         (out / "table1.md").write_text(markdown)
         (out / "table1.tex").write_text(latex)
         return out / "table1.md"

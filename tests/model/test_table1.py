@@ -52,6 +52,7 @@ def test_benchmark_table1_trains_every_row_and_writes_the_table(shard_root: Path
         assert column in header
     assert "| GaussianFormer† | Sparse Gaussian | Calibration free |" in text
     assert "| BEVFormer | BEV queries | Projection based |" in text
+    assert "Shuffle drop Vis." in text and "| AquaBEV, seed 2 |" in text  # the checks tables beside it
     assert r"GaussianFormer$^{\dagger}$" in (out / "table1.tex").read_text()
     first = (out / "voxformer" / "seed_0" / "eval" / "metrics.json").stat().st_mtime
     main(args)  # resumes: every entry and seed is reused
