@@ -15,8 +15,8 @@ its encoder replaced (Table 3: the encoder study, with parameter counts and vali
 or ``table1_entries`` (Table 1: the prior, the seven transferred baselines and AquaBEV, each
 with its own seeds: 0 for the transferred methods, 0-2 for AquaBEV, as the paper does; written
 to ``table1.md`` / ``table1.tex`` with Representation, Geometry, the metrics, parameters and
-inference ms per frame; table1.md adds the same checks). Finished pieces are reused per entry and seed, so an interrupted
-benchmark continues where it stopped.
+inference ms per frame; table1.md adds the same checks). Finished pieces are reused per entry
+and seed, so an interrupted benchmark continues where it stopped.
 """
 
 from __future__ import annotations

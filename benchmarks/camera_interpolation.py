@@ -21,6 +21,7 @@ already carries) and the difference between consecutive compared frames of a sce
 from __future__ import annotations
 
 import argparse
+import functools
 from pathlib import Path
 
 import cv2
@@ -53,17 +54,10 @@ def render_pair(spec: SceneSpec, params: SynthParams, frames: int) -> tuple[list
     return images[1], images[RENDER_STEP], scene.camera
 
 
-class EveryPixelRenderer(Renderer):
-    """The camera before the speed work: every pixel cast and shaded."""
-
-    def __init__(self, *args, **kwargs) -> None:
-        super().__init__(*args, **{**kwargs, "step": 1})
-
-
 def synth_every_pixel(out, params: SynthParams) -> None:
     """The demo's logs of ``params.sessions`` with the every-pixel camera (in this process:
     the scene module's renderer is swapped here, which spawned workers would not see)."""
-    scene_module.Renderer = EveryPixelRenderer
+    scene_module.Renderer = functools.partial(Renderer, step=1)  # the camera before the speed work
     report = synthesize_report(out, params, progress=False, workers=1)
     print(f"wrote {report.frames} RGB frames rendered at every pixel: {report.manifest_path}")
 
