@@ -4,7 +4,9 @@ Messages are deserialised by a rosbags typestore built from the schemas embedded
 (``get_types_from_msg`` / ``get_types_from_idl``): generated code, 1.5-4x faster than
 ``mcap_ros2``'s dynamic decoder (Odometry 9 vs 34 us, a 10,500-point PointCloud2 13 vs 21 us).
 Chunk CRCs are checked, so a damaged chunk is reported instead of decoding into garbage.
-Several files (a rosbag2 directory with mcap storage) are merged in log-time order. MCAP files
+Several files (a rosbag2 directory with mcap storage) are merged in log-time order. A chunk
+that would decompress past ``ReaderOptions.max_chunk_bytes`` is never decompressed: its
+messages are counted as skipped, with the chunk's size and time range. MCAP files
 of the ``ros1`` profile (``ros1msg`` schemas, ``ros1`` messages, names like
 ``sensor_msgs/PointCloud2``) read too; type names are reported in the ROS 2 form
 ``sensor_msgs/msg/PointCloud2`` for both.
@@ -12,7 +14,6 @@ of the ``ros1`` profile (``ros1msg`` schemas, ``ros1`` messages, names like
 
 from __future__ import annotations
 
-import functools
 import heapq
 import struct
 from collections.abc import Callable, Collection, Iterator
@@ -24,18 +25,20 @@ from mcap.reader import SeekingReader
 from mcap.records import Channel, Message, Schema
 from mcap.stream_reader import CRCValidationError
 from rosbags.serde import SerdeError
-from rosbags.typesys import (
-    Stores,
-    TypesysError,
-    get_types_from_idl,
-    get_types_from_msg,
-    get_typestore,
-)
-from rosbags.typesys.store import Typestore
 from zstandard import ZstdError
 
 from ..errors import LogReadError
-from .source import MAGICS, LogSource, RawMessage, TopicInfo, check_format
+from .definitions import Definition, DefinitionError, decoder, normalize_msgtype
+from .source import (
+    DEFAULT_OPTIONS,
+    MAGICS,
+    MIB,
+    LogSource,
+    RawMessage,
+    ReaderOptions,
+    TopicInfo,
+    check_format,
+)
 
 # What the mcap package (mcap 1.2-1.6: reader.py, stream_reader.py, data_stream.py) raises on
 # damaged input. Only mcap's code runs where these are caught (opening, reading the summary,
@@ -51,12 +54,10 @@ _CONTAINER_ERRORS = (
     MemoryError,  # a damaged length under the 4 GiB record limit, read into memory
     OSError,  # the file cannot be read, or is shorter than a footer
 )
-_IDL_SEPARATOR = "=" * 80 + "\n"
 _MCAP_MAGIC = MAGICS["mcap"]
-
-
-class SchemaError(LogReadError):
-    """A channel whose messages cannot be decoded: no schema, another encoding, a bad schema."""
+_ROS_SCHEMA_ENCODINGS = {"ros2msg": "ros2msg", "ros2idl": "ros2idl", "ros1msg": "ros1msg"}
+OVER_CHUNK_LIMIT = "skipped: their chunk decompresses past the reader's limit"
+OVER_MESSAGE_LIMIT = "skipped: larger than the reader's message limit"
 
 
 class McapSource(LogSource):
@@ -64,12 +65,20 @@ class McapSource(LogSource):
 
     kind = "mcap"
 
-    def __init__(self, path: Path, files: list[Path] | None = None) -> None:
-        super().__init__(path)
+    def __init__(self, path: Path, files: list[Path] | None = None, *,
+                 limits: ReaderOptions = DEFAULT_OPTIONS,
+                 decompress: Callable[[bytes], bytes] | None = None,
+                 counts: dict[str, int] | None = None, count_source: str = "") -> None:
+        """``decompress``: applied to each message's bytes (rosbag2's message compression);
+        ``counts``: the container's count per topic when another index than the MCAP
+        statistics holds it (a rosbag2 directory's metadata.yaml)."""
+        super().__init__(path, limits)
         self.files = files or [self.path]
+        self._decompress = decompress
+        self._counts, self._count_source = counts, count_source
         self._streams: list[IO[bytes]] = []
         self._readers: list[SeekingReader] = []
-        self._deserializers: dict[tuple[int, int], Callable[[bytes], Any]] = {}
+        self._deserializers: dict[tuple[int, int], Callable[[bytes], Any] | DefinitionError] = {}
 
     def open(self) -> None:
         try:
@@ -114,23 +123,71 @@ class McapSource(LogSource):
         for index, reader in enumerate(self._readers):
             summary = self._summary(reader, index)
             try:  # without a statistics record the messages are counted: mcap reads them all
-                counts = _channel_counts(summary, reader)
+                counts, source = _channel_counts(summary, reader)
             except _CONTAINER_ERRORS as exc:
                 raise self._damaged(index, exc, None) from None
             for channel in summary.channels.values():
                 msgtype = normalize_msgtype(_schema_name(summary.schemas.get(channel.schema_id)))
                 previous = infos.get(channel.topic)
                 count = counts.get(channel.id, 0) + (previous.count if previous else 0)
-                infos[channel.topic] = TopicInfo(channel.topic, msgtype, count)
+                infos[channel.topic] = TopicInfo(channel.topic, msgtype, count,
+                                                 encoding=channel.message_encoding,
+                                                 count_source=source)
+        if self._counts is not None:
+            infos = {name: TopicInfo(name, info.msgtype, self._counts.get(name, info.count),
+                                     encoding=info.encoding, count_source=self._count_source)
+                     for name, info in infos.items()}
         return infos
 
     def messages(self, topics: Collection[str] | None = None) -> Iterator[RawMessage]:
+        infos = self.topics()
+        self.check_encodings(infos, infos if topics is None else topics)
         wanted = None if topics is None else list(topics)
+        for index, reader in enumerate(self._readers):
+            self._drop_oversized_chunks(index, reader, wanted)
         streams = [self._file_messages(i, r, wanted) for i, r in enumerate(self._readers)]
-        if len(streams) == 1:
-            yield from streams[0]
-        else:
-            yield from heapq.merge(*streams, key=lambda m: m.log_time_ns)
+        merged = streams[0] if len(streams) == 1 else heapq.merge(
+            *streams, key=lambda m: m.log_time_ns)
+        for message in merged:
+            yield self.handed(message)
+
+    def _drop_oversized_chunks(self, index: int, reader: SeekingReader,
+                               wanted: list[str] | None) -> None:
+        """Remove from the reader's (cached) summary every chunk that would decompress past
+        the limit, so that mcap never inflates it; count its messages as skipped.
+
+        mcap's ``iter_messages`` walks ``summary.chunk_indexes``, and ``get_summary`` returns
+        the same cached object each time, so the chunks left out here are never read.
+        """
+        summary = self._summary(reader, index)
+        limit = self.limits.max_chunk_bytes
+        kept = [c for c in summary.chunk_indexes if c.uncompressed_size <= limit]
+        if len(kept) == len(summary.chunk_indexes):
+            return
+        for chunk in summary.chunk_indexes:
+            if chunk.uncompressed_size <= limit:
+                continue
+            for channel_id, count in self._chunk_counts(reader, chunk).items():
+                channel = summary.channels.get(channel_id)
+                if channel is None or (wanted is not None and channel.topic not in wanted):
+                    continue
+                for _ in range(count):
+                    self.account.skip(
+                        channel.topic, OVER_CHUNK_LIMIT, chunk.message_start_time,
+                        f"the chunk at byte {chunk.chunk_start_offset} decompresses to "
+                        f"{chunk.uncompressed_size / MIB:.0f} MiB, over max_chunk_bytes = "
+                        f"{limit / MIB:.0f} MiB")
+        summary.chunk_indexes[:] = kept
+
+    def _chunk_counts(self, reader: SeekingReader, chunk: Any) -> dict[int, int]:
+        """Messages per channel of a chunk, from its message index records (not the chunk)."""
+        stream = self._streams[self._readers.index(reader)]
+        counts = {}
+        for channel_id, offset in chunk.message_index_offsets.items():
+            stream.seek(offset + 1 + 8 + 2)  # opcode, record length, channel id
+            (length,) = struct.unpack("<I", stream.read(4))
+            counts[channel_id] = length // 16  # (log time, offset) pairs of u64
+        return counts
 
     def _file_messages(self, index: int, reader: SeekingReader,
                        wanted: list[str] | None) -> Iterator[RawMessage]:
@@ -153,30 +210,40 @@ class McapSource(LogSource):
     def _decode(self, index: int, schema: Schema | None, channel: Channel,
                 message: Message) -> RawMessage | None:
         msgtype = normalize_msgtype(_schema_name(schema))
+        deserialize = self._deserializer(index, schema, channel.message_encoding)
+        if isinstance(deserialize, DefinitionError):
+            self.account.skip(channel.topic, deserialize.cause, message.log_time, str(deserialize))
+            return None
+        data = message.data
+        if len(data) > self.limits.max_message_bytes:
+            self.account.skip(channel.topic, OVER_MESSAGE_LIMIT, message.log_time,
+                              f"{len(data) / MIB:.0f} MiB, over max_message_bytes = "
+                              f"{self.limits.max_message_bytes / MIB:.0f} MiB")
+            return None
         try:
-            deserialize = self._deserializer(index, schema, channel.message_encoding)
-            msg = deserialize(message.data)
-        # One message's bytes or its channel's schema: that costs the message only. rosbags
-        # (>= 0.11.6) raises SerdeError for any bytes that do not decode, SchemaError is ours.
-        except (SerdeError, SchemaError) as exc:
+            if self._decompress is not None:
+                data = self._decompress(data)
+            msg = deserialize(data)
+            self.note_decoder(deserialize)
+        # One message's bytes: that costs the message only. rosbags (>= 0.11.6) raises
+        # SerdeError for any bytes that do not decode.
+        except (SerdeError, ZstdError) as exc:
             self.skip_message(channel.topic, message.log_time, exc)
             return None
         return RawMessage(channel.topic, msgtype, message.log_time, msg)
 
     def _deserializer(self, index: int, schema: Schema | None,
-                      encoding: str) -> Callable[[bytes], Any]:
-        """Deserialiser of ``schema``'s type, from a typestore of the file's schemas."""
+                      encoding: str) -> Callable[[bytes], Any] | DefinitionError:
+        """Deserialiser of ``schema``'s type (from the file's own schema), or why there is none."""
         key = (index, schema.id if schema else 0)
         deserialize = self._deserializers.get(key)
         if deserialize is None:
-            if schema is None or not schema.name:
-                raise SchemaError("channel without a schema; cannot decode ROS messages")
-            if encoding not in ("cdr", "ros1"):
-                raise SchemaError(f"message encoding {encoding!r}; expected cdr or ros1")
-            store = _schema_typestore(schema.name, schema.encoding, schema.data)
-            name = normalize_msgtype(schema.name)
-            method = store.deserialize_cdr if encoding == "cdr" else store.deserialize_ros1
-            deserialize = self._deserializers[key] = lambda data: method(data, name)
+            try:
+                deserialize = decoder(_schema_name(schema), encoding, _definition(schema),
+                                      self.limits.msg_paths)
+            except DefinitionError as exc:
+                deserialize = exc
+            self._deserializers[key] = deserialize
         return deserialize
 
     def _summary(self, reader: SeekingReader, index: int) -> Any:
@@ -196,52 +263,24 @@ class McapSource(LogSource):
         return self.corrupt(detail, exc, last)
 
 
-def normalize_msgtype(name: str) -> str:
-    """``sensor_msgs/PointCloud2`` (ROS 1) -> ``sensor_msgs/msg/PointCloud2``."""
-    parts = name.split("/")
-    return f"{parts[0]}/msg/{parts[1]}" if len(parts) == 2 else name
-
-
 def _schema_name(schema: Schema | None) -> str:
     return schema.name if schema is not None else ""
 
 
-@functools.lru_cache(maxsize=256)
-def _schema_typestore(name: str, encoding: str, data: bytes) -> Typestore:
-    """A typestore holding type ``name`` and its dependencies, from the embedded schema text.
-
-    Cached per schema: registering compiles code (~10 ms a type), and the scenes of a session
-    carry the same schemas.
-    """
-    try:
-        text = data.decode()
-    except UnicodeDecodeError as exc:
-        raise SchemaError(f"schema {name!r} is not UTF-8 text: {exc}") from None
-    try:
-        if encoding == "ros2idl":
-            types: dict = {}
-            for part in text.split(_IDL_SEPARATOR):
-                if part.startswith("IDL: "):
-                    part = part.split("\n", 1)[1]
-                types.update(get_types_from_idl(part) if part.strip() else {})
-        else:
-            types = get_types_from_msg(text, normalize_msgtype(name))
-    except TypesysError as exc:
-        raise SchemaError(f"schema {name!r} does not parse: {exc}") from None
-    store = get_typestore(Stores.EMPTY)
-    store.register(types)
-    try:  # builds the decoder now: a type the schema names but does not define is a KeyError
-        store.get_msgdef(normalize_msgtype(name))
-    except KeyError as exc:
-        raise SchemaError(f"schema {name!r} does not define type {exc}") from None
-    return store
+def _definition(schema: Schema | None) -> Definition | None:
+    """The schema record as a ``Definition`` (None without a schema, or one of another kind)."""
+    if schema is None or schema.encoding not in _ROS_SCHEMA_ENCODINGS:
+        return None
+    return Definition(normalize_msgtype(schema.name), schema.encoding,
+                      schema.data.decode("utf-8", errors="replace"))
 
 
-def _channel_counts(summary: Any, reader: SeekingReader) -> dict[int, int]:
-    """Messages per channel id, from the statistics record (or counted when there is none)."""
+def _channel_counts(summary: Any, reader: SeekingReader) -> tuple[dict[int, int], str]:
+    """Messages per channel id from the statistics record, or from the chunks' message
+    indexes when there is none; and which of the two it is."""
     if summary.statistics is not None:
-        return dict(summary.statistics.channel_message_counts)
+        return dict(summary.statistics.channel_message_counts), "the MCAP statistics"
     counts: dict[int, int] = {}
     for _, channel, _ in reader.iter_messages(log_time_order=False):
         counts[channel.id] = counts.get(channel.id, 0) + 1
-    return counts
+    return counts, "a count of the MCAP records"

@@ -26,8 +26,6 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from ruamel.yaml import YAML, YAMLError
-
 from ..config import PipelineConfig
 from ..errors import LogReadError, format_stamp
 from ..names import set_key, topic_suggestions
@@ -36,9 +34,10 @@ from . import convert
 from ._ros import typestore
 from .mcap_source import McapSource
 from .pointcloud2 import PointCloud2Error
+from .rosbag2_source import Rosbag2Source
 from .rosbags_source import RosbagsSource
 from .sonar_source import BITMAP_IMAGE, RANGE_IMAGE, NativeSonarSource, range_image_to_scan
-from .source import LogSource, RawMessage, TopicInfo
+from .source import DEFAULT_OPTIONS, LogSource, RawMessage, ReaderOptions, TopicInfo, shortfalls
 from .transforms import complete_static, poses_from_tf, unique_static
 
 __all__ = ["LogSource", "LogStreams", "RawMessage", "TopicInfo", "open_log", "read_streams"]
@@ -51,39 +50,21 @@ SUPPORTED = ".mcap file, rosbag2 directory (metadata.yaml), ROS 1 .bag or native
 
 
 # -- opening ---------------------------------------------------------------------------------
-def open_log(path: Path) -> LogSource:
+def open_log(path: Path, limits: ReaderOptions = DEFAULT_OPTIONS) -> LogSource:
     """The reader for ``path`` (not yet open: use it as a context manager)."""
     path = Path(path)
     if path.is_dir():
-        return _rosbag2_source(path)
+        return Rosbag2Source(path, limits)
     if not path.exists():
         raise LogReadError(f"{path}: no such file or directory (expected a {SUPPORTED})")
     if path.name == "metadata.yaml" or path.suffix == ".db3":
-        return _rosbag2_source(path.parent)
+        return Rosbag2Source(path.parent, limits)
     readers = {".mcap": McapSource, ".bag": RosbagsSource, ".sonar": NativeSonarSource}
     reader = readers.get(path.suffix)
     if reader is None:
         raise LogReadError(f"{path}: unknown log format {path.suffix or '(no suffix)'!r}; "
                            f"expected a {SUPPORTED}")
-    return reader(path)
-
-
-def _rosbag2_source(directory: Path) -> LogSource:
-    """rosbag2 with plain mcap storage -> the fast mcap reader; anything else -> rosbags."""
-    metadata = directory / "metadata.yaml"
-    if not metadata.is_file():
-        raise LogReadError(f"{directory}: a directory without metadata.yaml is not a rosbag2 "
-                           f"log (expected a {SUPPORTED})")
-    try:
-        info = YAML(typ="safe").load(metadata.read_text())["rosbag2_bagfile_information"]
-        storage = info["storage_identifier"]
-        files = [directory / Path(name).name for name in info["relative_file_paths"]]
-    except (YAMLError, KeyError, TypeError, OSError, UnicodeDecodeError) as exc:
-        raise LogReadError(f"{metadata}: not a rosbag2 metadata file ({type(exc).__name__}: "
-                           f"{exc})") from None
-    if storage == "mcap" and not info.get("compression_mode") and files:
-        return McapSource(directory, files)
-    return RosbagsSource(directory)
+    return reader(path, limits=limits)
 
 
 # -- streams ---------------------------------------------------------------------------------

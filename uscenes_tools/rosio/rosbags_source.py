@@ -1,40 +1,48 @@
-"""rosbag2 directories (sqlite3 storage) and ROS 1 bags, read with rosbags' ``AnyReader``.
+"""ROS 1 bags, read with rosbags' bag reader and decoded with each connection's own definition.
 
-A rosbag2 directory without embedded message definitions (recorders before Iron) is decoded
-with the ROS 2 Humble typestore; ROS 1 bags always carry their definitions.
+A ROS 1 bag carries every type's definition in its connection headers. rosbags' ``AnyReader``
+registers them in one store and refuses the bag when a definition's MD5 differs from the one
+it computes (it does for definitions with string constants, such as
+``test_roscpp_serialization/Constants`` recorded by ``rostopic``); here each connection gets a
+decoder from its own text (``definitions.decoder``), and a definition that does not parse
+costs that topic's messages, counted, never the bag. rosbag2 directories: ``rosbag2_source``.
 """
 
 from __future__ import annotations
 
 import struct
 import sys
-from collections.abc import Collection, Iterator
+from collections.abc import Callable, Collection, Iterator
 from pathlib import Path
 from typing import Any
 
-import apsw
-from rosbags.highlevel import AnyReader, AnyReaderError
+from rosbags.rosbag1 import Reader as Bag1Reader
 from rosbags.rosbag1 import ReaderError as Bag1ReaderError
-from rosbags.rosbag2 import ReaderError as Bag2ReaderError
-from rosbags.typesys import TypesysError
+from rosbags.serde import SerdeError
 
-from ._ros import typestore
-from .source import LogSource, RawMessage, TopicInfo, check_format
+from .definitions import Definition, DefinitionError, decoder
+from .mcap_source import OVER_MESSAGE_LIMIT
+from .source import (
+    DEFAULT_OPTIONS,
+    MIB,
+    LogSource,
+    RawMessage,
+    ReaderOptions,
+    TopicInfo,
+    check_format,
+)
 
 if sys.version_info >= (3, 14):
     from compression.zstd import ZstdError
 else:
     from backports.zstd import ZstdError
 
-# What rosbags (0.11: highlevel/anyreader.py, rosbag1/reader.py, rosbag2/reader.py and
-# storage_sqlite3.py) and the libraries it reads with raise on damaged input. Only rosbags' code
-# runs where these are caught (opening the log, advancing its message iterator), so none of them
-# can be a bug of ours.
+# What rosbags (0.11: rosbag1/reader.py) and the libraries it reads with raise on damaged
+# input. Only rosbags' code runs where these are caught (opening the log, advancing its message
+# iterator), so none of them can be a bug of ours.
 _CONTAINER_ERRORS = (
-    AnyReaderError, Bag1ReaderError, Bag2ReaderError,  # what rosbags itself found wrong
-    TypesysError,  # a message definition in the log that does not parse
-    apsw.Error,  # a damaged sqlite3 database (rosbags reads .db3 with apsw)
-    ZstdError,  # a damaged zstd-compressed rosbag2 file or message
+    Bag1ReaderError,  # what rosbags itself found wrong
+    ZstdError,  # a damaged zstd-compressed chunk
     RuntimeError,  # a damaged lz4 chunk of a ROS 1 bag: lz4.frame raises a bare RuntimeError
     ValueError,  # a cut-off bz2 chunk of a ROS 1 bag (bz2 raises a bare ValueError); bad UTF-8
     OSError,  # the file cannot be read; a damaged bz2 chunk ("Invalid data stream")
@@ -45,21 +53,22 @@ _CONTAINER_ERRORS = (
 
 
 class RosbagsSource(LogSource):
-    """A rosbag2 directory (``kind == "rosbag2"``) or a ROS 1 ``.bag`` (``"rosbag1"``)."""
+    """A ROS 1 ``.bag`` (``kind == "rosbag1"``)."""
 
-    def __init__(self, path: Path) -> None:
-        super().__init__(path)
-        self.kind = "rosbag1" if self.path.suffix == ".bag" else "rosbag2"
-        self._reader: AnyReader | None = None
+    kind = "rosbag1"
+
+    def __init__(self, path: Path, limits: ReaderOptions = DEFAULT_OPTIONS) -> None:
+        super().__init__(path, limits)
+        self._reader: Bag1Reader | None = None
+        self._decoders: dict[int, Callable[[bytes], Any] | DefinitionError] = {}
 
     def open(self) -> None:
-        if self.kind == "rosbag1":
-            check_format(self.path, "rosbag1")  # an MCAP file named .bag says so
+        check_format(self.path, "rosbag1")  # an MCAP file named .bag says so
         try:
-            reader = AnyReader([self.path], default_typestore=typestore(2))
+            reader = Bag1Reader(self.path)
             reader.open()
         except _CONTAINER_ERRORS as exc:
-            raise self.corrupt(f"not a readable {self.kind} log", exc) from None
+            raise self.corrupt("not a readable rosbag1 log", exc) from None
         self._reader = reader
 
     def close(self) -> None:
@@ -69,7 +78,8 @@ class RosbagsSource(LogSource):
 
     def topics(self) -> dict[str, TopicInfo]:
         reader = self._require_open()
-        return {name: TopicInfo(name, info.msgtype or "", info.msgcount)
+        return {name: TopicInfo(name, info.msgtype or "", info.msgcount, encoding="ros1",
+                                count_source="the bag index")
                 for name, info in reader.topics.items()}
 
     def messages(self, topics: Collection[str] | None = None) -> Iterator[RawMessage]:
@@ -87,23 +97,44 @@ class RosbagsSource(LogSource):
                 return
             except _CONTAINER_ERRORS as exc:
                 raise self.corrupt(f"damaged {self.kind} data", exc, last) from None
-            message = self._decode(reader, connection, log_time, raw)
+            message = self._decode(connection, log_time, raw)
             if message is not None:
                 last = message
-                yield message
+                yield self.handed(message)
 
-    def _decode(self, reader: AnyReader, connection: Any, log_time: int,
-                raw: bytes) -> RawMessage | None:
+    def _decode(self, connection: Any, log_time: int, raw: bytes) -> RawMessage | None:
+        deserialize = self._decoder(connection)
+        if isinstance(deserialize, DefinitionError):
+            self.account.skip(connection.topic, deserialize.cause, log_time, str(deserialize))
+            return None
+        if len(raw) > self.limits.max_message_bytes:
+            self.account.skip(connection.topic, OVER_MESSAGE_LIMIT, log_time,
+                              f"{len(raw) / MIB:.0f} MiB, over max_message_bytes = "
+                              f"{self.limits.max_message_bytes / MIB:.0f} MiB")
+            return None
         try:
-            msg = reader.deserialize(raw, connection.msgtype)
-        # One message's bytes: that costs the message only. rosbags (>= 0.11.6) turns every
-        # failure to decode bytes into a SerdeError, re-raised by AnyReader as AnyReaderError.
-        except AnyReaderError as exc:
+            msg = deserialize(raw)
+            self.note_decoder(deserialize)
+        # One message's bytes: that costs the message only (rosbags >= 0.11.6: SerdeError).
+        except SerdeError as exc:
             self.skip_message(connection.topic, log_time, exc)
             return None
         return RawMessage(connection.topic, connection.msgtype, log_time, msg)
 
-    def _require_open(self) -> AnyReader:
+    def _decoder(self, connection: Any) -> Callable[[bytes], Any] | DefinitionError:
+        deserialize = self._decoders.get(connection.id)
+        if deserialize is None:
+            text = getattr(connection.msgdef, "data", "") or ""
+            try:
+                deserialize = decoder(connection.msgtype, "ros1",
+                                      Definition(connection.msgtype, "ros1msg", text),
+                                      self.limits.msg_paths)
+            except DefinitionError as exc:
+                deserialize = exc
+            self._decoders[connection.id] = deserialize
+        return deserialize
+
+    def _require_open(self) -> Bag1Reader:
         if self._reader is None:
             raise self.corrupt("log is not open (use open_log(...) as a context manager)")
         return self._reader

@@ -20,7 +20,7 @@ from wlsonar import range_image_protocol as rip
 
 from ..errors import LogReadError, format_stamp
 from ..records import SonarScan
-from .source import LogSource, RawMessage, TopicInfo
+from .source import DEFAULT_OPTIONS, LogSource, RawMessage, ReaderOptions, TopicInfo
 
 RANGE_IMAGE = "RangeImage"
 BITMAP_IMAGE = "BitmapImageGreyscale8"
@@ -33,8 +33,8 @@ class NativeSonarSource(LogSource):
 
     kind = "sonar"
 
-    def __init__(self, path: Path) -> None:
-        super().__init__(path)
+    def __init__(self, path: Path, limits: ReaderOptions = DEFAULT_OPTIONS) -> None:
+        super().__init__(path, limits)
         self._stream: IO[bytes] | None = None
 
     def open(self) -> None:
@@ -49,13 +49,18 @@ class NativeSonarSource(LogSource):
             stream.close()
 
     def topics(self) -> dict[str, TopicInfo]:
-        counts: dict[str, list[Any]] = {}
-        for message in self.messages():
+        counts: dict[str, list[Any]] = {}  # the file has no index: its packets are counted
+        for message in self._packets():
             counts.setdefault(message.topic, [message.msgtype, 0])[1] += 1
         return {name: TopicInfo(name, msgtype, n) for name, (msgtype, n) in counts.items()}
 
     def messages(self, topics: Collection[str] | None = None) -> Iterator[RawMessage]:
         """Packets in file order (the sonar writes them in time order)."""
+        for message in self._packets():
+            if topics is None or message.topic in topics:
+                yield self.handed(message)
+
+    def _packets(self) -> Iterator[RawMessage]:
         stream = self._stream
         if stream is None:
             raise self.corrupt("file is not open (use open_log(...) as a context manager)")
@@ -66,8 +71,7 @@ class NativeSonarSource(LogSource):
                 continue
             message = _raw_message(packet)
             last = message
-            if topics is None or message.topic in topics:
-                yield message
+            yield message
 
     def _next_packet(self, stream: IO[bytes], last: RawMessage | None) -> Any:
         """The next protobuf message, ``_SKIPPED`` for a bad packet, ``None`` at the end."""
@@ -83,7 +87,7 @@ class NativeSonarSource(LogSource):
                 raise self.corrupt(f"broken Range Image Protocol packet at byte {start}", exc,
                                    last) from None
             stamp = "" if last is None else f" after t={format_stamp(last.log_time_ns)}"
-            self.problems.append(
+            self._problems.append(
                 f"skipped a damaged packet at byte {start}{stamp} ({type(exc).__name__}: {exc})")
             return _SKIPPED
 

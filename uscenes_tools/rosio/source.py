@@ -3,14 +3,20 @@
 A ``LogSource`` hides the container (MCAP, rosbag2, ROS 1 bag, native .sonar), like rosbags'
 ``AnyReader``. Corrupt containers raise ``LogReadError`` naming the file (and the topic and
 time of the last good message); a single message that does not decode is skipped and
-described in ``LogSource.problems`` instead, so one bad message never loses a whole log.
+counted per topic and cause instead, so one bad message never loses a whole log.
+
+No message is lost silently: every source counts, per topic, the messages it decoded and
+handed on (``read_counts``) beside the container's own count (``TopicInfo.count``: the
+rosbag2 metadata, the MCAP statistics, the ROS 1 index), and ``shortfalls`` names every topic
+where the two differ, with why. ``ReaderOptions`` bound what one hostile message may cost.
 """
 
 from __future__ import annotations
 
 import abc
-from collections.abc import Collection, Iterator
-from dataclasses import dataclass
+from collections import Counter
+from collections.abc import Collection, Iterable, Iterator
+from dataclasses import dataclass, field
 from pathlib import Path
 from types import TracebackType
 from typing import Any, Self
@@ -53,14 +59,49 @@ def check_format(path: Path, expected: str) -> None:
                        f"{MAGICS[found]!r}), not {_FORMAT_NAMES[expected]}{fix}")
 
 
+MIB = 1 << 20
+# The serialisations our decoders read: CDR (rosbag2, MCAP ``cdr``) and ROS 1 (``ros1``).
+SUPPORTED_ENCODINGS = ("cdr", "ros1")
+
+
+@dataclass(frozen=True, slots=True)
+class ReaderOptions:
+    """Settings of the reader: what one message may cost it, and where to find definitions.
+
+    The limits keep a hostile log from taking gigabytes; the defaults are far above any real
+    sensor message (a 16,384-point sonar scan is 0.3 MiB, a 4K raw image 24 MiB).
+    ``msg_paths`` are directories laid out as ``<package>/msg/*.msg`` and ``<package>/srv/*.srv``
+    (a ROS install's ``share/``), for the custom types of bags recorded before Iron, which do
+    not carry their definitions. These are settings of the reader, not of the targets: they
+    are not part of the pipeline definition or its digest, so changing them never rebuilds a
+    store.
+    """
+
+    max_message_bytes: int = 256 * MIB  # one message's serialised size
+    max_chunk_bytes: int = 512 * MIB  # an MCAP chunk's decompressed size
+    max_cloud_points: int = 8_000_000  # width x height of one PointCloud2
+    msg_paths: tuple[Path, ...] = ()
+
+    def __post_init__(self) -> None:
+        for name in ("max_message_bytes", "max_chunk_bytes", "max_cloud_points"):
+            if getattr(self, name) <= 0:
+                raise ValueError(f"ReaderOptions.{name} must be > 0, got {getattr(self, name)}")
+        object.__setattr__(self, "msg_paths", tuple(Path(p) for p in self.msg_paths))
+
+
+DEFAULT_OPTIONS = ReaderOptions()
+
+
 @dataclass(frozen=True, slots=True)
 class TopicInfo:
-    """One topic of a log: its message type and number of messages."""
+    """One topic of a log: its message type and the container's count of its messages."""
 
     name: str
     msgtype: str
     count: int
     frame_ids: tuple[str, ...] = ()  # filled by readers that know them cheaply (else empty)
+    encoding: str = "cdr"  # serialisation: "cdr", "ros1", or what the container says
+    count_source: str = "index"  # where ``count`` comes from, for messages that name it
 
 
 @dataclass(frozen=True, slots=True)
@@ -73,14 +114,59 @@ class RawMessage:
     msg: Any
 
 
+@dataclass
+class _Skipped:
+    """Messages of one topic left out for one cause: counted, the first one described."""
+
+    count: int = 0
+    first_log_time_ns: int = 0
+    detail: str = ""
+
+
+@dataclass
+class ReadAccount:
+    """Per topic: messages decoded and handed on, and messages left out, by cause."""
+
+    read: Counter[str] = field(default_factory=Counter)
+    skipped: dict[tuple[str, str], _Skipped] = field(default_factory=dict)  # (topic, cause)
+
+    def skip(self, topic: str, cause: str, log_time_ns: int, detail: str = "") -> None:
+        entry = self.skipped.setdefault((topic, cause), _Skipped(0, log_time_ns, detail))
+        entry.count += 1
+
+    def lines(self) -> list[str]:
+        """One line per topic and cause, e.g. "4 messages on /a not decoded (no definition)"."""
+        out = []
+        for (topic, cause), e in sorted(self.skipped.items()):
+            detail = f": {e.detail}" if e.detail else ""
+            first = f"first at log time {format_stamp(e.first_log_time_ns)}"
+            out.append(f"{e.count} message(s) on {topic} {cause} ({first}){detail}")
+        return out
+
+    def causes(self, topic: str) -> list[str]:
+        return [f"{e.count} {cause}" for (t, cause), e in sorted(self.skipped.items()) if t == topic]
+
+
 class LogSource(abc.ABC):
     """A raw log opened for reading; use as a context manager."""
 
     kind: str = ""  # "mcap", "rosbag2", "rosbag1" or "sonar"
 
-    def __init__(self, path: Path) -> None:
+    def __init__(self, path: Path, limits: ReaderOptions = DEFAULT_OPTIONS) -> None:
         self.path = Path(path)
-        self.problems: list[str] = []  # non-fatal issues found so far (skipped messages)
+        self.limits = limits
+        self.account = ReadAccount()
+        self._problems: list[str] = []  # container-level notes (one line each)
+
+    @property
+    def problems(self) -> list[str]:
+        """Non-fatal issues found so far: container notes, then skipped messages per topic."""
+        return [*self._problems, *self.account.lines()]
+
+    @property
+    def read_counts(self) -> Counter[str]:
+        """Messages per topic decoded and handed on by ``messages()`` so far."""
+        return self.account.read
 
     @abc.abstractmethod
     def open(self) -> None: ...
@@ -113,8 +199,57 @@ class LogSource(abc.ABC):
         cause = f": {type(exc).__name__}: {exc}" if exc is not None else ""
         return LogReadError(f"{self.path}: {what}{where}{cause}")
 
-    def skip_message(self, topic: str, log_time_ns: int, exc: BaseException) -> None:
-        """Record a message that does not decode (it is left out of ``messages()``)."""
-        self.problems.append(
-            f"skipped a message on {topic} at log time {format_stamp(log_time_ns)} that does "
-            f"not decode ({type(exc).__name__}: {exc})")
+    def skip_message(self, topic: str, log_time_ns: int, exc: BaseException,
+                     cause: str = "skipped: they do not decode") -> None:
+        """Count a message left out of ``messages()``; the first of each cause is described."""
+        self.account.skip(topic, cause, log_time_ns, f"{type(exc).__name__}: {exc}")
+
+    def note_decoder(self, deserialize: object) -> None:
+        """Keep a decoder's note (it fell back to the standard definition), once."""
+        note = getattr(deserialize, "note", "")
+        if note and note not in self._problems:
+            self._problems.append(note)
+
+    def handed(self, message: RawMessage) -> RawMessage:
+        """Count ``message`` as read (decoded and handed on); returns it."""
+        self.account.read[message.topic] += 1
+        return message
+
+    def check_encodings(self, topics: dict[str, TopicInfo], wanted: Iterable[str]) -> None:
+        """The one refusal rule: a topic to read whose serialisation is not CDR or ROS 1."""
+        for name in sorted(wanted):
+            info = topics.get(name)
+            if info is not None and info.encoding not in SUPPORTED_ENCODINGS:
+                raise LogReadError(
+                    f"{self.path}: topic {name} is serialised as {info.encoding!r}; this reader "
+                    f"decodes {' or '.join(SUPPORTED_ENCODINGS)} only (re-record with the default "
+                    "rmw serialisation, or convert the bag with `ros2 bag convert`)")
+
+
+@dataclass(frozen=True, slots=True)
+class Shortfall:
+    """A topic whose messages read differ from the container's count."""
+
+    topic: str
+    read: int
+    expected: int
+    count_source: str
+    causes: tuple[str, ...]
+
+    def line(self) -> str:
+        why = f": {'; '.join(self.causes)}" if self.causes else ""
+        return (f"topic {self.topic}: read {self.read} of {self.expected} messages "
+                f"({self.count_source} says {self.expected}){why}")
+
+
+def shortfalls(source: LogSource, topics: dict[str, TopicInfo],
+               wanted: Iterable[str]) -> list[Shortfall]:
+    """Every topic of ``wanted`` whose decoded messages differ from the container's count."""
+    out = []
+    for name in sorted(wanted):
+        info = topics.get(name)
+        read = source.read_counts.get(name, 0)
+        if info is not None and read != info.count:
+            out.append(Shortfall(name, read, info.count, info.count_source,
+                                 tuple(source.account.causes(name))))
+    return out
