@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 from mcap.reader import SeekingReader
 from rosbags.highlevel import AnyReader
+from rosbags.rosbag1 import Reader as Bag1Reader
 from rosbags.rosbag2 import Writer as Bag2Writer
 from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 
@@ -19,6 +20,8 @@ from uscenes_tools.errors import LogReadError, LogWriteError
 from uscenes_tools.records import SonarScan
 from uscenes_tools.rosio import LogWriter, convert, open_log, read_streams
 from uscenes_tools.rosio.mcap_source import McapSource
+from uscenes_tools.rosio.rosbag2_source import Sqlite3Source
+from uscenes_tools.rosio.rosbags_source import RosbagsSource
 
 from .conftest import REAL_DATA, T0, log_path, make_rig_log, write_rig_log
 
@@ -195,9 +198,12 @@ def test_undecodable_message_is_skipped_and_reported(tmp_path: Path) -> None:
     path = _hand_written_db3(tmp_path / "bad", good, width=2, garbage=b"\x00\x01\x00\x00\xff")
     streams = read_streams(path, CFG)
     assert [s.num_points for s in streams.scans] == [2]
-    (problem,) = [p for p in streams.problems if "skipped a message" in p]
-    assert "on /sonar_node/point_cloud at log time 0.000000003" in problem
-    assert "(AnyReaderError: " in problem  # the exception's type is in the skip record
+    (problem,) = [p for p in streams.problems if "do not decode" in p and p[0].isdigit()]
+    assert problem.startswith("1 message(s) on /sonar_node/point_cloud skipped: they do not "
+                              "decode (first at log time 0.000000003): SerdeError: ")
+    (short,) = [p for p in streams.problems if p.startswith("topic /sonar_node/point_cloud")]
+    assert short.startswith("topic /sonar_node/point_cloud: read 1 of 2 messages (count in "
+                            "metadata.yaml: 2): 1 skipped: they do not decode")
 
 
 def test_undecodable_mcap_message_is_skipped_with_its_error_type(tmp_path: Path) -> None:
@@ -220,8 +226,8 @@ def test_undecodable_mcap_message_is_skipped_with_its_error_type(tmp_path: Path)
         mp.setattr(McapSource, "_deserializer", first_cloud_cut)
         streams = read_streams(path, CFG)
     assert len(streams.scans) == 2
-    (problem,) = [p for p in streams.problems if "skipped a message" in p]
-    assert "on /sonar_node/point_cloud" in problem and "(SerdeError: " in problem
+    (problem,) = [p for p in streams.problems if "do not decode" in p and p[0].isdigit()]
+    assert "on /sonar_node/point_cloud" in problem and "SerdeError: " in problem
 
 
 # -- programming errors surface: they are never reported as a damaged log or a skipped message
@@ -233,10 +239,9 @@ def test_bug_in_a_decoder_surfaces(tmp_path: Path, fmt: str,
     def buggy(*args: object) -> object:
         return undefined_name  # type: ignore[name-defined]  # noqa: F821 - the bug
 
-    if fmt == "mcap":
-        monkeypatch.setattr(McapSource, "_deserializer", lambda *args: buggy)
-    else:
-        monkeypatch.setattr(AnyReader, "deserialize", buggy)
+    source = {"mcap": McapSource, "db3": Sqlite3Source, "bag": RosbagsSource}[fmt]
+    attribute = "_deserializer" if fmt == "mcap" else "_decoder"
+    monkeypatch.setattr(source, attribute, lambda *args: buggy)
     with pytest.raises(NameError, match="undefined_name"):
         _read_all(path)
 
@@ -250,8 +255,9 @@ def test_bug_in_a_container_reader_surfaces(tmp_path: Path, fmt: str,
     def buggy(*args: object, **kwargs: object) -> object:
         raise IndexError("list index out of range (a bug)")
 
-    monkeypatch.setattr(SeekingReader if fmt == "mcap" else AnyReader,
-                        "iter_messages" if fmt == "mcap" else "messages", buggy)
+    reader = {"mcap": SeekingReader, "db3": Sqlite3Source, "bag": Bag1Reader}[fmt]
+    method = {"mcap": "iter_messages", "db3": "_file_rows", "bag": "messages"}[fmt]
+    monkeypatch.setattr(reader, method, buggy)
     with pytest.raises(IndexError, match="a bug"):
         _read_all(path)
 
@@ -352,8 +358,38 @@ def test_channel_with_a_broken_schema_costs_its_messages_only(tmp_path: Path) ->
                                message.publish_time)
         writer.finish()
     streams = read_streams(path, CFG)
-    assert len(streams.images) == 3 and len(streams.scans) == 3 and streams.poses == []
-    skipped = [p for p in streams.problems if p.startswith(f"skipped a message on {CFG.topics.pose}")]
-    assert len(skipped) == 3
-    assert skipped[0].endswith("that does not decode (SchemaError: schema 'nav_msgs/msg/Odometry' "
-                               "does not define type 'nav_msgs/msg/this')")
+    # a standard type whose schema does not parse is decoded with the standard definition
+    assert len(streams.images) == 3 and len(streams.scans) == 3 and len(streams.poses) == 3
+    (note,) = [p for p in streams.problems if "nav_msgs/msg/Odometry" in p]
+    assert note == ("the definition of nav_msgs/msg/Odometry does not define type "
+                    "'nav_msgs/msg/this'; messages of nav_msgs/msg/Odometry are decoded with the "
+                    "standard definition")
+
+
+def test_custom_type_whose_schema_does_not_parse_is_counted(tmp_path: Path) -> None:
+    """A needed topic whose every message lacks a usable definition: one error naming why."""
+    from mcap.writer import Writer as McapWriter
+
+    good = write_rig_log(tmp_path / "good.mcap", "mcap", make_rig_log(2))
+    path = tmp_path / "custom.mcap"
+    ids: dict[tuple[str, int], int] = {}
+    with good.open("rb") as source, path.open("wb") as target:
+        writer = McapWriter(target)
+        writer.start(profile="ros2", library="test")
+        for schema, channel, message in SeekingReader(source).iter_messages():
+            odometry = "Odometry" in schema.name
+            name = "rig_msgs/msg/Odometry" if odometry else schema.name
+            if ("s", schema.id) not in ids:
+                ids["s", schema.id] = writer.register_schema(
+                    name, schema.encoding, b"this is { not a msg" if odometry else schema.data)
+            if ("c", channel.id) not in ids:
+                ids["c", channel.id] = writer.register_channel(
+                    channel.topic, channel.message_encoding, ids["s", schema.id], channel.metadata)
+            writer.add_message(ids["c", channel.id], message.log_time, message.data,
+                               message.publish_time)
+        writer.finish()
+    cfg = dataclasses.replace(CFG, topics=dataclasses.replace(
+        CFG.topics, pose_type="rig_msgs/msg/Odometry"))
+    with pytest.raises(LogReadError, match=r"pose topic /odometry: read 0 of 2 messages .*2 not "
+                                           r"decoded \(definition does not parse\)"):
+        read_streams(path, cfg)

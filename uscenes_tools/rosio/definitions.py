@@ -73,7 +73,16 @@ def decoder(msgtype: str, serialization: str, definition: Definition | None,
     name = normalize_msgtype(msgtype)
     store: Typestore | None = None
     if definition is not None:
-        store = _embedded_store(name, definition.encoding, definition.text)
+        try:
+            store = _embedded_store(name, definition.encoding, definition.text)
+        except DefinitionError as exc:
+            standard = typestore(1 if serialization == "ros1" else 2)
+            if name not in standard.types:
+                raise
+            fallback = FallbackDecoder(name, _method(standard, serialization, name), None)
+            fallback.note = (f"{exc}; messages of {name} are decoded with the standard "
+                             "definition")
+            return fallback
     elif msg_paths and name in (local := _local_store(tuple(msg_paths))).types:
         store = local
     else:

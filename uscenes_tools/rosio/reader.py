@@ -85,17 +85,31 @@ class LogStreams:
     frame_ids: tuple[str, ...] = ()  # every frame the log names (TF and headers), tf2 ids
 
 
-def read_streams(path: Path, cfg: PipelineConfig) -> LogStreams:
+def read_streams(path: Path, cfg: PipelineConfig,
+                 options: ReaderOptions = DEFAULT_OPTIONS) -> LogStreams:
     """Read the streams named by ``cfg.topics`` from the log at ``path``."""
-    with open_log(path) as source:
+    with open_log(path, options) as source:
         if isinstance(source, NativeSonarSource):
             return _native_streams(source, cfg)
         topics = source.topics()
         plan = _topic_plan(source.path, topics, cfg)
-        collector = _Collector(cfg, plan)
+        collector = _Collector(cfg, plan, options)
         for message in source.messages(plan.roles):
             collector.add(message)
+        collector.problems.extend(_check_read(source, topics, plan))
         return collector.finish(source, topics)
+
+
+def _check_read(source: LogSource, topics: dict[str, TopicInfo], plan: _TopicPlan) -> list[str]:
+    """A line per planned topic that read fewer (or more) messages than its container holds;
+    a ``LogReadError`` for one that read none of them: the cause is the reader's, not the log
+    lacking the data (which is what the frames' drop reasons would say)."""
+    lines = []
+    for short in shortfalls(source, topics, plan.roles):
+        if short.read == 0 and short.expected > 0:
+            raise LogReadError(f"{source.path}: {plan.roles[short.topic]} {short.line()}")
+        lines.append(short.line())
+    return lines
 
 
 @dataclass
@@ -161,9 +175,11 @@ def _missing_topic(path: Path, topics: dict[str, TopicInfo], role: str, topic: s
 class _Collector:
     """Turns the planned topics' messages into records and collects non-fatal problems."""
 
-    def __init__(self, cfg: PipelineConfig, plan: _TopicPlan) -> None:
+    def __init__(self, cfg: PipelineConfig, plan: _TopicPlan,
+                 options: ReaderOptions = DEFAULT_OPTIONS) -> None:
         self.cfg = cfg
         self.plan = plan
+        self.options = options
         self.problems = list(plan.problems)
         self.images: list[ImageFrame] = []
         self.camera_info: CameraInfo | None = None

@@ -287,10 +287,14 @@ class Sqlite3Source(LogSource):
             return
         streams = [self._file_rows(db, file, wanted) for db, file in zip(self._dbs, self.files,
                                                                         strict=True)]
-        for name, log_time, size, data in heapq.merge(*streams, key=lambda row: row[1]):
-            message = self._decode(name, log_time, size, data)
-            if message is not None:
-                yield self.handed(message)
+        try:
+            for name, log_time, size, data in heapq.merge(*streams, key=lambda row: row[1]):
+                message = self._decode(name, log_time, size, data)
+                if message is not None:
+                    yield self.handed(message)
+        finally:  # before the databases close, not whenever the collector gets to them
+            for stream in streams:
+                stream.close()
 
     def _file_rows(self, db: sqlite3.Connection, file: Path,
                    wanted: set[str]) -> Iterator[tuple[str, int, int, bytes | None]]:

@@ -239,7 +239,7 @@ class Shortfall:
     def line(self) -> str:
         why = f": {'; '.join(self.causes)}" if self.causes else ""
         return (f"topic {self.topic}: read {self.read} of {self.expected} messages "
-                f"({self.count_source} says {self.expected}){why}")
+                f"(count in {self.count_source}: {self.expected}){why}")
 
 
 def shortfalls(source: LogSource, topics: dict[str, TopicInfo],
