@@ -202,7 +202,22 @@ def _duplicates(streams: LogStreams, alignment: SceneAlignment, rows: Sequence[F
             "check the camera driver's stamps, or set time.stamp_source = \"log\"")
 
 
-# DropReason value -> its explanation (keys are align.DropReason's values)
+def _clock_jump(streams: LogStreams, alignment: SceneAlignment, rows: Sequence[FrameRow],
+                cfg: PipelineConfig) -> tuple[str, str, str]:
+    steps = [(c.topic, step) for c in alignment.clocks for step in c.steps]
+    if not steps:
+        return ("the frames' windows reach a clock jump", "", "check the recorder's clocks")
+    topic, step = max(steps, key=lambda item: (item[1].frames_dropped, abs(item[1].step_ns)))
+    jumps = "; ".join(f"{t} at log time {format_stamp(s.log_time_ns)}: {s.step_ns / MS:+.0f} ms "
+                      f"({s.frames_dropped} frames)" for t, s in steps)
+    return (f"the clock of {topic} jumps by {step.step_ns / MS:+.0f} ms at log time "
+            f"{format_stamp(step.log_time_ns)}, and frames whose windows reach a jump are dropped",
+            f"clock jumps: {jumps}",
+            "fix the sensor's clock (NTP/PTP), or set time.stamp_source = \"log\" if the log "
+            "times are trustworthy")
+
+
+# DropReason value -> its explanation (keys are align.DropReason's values; a test walks them all)
 _EXPLAIN = {
     "missing_extrinsics": _missing_extrinsics,
     "missing_camera_info": _missing_camera_info,
@@ -212,4 +227,5 @@ _EXPLAIN = {
     "too_few_points": _too_few_points,
     "undecodable_image": _undecodable,
     "duplicate_frame": _duplicates,
+    "clock_jump": _clock_jump,
 }

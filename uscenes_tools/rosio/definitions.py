@@ -91,7 +91,8 @@ def decoder(msgtype: str, serialization: str, definition: Definition | None,
             store = standard
     if store is None:
         raise DefinitionError(NO_DEFINITION, f"type {name} is neither defined in the log nor a "
-                                             "standard ROS message")
+                                             "standard ROS message (give its package's .msg "
+                                             "files with --msg-path)")
     primary = _method(store, serialization, name)
     if definition is None:
         return primary

@@ -29,7 +29,7 @@ from ..config import PipelineConfig, load_pipeline
 from ..names import listed, nearest_names, set_key, topic_suggestions
 from ..records import tf2_frame_id
 from .reader import POSE_TYPES, TFMESSAGE, open_log
-from .source import RawMessage
+from .source import DEFAULT_OPTIONS, RawMessage, ReaderOptions, shortfalls
 
 
 @dataclass(frozen=True)
@@ -42,6 +42,7 @@ class TopicSummary:
     last_log_time_ns: int | None
     frame_ids: tuple[str, ...]  # header frame ids; "parent->child" for TF messages
     latency_median_ms: float | None  # median(log time - header stamp); None without stamps
+    container_count: int | None = None  # what the container's index says (count: decoded)
 
 
 @dataclass(frozen=True)
@@ -97,13 +98,14 @@ class _TopicStats:
         if isinstance(child, str) and not hasattr(message.msg, "transforms"):
             self.child_frames.add(child)
 
-    def summary(self, name: str, msgtype: str) -> TopicSummary:
+    def summary(self, name: str, msgtype: str, container_count: int | None) -> TopicSummary:
         times = self.log_times
         span = (times[-1] - times[0]) if len(times) > 1 else 0
         rate = (len(times) - 1) / (span / 1e9) if span > 0 else None
         latency = float(np.median(self.latencies)) / 1e6 if self.latencies else None
         return TopicSummary(name, msgtype, len(times), rate, times[0] if times else None,
-                            times[-1] if times else None, tuple(self.frame_ids), latency)
+                            times[-1] if times else None, tuple(self.frame_ids), latency,
+                            container_count)
 
 
 def _headers(msg: Any) -> Iterator[tuple[str, int]]:
@@ -154,19 +156,24 @@ class _TfStats:
         return sorted(out, key=lambda link: (link.parent, link.child, link.topic))
 
 
-def inspect_log(path: Path) -> LogSummary:
-    """Per-topic summary and TF tree of the log at ``path`` (any format ``open_log`` reads)."""
+def inspect_log(path: Path, options: ReaderOptions = DEFAULT_OPTIONS) -> LogSummary:
+    """Per-topic summary and TF tree of the log at ``path`` (any format ``open_log`` reads).
+
+    ``count`` is what was decoded; ``container_count`` what the container's index says; a
+    topic where they differ gets a problem line naming both and why.
+    """
     tf = _TfStats()
-    with open_log(path) as source:
+    with open_log(path, options) as source:
         topics = source.topics()
         stats = {name: _TopicStats() for name in topics}
         for message in source.messages():
             stats.setdefault(message.topic, _TopicStats()).add(message)
             if message.msgtype == TFMESSAGE:
                 tf.add(message)
-        problems = list(source.problems)
+        problems = [*source.problems, *(s.line() for s in shortfalls(source, topics, topics))]
         kind = source.kind
-    summaries = [stats[name].summary(name, topics[name].msgtype if name in topics else "")
+    summaries = [stats[name].summary(name, topics[name].msgtype if name in topics else "",
+                                     topics[name].count if name in topics else None)
                  for name in sorted(stats)]
     firsts = [s.first_log_time_ns for s in summaries if s.first_log_time_ns is not None]
     lasts = [s.last_log_time_ns for s in summaries if s.last_log_time_ns is not None]
@@ -280,9 +287,10 @@ def format_table(summary: LogSummary) -> str:
     if summary.start_ns is not None and summary.end_ns is not None:
         lines.append(f"time  {format_utc(summary.start_ns)} .. {format_utc(summary.end_ns)}  "
                      f"({(summary.end_ns - summary.start_ns) / 1e9:.3f} s)")
-    rows = [("topic", "type", "count", "Hz", "latency ms", "frame ids")]
+    rows = [("topic", "type", "read/index", "Hz", "latency ms", "frame ids")]
     for t in summary.topics:
-        rows.append((t.name, t.msgtype, str(t.count),
+        counts = str(t.count) if t.container_count is None else f"{t.count}/{t.container_count}"
+        rows.append((t.name, t.msgtype, counts,
                      "-" if t.rate_hz is None else f"{t.rate_hz:.2f}",
                      "-" if t.latency_median_ms is None else f"{t.latency_median_ms:.1f}",
                      ", ".join(f or "''" for f in t.frame_ids) or "-"))
@@ -339,14 +347,19 @@ def format_check(mismatches: list[Mismatch], pipeline: str) -> str:
                    "names that LOG lacks, with the nearest names LOG has; exit 1 if any.")
 @click.option("--set", "overrides", multiple=True, metavar="KEY=VALUE",
               help="Override a value of --pipeline's definition, e.g. --set frames.sonar=sonar.")
+@click.option("--msg-path", "msg_paths", multiple=True,
+              type=click.Path(exists=True, file_okay=False, path_type=Path),
+              help="A directory of <package>/msg/*.msg and <package>/srv/*.srv files (e.g. a ROS "
+                   "install's share/), for custom types of bags that do not carry their "
+                   "definitions (rosbag2 before Iron). Repeatable.")
 def inspect_command(log: Path, as_json: bool, pipeline: str | None,
-                    overrides: tuple[str, ...]) -> None:
+                    overrides: tuple[str, ...], msg_paths: tuple[Path, ...]) -> None:
     """Topics, message types, counts, rates, time range (UTC), frame ids, header latency and
     the TF tree of LOG (.mcap, rosbag2 directory, ROS 1 .bag or native .sonar)."""
     if overrides and not pipeline:
         raise click.UsageError("--set overrides a value of --pipeline's definition; give --pipeline")
     cfg = load_pipeline(pipeline, list(overrides)) if pipeline else None
-    summary = inspect_log(log)
+    summary = inspect_log(log, ReaderOptions(msg_paths=msg_paths))
     mismatches = check_pipeline(summary, cfg) if cfg is not None else []
     if as_json:
         data = summary.to_dict()
