@@ -60,6 +60,7 @@ from .masks import camera_visible_mask, sector_mask
 from .raycast import raycast_bev_indexed
 from .records import CameraInfo
 from .rosio.reader import LogStreams, read_streams
+from .rosio.rosbag2_source import storage_files
 from .sessions import DEFAULT_RAW_ROOT, DEFAULT_TARGETS_ROOT, parse_sessions, session_dirname
 from .store import (
     FORMAT_VERSION,
@@ -119,45 +120,66 @@ def discover_scenes(raw_root: Path, session: int) -> list[SceneInput]:
 def skipped_inputs(raw_root: Path, session: int) -> tuple[str, ...]:
     """``"<name>: <why>"`` for every entry of the session's directory that is not built.
 
-    Ignored, as not meant to be logs: hidden entries (``.DS_Store``) and a log's companion
-    files, named after it (the simulator's ``scene_000.truth.npz`` beside ``scene_000.mcap``).
+    Hidden entries (``.DS_Store``, ``.recording.mcap``) are listed too, since a log may be
+    hidden by mistake. Not listed, as not meant to be logs: a log's companion files, named
+    after it (the simulator's ``scene_000.truth.npz`` beside ``scene_000.mcap``).
     """
     directory = session_raw_dir(raw_root, session)
     if not directory.is_dir():
         return ()
-    entries = sorted(_entries(directory))
-    stems = {p.stem for p in entries if p.is_file() and _is_log(p)}
+    entries = sorted(directory.iterdir())
+    stems = {p.stem for p in entries if _is_log(p) and p.is_file()}
     out = []
     for path in entries:
         reason = _skip_reason(path)
-        companion = path.is_file() and path.name.split(".")[0] in stems and path.suffix not in (".db3", *LOG_SUFFIXES)
+        companion = (_is_regular(path) and path.name.split(".")[0] in stems
+                     and path.suffix not in (".db3", *LOG_SUFFIXES))
         if reason is not None and not companion:
-            out.append(f"{path.name}{'/' if path.is_dir() else ''}: {reason}")
+            out.append(f"{path.name}{'/' if _is_dir(path) else ''}: {reason}")
     return tuple(out)
 
 
 def _entries(directory: Path) -> list[Path]:
-    return [p for p in directory.iterdir() if not p.name.startswith(".")]
+    return list(directory.iterdir())
 
 
 def _is_log(path: Path) -> bool:
     return _skip_reason(path) is None
 
 
+def _is_dir(path: Path) -> bool:
+    try:
+        return path.is_dir()
+    except OSError:  # a symlink loop (ELOOP) or a name the filesystem cannot resolve
+        return False
+
+
+def _is_regular(path: Path) -> bool:
+    try:
+        return path.is_file()
+    except OSError:
+        return False
+
+
 def _skip_reason(path: Path) -> str | None:
     """Why ``path`` is not built as a scene, or None for a log."""
-    if path.is_dir():
+    if path.name.startswith("."):
+        return "a hidden entry (its name starts with '.'); rename it to build it"
+    try:
+        path.stat()
+    except OSError as exc:  # a dangling link or a symlink loop: never a traceback
+        return f"cannot be read ({exc.strerror or type(exc).__name__})"
+    if _is_dir(path):
         if (path / "metadata.yaml").is_file():
             return None
-        why = "a directory without metadata.yaml is not a rosbag2 log"
-        if any(path.glob("*.db3")) or any(path.glob("*.mcap")):
-            why += " (`ros2 bag reindex` can recreate metadata.yaml from its storage files)"
-        return why
-    if path.suffix in LOG_SUFFIXES:
+        if storage_files(path):  # a bag whose metadata.yaml is lost: read from its storage
+            return None
+        return "a directory without metadata.yaml or *.db3 / *.mcap storage files"
+    if path.suffix in LOG_SUFFIXES and path.stem:
         return None
     if path.suffix == ".db3":
-        return "a .db3 file outside a rosbag2 directory (put it in a directory with its metadata.yaml)"
-    if not path.is_file():
+        return "a .db3 file outside a rosbag2 directory (put it in a directory of its own)"
+    if not _is_regular(path):
         return "not a regular file"
     return "not a log (expected *.mcap, *.bag, *.sonar or a rosbag2 directory)"
 
