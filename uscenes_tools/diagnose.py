@@ -109,6 +109,10 @@ def _missing_extrinsics(streams: LogStreams, alignment: SceneAlignment, rows: Se
 def _missing_camera_info(streams: LogStreams, alignment: SceneAlignment, rows: Sequence[FrameRow],
                          cfg: PipelineConfig) -> tuple[str, str, str]:
     topic = cfg.topics.camera_info
+    refused = [p for p in streams.problems if p.startswith(f"skipped camera_info message on {topic}")]
+    if refused and streams.topic_counts.get(topic):
+        return (f"every camera_info message on {topic} was refused", refused[0],
+                "fix the camera calibration (K, D, width, height) the driver publishes")
     return _empty_or_missing(topic, "camera_info", CAMERA_INFO_TYPE, streams,
                              "topics.camera_info")
 

@@ -41,6 +41,7 @@ import pyarrow.parquet as pq
 import zarr
 
 from .align import DropReason, check_image
+from .camera_checks import intrinsics_problem, rigid_transforms
 from .config import GridConfig, PolarConfig
 from .errors import FormatError
 from .masks import camera_visible_mask, cell_centres, sector_mask
@@ -62,7 +63,6 @@ log = logging.getLogger(__name__)
 
 MAX_EXAMPLES = 10
 FRACTION_TOLERANCE = 1e-5  # float32 storage of the index fractions
-RIGID_TOLERANCE = 1e-6  # |R R^T - I| of a stored rotation (float64 products of unit quaternions)
 
 
 @dataclass
@@ -444,28 +444,3 @@ def validate_command(session_dir: Path) -> None:
     for line in report.problems:
         click.echo(f"  {line}", err=True)
     raise click.ClickException(f"{session_dir}: {len(report.problems)} violation(s) listed above")
-
-
-def rigid_transforms(T: np.ndarray) -> np.ndarray:
-    """(N,) bool: which of (N, 4, 4) ``T`` are finite rigid transforms (orthonormal R, det +1)."""
-    R = T[:, :3, :3]
-    finite = np.isfinite(T).all(axis=(1, 2))
-    with np.errstate(invalid="ignore"):
-        orthonormal = np.abs(R @ R.transpose(0, 2, 1) - np.eye(3)).max(axis=(1, 2)) < RIGID_TOLERANCE
-        proper = np.linalg.det(np.where(finite[:, None, None], R, np.eye(3))) > 0
-    return finite & orthonormal & proper & np.all(np.abs(T[:, 3] - [0, 0, 0, 1]) < 1e-12, axis=1)
-
-
-def intrinsics_problem(K: np.ndarray, D: np.ndarray, width: int, height: int) -> str:
-    """What is wrong with a stored camera (``""`` when nothing): finite K and D, fx, fy > 0, the
-    principal point inside the ``width x height`` image."""
-    if not (np.isfinite(K).all() and np.isfinite(D).all()):
-        return "camera_K or camera_D is not finite"
-    fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
-    if not (fx > 0 and fy > 0):
-        return f"focal lengths fx={fx}, fy={fy} must be > 0"
-    if not (0 <= cx <= width and 0 <= cy <= height):
-        return f"principal point ({cx:.1f}, {cy:.1f}) outside the {width} x {height} image"
-    if np.any(K[2] != [0, 0, 1]) or K[1, 0] != 0:
-        return "camera_K is not a pinhole matrix (K[1, 0] = 0, K[2] = (0, 0, 1))"
-    return ""

@@ -393,3 +393,19 @@ def test_custom_type_whose_schema_does_not_parse_is_counted(tmp_path: Path) -> N
     with pytest.raises(LogReadError, match=r"pose topic /odometry: read 0 of 2 messages .*2 not "
                                            r"decoded \(definition does not parse\)"):
         read_streams(path, cfg)
+
+
+@pytest.mark.parametrize("K", [np.full((3, 3), 1e30), np.diag([0.0, 400.0, 1.0]),
+                               np.array([[400.0, 0, np.nan], [0, 400, 180], [0, 0, 1]])])
+def test_camera_info_that_validate_rejects_is_refused_with_topic_and_time(
+        tmp_path: Path, K: np.ndarray) -> None:
+    """The build refuses intrinsics that validate rejects (one check, camera_checks), naming
+    the topic and the log time: its frames then drop, never reaching a store marked complete."""
+    rig = make_rig_log(2)
+    rig.camera_info = dataclasses.replace(rig.camera_info, K=K)
+    streams = read_streams(write_rig_log(tmp_path / "k.mcap", "mcap", rig), CFG)
+    assert streams.camera_info is None
+    (problem,) = [p for p in streams.problems if p.startswith("skipped camera_info")]
+    assert problem.startswith(f"skipped camera_info message on {CFG.topics.camera_info} at log "
+                              f"time {T0 // 10**9}.")
+    assert problem.endswith("its frames are dropped")

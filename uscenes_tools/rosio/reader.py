@@ -26,6 +26,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
+from ..camera_checks import intrinsics_problem
 from ..config import PipelineConfig
 from ..errors import LogReadError, format_stamp
 from ..names import set_key, topic_suggestions
@@ -211,8 +214,22 @@ class _Collector:
                                                message.log_time_ns))
 
     def _add_camera_info(self, message: RawMessage) -> None:
-        if self.camera_info is None:  # drivers repeat the same intrinsics with every image
-            self.camera_info = convert.camera_info(message.msg)
+        if self.camera_info is not None:  # drivers repeat the same intrinsics with every image
+            return
+        try:
+            info = convert.camera_info(message.msg)
+        except ValueError as exc:  # K or D of another size than a camera matrix has
+            raise convert.MessageError(str(exc)) from None
+        # the checks validate applies to a store: what it would reject never reaches one
+        problem = intrinsics_problem(info.K, info.D, info.width, info.height)
+        if problem and self.counts[f"camera_info messages on {message.topic} refused"] > 0:
+            self.counts[f"camera_info messages on {message.topic} refused"] += 1
+            return
+        if problem:  # the first refusal is described, the others counted
+            self.counts[f"camera_info messages on {message.topic} refused"] += 1
+            raise convert.MessageError(f"{problem} (K = {np.asarray(info.K).ravel().tolist()}, "
+                                       f"{info.width} x {info.height}); its frames are dropped")
+        self.camera_info = info
 
     def _add_sonar(self, message: RawMessage) -> None:
         try:
