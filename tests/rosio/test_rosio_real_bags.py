@@ -78,7 +78,7 @@ def test_qos_sentinel_in_the_topics_table_does_not_hide_messages(tmp_path: Path)
     qos = sqlite3.connect(bag / "talker.db3").execute(
         "SELECT offered_qos_profiles FROM topics WHERE name = '/topic'").fetchone()[0]
     assert "sec: 2147483647" in qos and "sec: 0" in (bag / "metadata.yaml").read_text()
-    read, expected, short = _read(bag, ReaderOptions())
+    read, _, short = _read(bag, ReaderOptions())
     assert read == {"/rosout": 10, "/topic": 10} and short == []
 
 
