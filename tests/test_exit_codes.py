@@ -117,23 +117,21 @@ def test_every_entry_of_the_session_is_built_or_reported(tmp_path: Path, capsys:
     (session / "scene_03" / "metadata.yaml").unlink()  # ... that lost its metadata.yaml
     (session / "notes.txt").write_text("dive log")
     shutil.copy(next((session / "scene_03").glob("*.db3")), session / "loose.db3")
-    (session / ".DS_Store").write_bytes(b"")  # hidden: ignored
+    (session / ".DS_Store").write_bytes(b"")  # hidden: listed, in case a log is hidden
     (session / "scene_000.truth.npz").write_bytes(b"")  # a log's companion: ignored
     summary = build_session(4, tmp_path / "raw", tmp_path / "out", CFG, workers=1)
-    assert summary.scenes == 2 and summary.frames_written == 80
+    assert summary.scenes == 3  # scene_03 is read from its storage file
     assert summary.skipped == (
-        "loose.db3: a .db3 file outside a rosbag2 directory (put it in a directory with its metadata.yaml)",
+        ".DS_Store: a hidden entry (its name starts with '.'); rename it to build it",
+        "loose.db3: a .db3 file outside a rosbag2 directory (put it in a directory of its own)",
         "notes.txt: not a log (expected *.mcap, *.bag, *.sonar or a rosbag2 directory)",
-        "scene_03/: a directory without metadata.yaml is not a rosbag2 log (`ros2 bag reindex` can recreate "
-        "metadata.yaml from its storage files)",
     )
     shutil.rmtree(tmp_path / "out")
     code, out, _ = _build_cli(tmp_path, capsys)
     assert code == 0
-    assert "  skipped scene_03/: a directory without metadata.yaml is not a rosbag2 log" in out
     assert "  skipped notes.txt: not a log" in out and "  skipped loose.db3: " in out
     code, out, _ = _build_cli(tmp_path, capsys)  # also when up to date
-    assert "up to date" in out and "  skipped scene_03/: " in out
+    assert "up to date" in out and "  skipped loose.db3: " in out
 
 
 def test_no_log_at_all_lists_what_was_skipped(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
@@ -142,7 +140,7 @@ def test_no_log_at_all_lists_what_was_skipped(tmp_path: Path, capsys: pytest.Cap
     code, _, err = _build_cli(tmp_path, capsys)
     assert code == 2
     assert "no logs (*.mcap, *.bag, *.sonar, rosbag2 directories) in" in err
-    assert "skipped scene_00/: a directory without metadata.yaml is not a rosbag2 log" in err
+    assert "skipped scene_00/: a directory without metadata.yaml or *.db3 / *.mcap storage files" in err
 
 
 # ---------------------------------------------------------------------------------------------
