@@ -216,10 +216,7 @@ class _Collector:
     def _add_camera_info(self, message: RawMessage) -> None:
         if self.camera_info is not None:  # drivers repeat the same intrinsics with every image
             return
-        try:
-            info = convert.camera_info(message.msg)
-        except ValueError as exc:  # K or D of another size than a camera matrix has
-            raise convert.MessageError(str(exc)) from None
+        info = convert.camera_info(message.msg)  # a bad shape: add()'s standard-definition rule
         # the checks validate applies to a store: what it would reject never reaches one
         problem = intrinsics_problem(info.K, info.D, info.width, info.height)
         if problem and self.counts[f"camera_info messages on {message.topic} refused"] > 0:
