@@ -107,6 +107,16 @@ def decoder(msgtype: str, serialization: str, definition: Definition | None,
     return FallbackDecoder(name, primary, fallback)
 
 
+def decoder_or_reason(msgtype: str, serialization: str, definition: Definition | None,
+                      msg_paths: Sequence[Path] = ()) -> Callable[[bytes], Any] | DefinitionError:
+    """``decoder``, or the ``DefinitionError`` saying why there is none (for a reader's cache:
+    a type without a definition is looked up once, its messages counted against the reason)."""
+    try:
+        return decoder(msgtype, serialization, definition, msg_paths)
+    except DefinitionError as exc:
+        return exc
+
+
 def _method(store: Typestore, serialization: str, name: str) -> Callable[[bytes], Any]:
     method = store.deserialize_ros1 if serialization == "ros1" else store.deserialize_cdr
     return functools.partial(method, typename=name)

@@ -24,11 +24,10 @@ from mcap.exceptions import McapError
 from mcap.reader import SeekingReader
 from mcap.records import Channel, Message, Schema
 from mcap.stream_reader import CRCValidationError
-from rosbags.serde import SerdeError
 from zstandard import ZstdError
 
 from ..errors import LogReadError
-from .definitions import Definition, DefinitionError, decoder, normalize_msgtype
+from .definitions import Definition, DefinitionError, decoder_or_reason, normalize_msgtype
 from .source import (
     DEFAULT_OPTIONS,
     MAGICS,
@@ -57,7 +56,6 @@ _CONTAINER_ERRORS = (
 _MCAP_MAGIC = MAGICS["mcap"]
 _ROS_SCHEMA_ENCODINGS = {"ros2msg": "ros2msg", "ros2idl": "ros2idl", "ros1msg": "ros1msg"}
 OVER_CHUNK_LIMIT = "skipped: their chunk decompresses past the reader's limit"
-OVER_MESSAGE_LIMIT = "skipped: larger than the reader's message limit"
 
 
 class McapSource(LogSource):
@@ -78,6 +76,7 @@ class McapSource(LogSource):
         self._counts, self._count_source = counts, count_source
         self._streams: list[IO[bytes]] = []
         self._readers: list[SeekingReader] = []
+        self._topics: dict[str, TopicInfo] | None = None
         self._deserializers: dict[tuple[int, int], Callable[[bytes], Any] | DefinitionError] = {}
 
     def open(self) -> None:
@@ -117,8 +116,14 @@ class McapSource(LogSource):
             stream.close()
         self._streams.clear()
         self._readers.clear()
+        self._topics = None
 
     def topics(self) -> dict[str, TopicInfo]:
+        if self._topics is None:  # without statistics the records are counted: do it once
+            self._topics = self._read_topics()
+        return dict(self._topics)
+
+    def _read_topics(self) -> dict[str, TopicInfo]:
         infos: dict[str, TopicInfo] = {}
         for index, reader in enumerate(self._readers):
             summary = self._summary(reader, index)
@@ -167,21 +172,20 @@ class McapSource(LogSource):
         for chunk in summary.chunk_indexes:
             if chunk.uncompressed_size <= limit:
                 continue
-            for channel_id, count in self._chunk_counts(reader, chunk).items():
+            for channel_id, count in self._chunk_counts(index, chunk).items():
                 channel = summary.channels.get(channel_id)
                 if channel is None or (wanted is not None and channel.topic not in wanted):
                     continue
-                for _ in range(count):
-                    self.account.skip(
-                        channel.topic, OVER_CHUNK_LIMIT, chunk.message_start_time,
-                        f"the chunk at byte {chunk.chunk_start_offset} decompresses to "
-                        f"{chunk.uncompressed_size / MIB:.0f} MiB, over max_chunk_bytes = "
-                        f"{limit / MIB:.0f} MiB")
+                self.account.skip(
+                    channel.topic, OVER_CHUNK_LIMIT, chunk.message_start_time,
+                    f"the chunk at byte {chunk.chunk_start_offset} decompresses to "
+                    f"{chunk.uncompressed_size / MIB:.0f} MiB, over max_chunk_bytes = "
+                    f"{limit / MIB:.0f} MiB", count=count)
         summary.chunk_indexes[:] = kept
 
-    def _chunk_counts(self, reader: SeekingReader, chunk: Any) -> dict[int, int]:
+    def _chunk_counts(self, index: int, chunk: Any) -> dict[int, int]:
         """Messages per channel of a chunk, from its message index records (not the chunk)."""
-        stream = self._streams[self._readers.index(reader)]
+        stream = self._streams[index]
         counts = {}
         for channel_id, offset in chunk.message_index_offsets.items():
             stream.seek(offset + 1 + 8 + 2)  # opcode, record length, channel id
@@ -209,28 +213,10 @@ class McapSource(LogSource):
 
     def _decode(self, index: int, schema: Schema | None, channel: Channel,
                 message: Message) -> RawMessage | None:
-        msgtype = normalize_msgtype(_schema_name(schema))
         deserialize = self._deserializer(index, schema, channel.message_encoding)
-        if isinstance(deserialize, DefinitionError):
-            self.account.skip(channel.topic, deserialize.cause, message.log_time, str(deserialize))
-            return None
-        data = message.data
-        if len(data) > self.limits.max_message_bytes:
-            self.account.skip(channel.topic, OVER_MESSAGE_LIMIT, message.log_time,
-                              f"{len(data) / MIB:.0f} MiB, over max_message_bytes = "
-                              f"{self.limits.max_message_bytes / MIB:.0f} MiB")
-            return None
-        try:
-            if self._decompress is not None:
-                data = self._decompress(data)
-            msg = deserialize(data)
-            self.note_decoder(deserialize)
-        # One message's bytes: that costs the message only. rosbags (>= 0.11.6) raises
-        # SerdeError for any bytes that do not decode.
-        except (SerdeError, ZstdError) as exc:
-            self.skip_message(channel.topic, message.log_time, exc)
-            return None
-        return RawMessage(channel.topic, msgtype, message.log_time, msg)
+        return self.decode(channel.topic, normalize_msgtype(_schema_name(schema)),
+                           message.log_time, deserialize, message.data,
+                           decompress=self._decompress)
 
     def _deserializer(self, index: int, schema: Schema | None,
                       encoding: str) -> Callable[[bytes], Any] | DefinitionError:
@@ -238,12 +224,8 @@ class McapSource(LogSource):
         key = (index, schema.id if schema else 0)
         deserialize = self._deserializers.get(key)
         if deserialize is None:
-            try:
-                deserialize = decoder(_schema_name(schema), encoding, _definition(schema),
-                                      self.limits.msg_paths)
-            except DefinitionError as exc:
-                deserialize = exc
-            self._deserializers[key] = deserialize
+            deserialize = self._deserializers[key] = decoder_or_reason(
+                _schema_name(schema), encoding, _definition(schema), self.limits.msg_paths)
         return deserialize
 
     def _summary(self, reader: SeekingReader, index: int) -> Any:

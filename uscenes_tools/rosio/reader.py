@@ -219,11 +219,11 @@ class _Collector:
         info = convert.camera_info(message.msg)  # a bad shape: add()'s standard-definition rule
         # the checks validate applies to a store: what it would reject never reaches one
         problem = intrinsics_problem(info.K, info.D, info.width, info.height)
-        if problem and self.counts[f"camera_info messages on {message.topic} refused"] > 0:
-            self.counts[f"camera_info messages on {message.topic} refused"] += 1
-            return
         if problem:  # the first refusal is described, the others counted
-            self.counts[f"camera_info messages on {message.topic} refused"] += 1
+            refused = f"camera_info messages on {message.topic} refused"
+            self.counts[refused] += 1
+            if self.counts[refused] > 1:
+                return
             raise convert.MessageError(f"{problem} (K = {np.asarray(info.K).ravel().tolist()}, "
                                        f"{info.width} x {info.height}); its frames are dropped")
         self.camera_info = info

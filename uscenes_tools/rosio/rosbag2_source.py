@@ -30,12 +30,11 @@ from pathlib import Path
 from typing import Any
 
 import zstandard
-from rosbags.serde import SerdeError
 from ruamel.yaml import YAML, YAMLError
 
 from ..errors import LogReadError
-from .definitions import Definition, DefinitionError, decoder
-from .mcap_source import OVER_MESSAGE_LIMIT, McapSource
+from .definitions import Definition, DefinitionError, decoder_or_reason
+from .mcap_source import McapSource
 from .source import DEFAULT_OPTIONS, MIB, LogSource, RawMessage, ReaderOptions, TopicInfo
 
 STORAGE_SUFFIXES = {".db3": "sqlite3", ".mcap": "mcap"}
@@ -313,33 +312,12 @@ class Sqlite3Source(LogSource):
     def _decode(self, topic: str, log_time: int, size: int,
                 data: bytes | None) -> RawMessage | None:
         msgtype = self._topics[topic].msgtype
-        deserialize = self._decoder(msgtype)
-        if isinstance(deserialize, DefinitionError):
-            self.account.skip(topic, deserialize.cause, log_time, str(deserialize))
-            return None
-        if data is None:
-            self.account.skip(topic, OVER_MESSAGE_LIMIT, log_time,
-                              f"{size / MIB:.0f} MiB, over max_message_bytes = "
-                              f"{self.limits.max_message_bytes / MIB:.0f} MiB")
-            return None
-        try:
-            if self._decompress is not None:
-                data = self._decompress(data)
-            msg = deserialize(data)
-            self.note_decoder(deserialize)
-        # One message's bytes: that costs the message only (rosbags >= 0.11.6: SerdeError).
-        except (SerdeError, zstandard.ZstdError) as exc:
-            self.skip_message(topic, log_time, exc)
-            return None
-        return RawMessage(topic, msgtype, log_time, msg)
+        return self.decode(topic, msgtype, log_time, self._decoder(msgtype), data, size=size,
+                           decompress=self._decompress)
 
     def _decoder(self, msgtype: str) -> Callable[[bytes], Any] | DefinitionError:
         deserialize = self._decoders.get(msgtype)
         if deserialize is None:
-            try:
-                deserialize = decoder(msgtype, "cdr", self._definitions.get(msgtype),
-                                      self.limits.msg_paths)
-            except DefinitionError as exc:
-                deserialize = exc
-            self._decoders[msgtype] = deserialize
+            deserialize = self._decoders[msgtype] = decoder_or_reason(
+                msgtype, "cdr", self._definitions.get(msgtype), self.limits.msg_paths)
         return deserialize

@@ -18,13 +18,10 @@ from typing import Any
 
 from rosbags.rosbag1 import Reader as Bag1Reader
 from rosbags.rosbag1 import ReaderError as Bag1ReaderError
-from rosbags.serde import SerdeError
 
-from .definitions import Definition, DefinitionError, decoder
-from .mcap_source import OVER_MESSAGE_LIMIT
+from .definitions import Definition, DefinitionError, decoder_or_reason
 from .source import (
     DEFAULT_OPTIONS,
-    MIB,
     LogSource,
     RawMessage,
     ReaderOptions,
@@ -103,35 +100,16 @@ class RosbagsSource(LogSource):
                 yield self.handed(message)
 
     def _decode(self, connection: Any, log_time: int, raw: bytes) -> RawMessage | None:
-        deserialize = self._decoder(connection)
-        if isinstance(deserialize, DefinitionError):
-            self.account.skip(connection.topic, deserialize.cause, log_time, str(deserialize))
-            return None
-        if len(raw) > self.limits.max_message_bytes:
-            self.account.skip(connection.topic, OVER_MESSAGE_LIMIT, log_time,
-                              f"{len(raw) / MIB:.0f} MiB, over max_message_bytes = "
-                              f"{self.limits.max_message_bytes / MIB:.0f} MiB")
-            return None
-        try:
-            msg = deserialize(raw)
-            self.note_decoder(deserialize)
-        # One message's bytes: that costs the message only (rosbags >= 0.11.6: SerdeError).
-        except SerdeError as exc:
-            self.skip_message(connection.topic, log_time, exc)
-            return None
-        return RawMessage(connection.topic, connection.msgtype, log_time, msg)
+        return self.decode(connection.topic, connection.msgtype, log_time,
+                           self._decoder(connection), raw)
 
     def _decoder(self, connection: Any) -> Callable[[bytes], Any] | DefinitionError:
         deserialize = self._decoders.get(connection.id)
         if deserialize is None:
             text = getattr(connection.msgdef, "data", "") or ""
-            try:
-                deserialize = decoder(connection.msgtype, "ros1",
-                                      Definition(connection.msgtype, "ros1msg", text),
-                                      self.limits.msg_paths)
-            except DefinitionError as exc:
-                deserialize = exc
-            self._decoders[connection.id] = deserialize
+            deserialize = self._decoders[connection.id] = decoder_or_reason(
+                connection.msgtype, "ros1", Definition(connection.msgtype, "ros1msg", text),
+                self.limits.msg_paths)
         return deserialize
 
     def _require_open(self) -> Bag1Reader:

@@ -15,13 +15,17 @@ from __future__ import annotations
 
 import abc
 from collections import Counter
-from collections.abc import Collection, Iterable, Iterator
+from collections.abc import Callable, Collection, Iterable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from types import TracebackType
 from typing import Any, Self
 
+from rosbags.serde import SerdeError
+from zstandard import ZstdError
+
 from ..errors import LogReadError, format_stamp
+from .definitions import DefinitionError
 
 # What a container's first bytes are (its "magic"), to tell what a file is whatever its name.
 MAGICS: dict[str, bytes] = {
@@ -60,6 +64,7 @@ def check_format(path: Path, expected: str) -> None:
 
 
 MIB = 1 << 20
+OVER_MESSAGE_LIMIT = "skipped: larger than the reader's message limit"
 # The serialisations our decoders read: CDR (rosbag2, MCAP ``cdr``) and ROS 1 (``ros1``).
 SUPPORTED_ENCODINGS = ("cdr", "ros1")
 
@@ -130,9 +135,10 @@ class ReadAccount:
     read: Counter[str] = field(default_factory=Counter)
     skipped: dict[tuple[str, str], _Skipped] = field(default_factory=dict)  # (topic, cause)
 
-    def skip(self, topic: str, cause: str, log_time_ns: int, detail: str = "") -> None:
+    def skip(self, topic: str, cause: str, log_time_ns: int, detail: str = "", *,
+             count: int = 1) -> None:
         entry = self.skipped.setdefault((topic, cause), _Skipped(0, log_time_ns, detail))
-        entry.count += 1
+        entry.count += count
 
     def lines(self) -> list[str]:
         """One line per topic and cause, e.g. "4 messages on /a not decoded (no definition)"."""
@@ -204,11 +210,33 @@ class LogSource(abc.ABC):
         """Count a message left out of ``messages()``; the first of each cause is described."""
         self.account.skip(topic, cause, log_time_ns, f"{type(exc).__name__}: {exc}")
 
-    def note_decoder(self, deserialize: object) -> None:
-        """Keep a decoder's note (it fell back to the standard definition), once."""
-        note = getattr(deserialize, "note", "")
+    def decode(self, topic: str, msgtype: str, log_time_ns: int,
+               deserialize: Callable[[bytes], Any] | DefinitionError, data: bytes | None, *,
+               size: int | None = None,
+               decompress: Callable[[bytes], bytes] | None = None) -> RawMessage | None:
+        """One message's bytes -> a ``RawMessage``, or None with the reason counted: no usable
+        definition, over ``max_message_bytes`` (``data`` None: a reader that did not fetch it;
+        ``size`` then says how large it is), bytes that do not decompress or decode."""
+        if isinstance(deserialize, DefinitionError):
+            self.account.skip(topic, deserialize.cause, log_time_ns, str(deserialize))
+            return None
+        size = len(data) if data is not None else size or 0
+        if data is None or size > self.limits.max_message_bytes:
+            self.account.skip(topic, OVER_MESSAGE_LIMIT, log_time_ns,
+                              f"{size / MIB:.0f} MiB, over max_message_bytes = "
+                              f"{self.limits.max_message_bytes / MIB:.0f} MiB")
+            return None
+        try:
+            msg = deserialize(decompress(data) if decompress is not None else data)
+        # One message's bytes: that costs the message only. rosbags (>= 0.11.6) raises
+        # SerdeError for any bytes that do not decode, zstandard ZstdError for a bad frame.
+        except (SerdeError, ZstdError) as exc:
+            self.skip_message(topic, log_time_ns, exc)
+            return None
+        note = getattr(deserialize, "note", "")  # it fell back to the standard definition
         if note and note not in self._problems:
             self._problems.append(note)
+        return RawMessage(topic, msgtype, log_time_ns, msg)
 
     def handed(self, message: RawMessage) -> RawMessage:
         """Count ``message`` as read (decoded and handed on); returns it."""
