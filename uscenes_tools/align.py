@@ -52,6 +52,7 @@ class DropReason(enum.StrEnum):
     NO_SONAR_IN_TOLERANCE = "no_sonar_in_tolerance"
     POSE_OUT_OF_RANGE = "pose_out_of_range"
     POSE_GAP = "pose_gap"
+    IMAGE_SIZE_MISMATCH = "image_size_mismatch"  # not the size camera_info calibrates
     CLOCK_JUMP = "clock_jump"  # its window holds a jump of a topic's clock (``clocks``)
     TOO_FEW_POINTS = "too_few_points"  # decided after accumulation (build)
 
@@ -68,6 +69,7 @@ class ImageCheck:
     width: int = 0
     height: int = 0
     problem: str = ""
+    size_mismatch: bool = False  # decodable maybe, but not of the expected size (not decoded)
 
 
 _JPEG_SOF = frozenset(range(0xC0, 0xD0)) - {0xC4, 0xC8, 0xCC}
@@ -75,19 +77,21 @@ _PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 _RAW_CHANNELS = {"rgb8": 3, "bgr8": 3, "mono8": 1}
 
 
-def check_image(frame: ImageFrame) -> ImageCheck:
+def check_image(frame: ImageFrame, expected_size: tuple[int, int] | None = None) -> ImageCheck:
     """Cheap decodability check: container header and end marker, then a 1/8-scale decode.
 
     A full 640 x 360 JPEG decode costs ~1.6 ms, the 1/8-scale one ~0.3 ms and still runs the
     entropy decoder over the whole stream, so truncated or garbage data fail. Dimensions come
     from the header (SOF / IHDR). Raw images must hold exactly width x height x channels bytes.
+    An image whose header gives another size than ``expected_size`` (camera_info's) is not
+    decoded at all: a 20000 x 20000 JPEG under a 640 x 360 calibration costs no memory.
     """
     if frame.encoding in _RAW_CHANNELS:
         expected = frame.width * frame.height * _RAW_CHANNELS[frame.encoding]
         if frame.width <= 0 or frame.height <= 0 or len(frame.data) != expected:
             return ImageCheck(False, problem=f"{frame.encoding} {frame.width}x{frame.height}: "
                                              f"{len(frame.data)} bytes, expected {expected}")
-        return ImageCheck(True, frame.width, frame.height)
+        return _sized(ImageCheck(True, frame.width, frame.height), expected_size)
     if frame.encoding == "jpeg":
         size = _jpeg_size(frame.data)
     elif frame.encoding == "png":
@@ -96,6 +100,8 @@ def check_image(frame: ImageFrame) -> ImageCheck:
         return ImageCheck(False, problem=f"unknown encoding {frame.encoding!r}")
     if size is None:
         return ImageCheck(False, problem=f"{frame.encoding} header or end marker missing")
+    if (mismatch := _sized(ImageCheck(True, *size), expected_size)).size_mismatch:
+        return mismatch
     # libjpeg decodes at 1/8 scale natively; for PNG the reduced modes only resize afterwards.
     flag = cv2.IMREAD_REDUCED_GRAYSCALE_8 if frame.encoding == "jpeg" else cv2.IMREAD_UNCHANGED
     try:
@@ -105,6 +111,15 @@ def check_image(frame: ImageFrame) -> ImageCheck:
     if decoded is None:
         return ImageCheck(False, problem=f"{frame.encoding} data does not decode")
     return ImageCheck(True, *size)
+
+
+def _sized(check: ImageCheck, expected_size: tuple[int, int] | None) -> ImageCheck:
+    """``check``, failed as a size mismatch where its size is not ``expected_size``."""
+    if expected_size is None or (check.width, check.height) == tuple(expected_size):
+        return check
+    w, h = expected_size
+    return ImageCheck(False, check.width, check.height, size_mismatch=True,
+                      problem=f"image {check.width} x {check.height}, camera_info {w} x {h}")
 
 
 def _jpeg_size(data: bytes) -> tuple[int, int] | None:
@@ -467,7 +482,8 @@ class _Context:
         return at.T_world_base @ self.extrinsics.T_base_sonar, at.ok()
 
     def align(self, frame_index: int, image: ImageFrame, stamp_ns: int, repeat: bool) -> AlignedFrame:
-        check = check_image(image)
+        info = self.camera_info
+        check = check_image(image, (info.width, info.height) if info is not None else None)
         base = AlignedFrame(frame_index, image, stamp_ns, check.width, check.height,
                             window_start_ns=stamp_ns - self.before_ns,
                             window_stop_ns=stamp_ns + self.after_ns)
@@ -481,12 +497,14 @@ class _Context:
     def _static_reason(self, repeat: bool, check: ImageCheck) -> tuple[DropReason | None, str]:
         if repeat:
             return DropReason.DUPLICATE_FRAME, "same stamp as the previous image"
-        if not check.ok:
+        if not check.ok and not check.size_mismatch:
             return DropReason.UNDECODABLE_IMAGE, check.problem
         if self.extrinsics.T_base_sonar is None or self.extrinsics.T_base_camera is None:
             return DropReason.MISSING_EXTRINSICS, self.extrinsics.missing(self.cfg)
         if self.camera_info is None:
             return DropReason.MISSING_CAMERA_INFO, f"nothing on {self.cfg.topics.camera_info}"
+        if check.size_mismatch:  # the targets' K is only right at camera_info's size
+            return DropReason.IMAGE_SIZE_MISMATCH, check.problem
         return None, ""
 
     def _jump_reason(self, stamp_ns: int) -> tuple[DropReason | None, str]:

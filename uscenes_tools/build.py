@@ -61,6 +61,7 @@ from .raycast import raycast_bev_indexed
 from .records import CameraInfo
 from .rosio.reader import LogStreams, read_streams
 from .rosio.rosbag2_source import storage_files
+from .rosio.source import DEFAULT_OPTIONS, ReaderOptions, reader_options
 from .sessions import DEFAULT_RAW_ROOT, DEFAULT_TARGETS_ROOT, parse_sessions, session_dirname
 from .store import (
     FORMAT_VERSION,
@@ -243,16 +244,15 @@ class _FrameMaker:
         return camera_visible_mask(self.cfg.grid, self.cfg.polar, camera_info, ex.T_ref_camera())
 
     def camera(self, frame: AlignedFrame) -> tuple[np.ndarray, np.ndarray, np.ndarray, str]:
-        """(K, D, T_ref_camera, distortion model) of a written frame: the camera_info's
-        intrinsics rescaled to the frame's stored image size (the pinhole the visible mask used)."""
+        """(K, D, T_ref_camera, distortion model) of a written frame: the camera_info's (a frame
+        of another size than camera_info's is dropped as image_size_mismatch)."""
         info = self.camera_info
         assert info is not None  # a frame without camera_info is dropped before it gets here
-        scale = np.diag([frame.width / info.width, frame.height / info.height, 1.0])
         D = np.zeros(NUM_DISTORTION)
         coefficients = np.asarray(info.D, dtype=np.float64)[:NUM_DISTORTION]
         D[:coefficients.size] = coefficients
         model = info.distortion_model if np.any(coefficients) else ""
-        return scale @ np.asarray(info.K, dtype=np.float64), D, self.alignment.extrinsics.T_ref_camera(), model
+        return np.asarray(info.K, dtype=np.float64), D, self.alignment.extrinsics.T_ref_camera(), model
 
     def row(self, frame: AlignedFrame, **changes: Any) -> FrameRow:
         """The index row of ``frame`` from what alignment found (``changes`` override)."""
@@ -452,6 +452,7 @@ class SceneJob:
     scene: SceneInput
     cfg: PipelineConfig
     parts_dir: Path
+    reader: ReaderOptions = DEFAULT_OPTIONS  # not part of the resume key: settings of the reader
 
 
 @dataclass(frozen=True)
@@ -468,14 +469,14 @@ def build_scene(job: SceneJob) -> SceneOutcome:
     meta = read_part_meta(job.parts_dir, job.scene, job.cfg)
     if meta is not None:
         return SceneOutcome(job.scene.name, meta, True, time.perf_counter() - start)
-    streams = _read(job.scene.path, job.cfg)
+    streams = _read(job.scene.path, job.cfg, job.reader)
     targets = targets_from_streams(streams, job.cfg, job.session, job.scene.name, job.scene.index)
     meta = write_part(job.parts_dir, job.scene, job.cfg, targets, sha256_of(job.scene.path))
     log.info("scene %s: %d of %d frames written", job.scene.name, targets.num_written, len(targets.rows))
     return SceneOutcome(job.scene.name, meta, False, time.perf_counter() - start)
 
 
-def _read(path: Path, cfg: PipelineConfig) -> LogStreams:
+def _read(path: Path, cfg: PipelineConfig, reader: ReaderOptions = DEFAULT_OPTIONS) -> LogStreams:
     """``read_streams``, with any failure of a container library reported as a LogReadError.
 
     Readers translate the errors they know; a decompressor or parser error they did not
@@ -483,7 +484,7 @@ def _read(path: Path, cfg: PipelineConfig) -> LogStreams:
     build with a bare traceback from a worker process.
     """
     try:
-        return read_streams(path, cfg)
+        return read_streams(path, cfg, reader)
     except LogReadError:
         raise
     except Exception as exc:
@@ -614,7 +615,8 @@ ProgressFn = Callable[[str, int], None]  # (scene name, frames of that scene) af
 def build_session(session: int, raw_root: Path = DEFAULT_RAW_ROOT, out_root: Path = DEFAULT_TARGETS_ROOT,
                   cfg: PipelineConfig | None = None, workers: int = 1,
                   progress: ProgressFn | None = None, command: str = "", *, wait: bool = True,
-                  notify: Callable[[str], None] | None = None) -> BuildSummary:
+                  notify: Callable[[str], None] | None = None,
+                  reader: ReaderOptions = DEFAULT_OPTIONS) -> BuildSummary:
     """Build ``out_root/session_NN`` from ``raw_root/session_NN``; resumable, atomic.
 
     The whole build holds the session's lock (``session_NN/.lock``): a second build of the
@@ -625,7 +627,8 @@ def build_session(session: int, raw_root: Path = DEFAULT_RAW_ROOT, out_root: Pat
     Raises ``ConfigError`` for a missing session, ``LogReadError`` (naming the file) for an
     unreadable log and ``OutputError`` for an output that cannot be written (full disk, a
     file where a directory belongs); in every case no complete-looking session and no
-    temporary file is left, and finished scene parts are kept for the next run.
+    temporary file is left, and finished scene parts are kept for the next run. ``reader``
+    (message-size limits, ``msg_paths``) is not part of the resume key.
     """
     cfg = cfg or load_pipeline()
     notify = notify or log.warning
@@ -641,7 +644,7 @@ def build_session(session: int, raw_root: Path = DEFAULT_RAW_ROOT, out_root: Pat
             if done is None:
                 try:
                     done = _build_locked(session, scenes, out_dir, cfg, workers, progress, command,
-                                         build_key, start)
+                                         build_key, start, reader)
                 except BaseException:
                     _remove_leftovers(out_dir)  # still under the lock: nobody else's files
                     raise
@@ -650,10 +653,10 @@ def build_session(session: int, raw_root: Path = DEFAULT_RAW_ROOT, out_root: Pat
 
 def _build_locked(session: int, scenes: Sequence[SceneInput], out_dir: Path, cfg: PipelineConfig,
                   workers: int, progress: ProgressFn | None, command: str, build_key: dict[str, Any],
-                  start: float) -> BuildSummary:
+                  start: float, reader: ReaderOptions = DEFAULT_OPTIONS) -> BuildSummary:
     """The build proper; the caller holds the session's lock."""
     parts_dir = _prepare(out_dir)
-    jobs = [SceneJob(session, s, cfg, parts_dir) for s in scenes]
+    jobs = [SceneJob(session, s, cfg, parts_dir, reader) for s in scenes]
     with _scene_results(jobs, workers) as results:
         merger = _Merger(out_dir, cfg)
         try:
@@ -955,8 +958,10 @@ def _print_details(summary: BuildSummary, *, brief: bool = False) -> None:
 @click.option("--brief", is_flag=True,
               help="One line per session: drops, clock notes and warnings counted, not listed "
                    "(diagnoses still printed; qa lists everything).")
+@reader_options
 def build_targets_command(session_spec: str, raw_root: Path, out_root: Path, pipeline: str,
-                          overrides: tuple[str, ...], workers: int, no_wait: bool, brief: bool = False) -> None:
+                          overrides: tuple[str, ...], workers: int, no_wait: bool, brief: bool = False,
+                          reader: ReaderOptions = DEFAULT_OPTIONS) -> None:
     """Build BEV occupancy targets (Zarr v3 shards + Parquet index) for sessions."""
     from tqdm import tqdm
 
@@ -979,7 +984,8 @@ def build_targets_command(session_spec: str, raw_root: Path, out_root: Path, pip
 
             try:
                 summary = build_session(session, raw_root, out_root, cfg, workers, progress, command,
-                                        wait=not no_wait, notify=lambda m: tqdm.write(m, file=sys.stderr))
+                                        wait=not no_wait, notify=lambda m: tqdm.write(m, file=sys.stderr),
+                                        reader=reader)
             except EmptySessionError as exc:  # the other sessions are still built
                 bar.close()
                 click.echo(f"{session_dirname(session)}: no frame written")

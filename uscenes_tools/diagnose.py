@@ -206,6 +206,18 @@ def _duplicates(streams: LogStreams, alignment: SceneAlignment, rows: Sequence[F
             "check the camera driver's stamps, or set time.stamp_source = \"log\"")
 
 
+def _image_size(streams: LogStreams, alignment: SceneAlignment, rows: Sequence[FrameRow],
+                cfg: PipelineConfig) -> tuple[str, str, str]:
+    sizes = Counter(f"{r.rgb_width} x {r.rgb_height}" for r in rows)
+    info = streams.camera_info
+    calibrated = f"{info.width} x {info.height}" if info is not None else "?"
+    return (f"images on {cfg.topics.image} are {sizes.most_common(1)[0][0] if sizes else '?'}, "
+            f"camera_info on {cfg.topics.camera_info} calibrates {calibrated}",
+            listed(sorted(sizes), "image sizes in the log"),
+            "publish the camera_info of the images' size (image_proc's resize publishes one), "
+            "or record the images at the calibrated size")
+
+
 def _clock_jump(streams: LogStreams, alignment: SceneAlignment, rows: Sequence[FrameRow],
                 cfg: PipelineConfig) -> tuple[str, str, str]:
     steps = [(c.topic, step) for c in alignment.clocks for step in c.steps]
@@ -232,4 +244,5 @@ _EXPLAIN = {
     "undecodable_image": _undecodable,
     "duplicate_frame": _duplicates,
     "clock_jump": _clock_jump,
+    "image_size_mismatch": _image_size,
 }

@@ -29,7 +29,8 @@ from ..config import PipelineConfig, load_pipeline
 from ..names import listed, nearest_names, set_key, topic_suggestions
 from ..records import tf2_frame_id
 from .reader import POSE_TYPES, TFMESSAGE, open_log
-from .source import DEFAULT_OPTIONS, RawMessage, ReaderOptions, shortfalls
+from .source import DEFAULT_OPTIONS, RawMessage, ReaderOptions, reader_options, shortfalls
+from .transforms import tf_cycle
 
 
 @dataclass(frozen=True)
@@ -69,6 +70,14 @@ class LogSummary:
     problems: list[str] = field(default_factory=list)
     tf_tree: list[TfLink] = field(default_factory=list)
     frames: tuple[str, ...] = ()  # every frame named in TF and headers, tf2 ids, sorted
+    tf_cycle: tuple[str, ...] = ()  # the frames of a cycle in the TF tree, closed; () if none
+
+    def cycle_error(self) -> str:
+        """The error a TF cycle is (build-targets refuses such a log), or "" without one."""
+        if not self.tf_cycle:
+            return ""
+        return (f"{self.path}: the TF tree has a cycle {' -> '.join(self.tf_cycle)}; tf2 needs "
+                "a tree: remove one of these transforms")
 
     def to_dict(self) -> dict[str, Any]:
         data = asdict(self)
@@ -178,12 +187,13 @@ def inspect_log(path: Path, options: ReaderOptions = DEFAULT_OPTIONS) -> LogSumm
     firsts = [s.first_log_time_ns for s in summaries if s.first_log_time_ns is not None]
     lasts = [s.last_log_time_ns for s in summaries if s.last_log_time_ns is not None]
     links = tf.links()
+    cycle = tf_cycle(sorted({(link.parent, link.child) for link in links})) or []
     frames = {f for link in links for f in (link.parent, link.child)}
     frames |= {tf2_frame_id(f) for name, s in stats.items() if topics.get(name) is None
                or topics[name].msgtype != TFMESSAGE for f in (*s.frame_ids, *s.child_frames)}
     return LogSummary(str(path), kind, sum(s.count for s in summaries),
                       min(firsts) if firsts else None, max(lasts) if lasts else None,
-                      summaries, problems, links, tuple(sorted(frames - {""})))
+                      summaries, problems, links, tuple(sorted(frames - {""})), tuple(cycle))
 
 
 # -- a pipeline definition against the log ---------------------------------------------------
@@ -347,19 +357,15 @@ def format_check(mismatches: list[Mismatch], pipeline: str) -> str:
                    "names that LOG lacks, with the nearest names LOG has; exit 1 if any.")
 @click.option("--set", "overrides", multiple=True, metavar="KEY=VALUE",
               help="Override a value of --pipeline's definition, e.g. --set frames.sonar=sonar.")
-@click.option("--msg-path", "msg_paths", multiple=True,
-              type=click.Path(exists=True, file_okay=False, path_type=Path),
-              help="A directory of <package>/msg/*.msg and <package>/srv/*.srv files (e.g. a ROS "
-                   "install's share/), for custom types of bags that do not carry their "
-                   "definitions (rosbag2 before Iron). Repeatable.")
+@reader_options
 def inspect_command(log: Path, as_json: bool, pipeline: str | None,
-                    overrides: tuple[str, ...], msg_paths: tuple[Path, ...]) -> None:
+                    overrides: tuple[str, ...], reader: ReaderOptions) -> None:
     """Topics, message types, counts, rates, time range (UTC), frame ids, header latency and
     the TF tree of LOG (.mcap, rosbag2 directory, ROS 1 .bag or native .sonar)."""
     if overrides and not pipeline:
         raise click.UsageError("--set overrides a value of --pipeline's definition; give --pipeline")
     cfg = load_pipeline(pipeline, list(overrides)) if pipeline else None
-    summary = inspect_log(log, ReaderOptions(msg_paths=msg_paths))
+    summary = inspect_log(log, reader)
     mismatches = check_pipeline(summary, cfg) if cfg is not None else []
     if as_json:
         data = summary.to_dict()
@@ -371,5 +377,7 @@ def inspect_command(log: Path, as_json: bool, pipeline: str | None,
         click.echo(format_table(summary))
         if pipeline is not None:
             click.echo(format_check(mismatches, pipeline))
+    if summary.cycle_error():
+        raise click.ClickException(summary.cycle_error())
     if mismatches:
         raise SystemExit(1)

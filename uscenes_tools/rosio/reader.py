@@ -41,7 +41,7 @@ from .rosbag2_source import Rosbag2Source
 from .rosbags_source import RosbagsSource
 from .sonar_source import BITMAP_IMAGE, RANGE_IMAGE, NativeSonarSource, range_image_to_scan
 from .source import DEFAULT_OPTIONS, LogSource, RawMessage, ReaderOptions, TopicInfo, shortfalls
-from .transforms import complete_static, poses_from_tf, unique_static
+from .transforms import complete_static, poses_from_tf, tf_cycle, unique_static
 
 __all__ = ["LogSource", "LogStreams", "RawMessage", "TopicInfo", "open_log", "read_streams"]
 
@@ -229,6 +229,11 @@ class _Collector:
         self.camera_info = info
 
     def _add_sonar(self, message: RawMessage) -> None:
+        limit = self.options.max_cloud_points
+        if int(message.msg.height) * int(message.msg.width) > limit:  # before any decoding
+            self.counts[f"scans on {message.topic} over max_cloud_points = {limit:,} "
+                        "(skipped)"] += 1
+            return
         try:
             scan = convert.sonar_scan(message.msg, message.topic, message.log_time_ns)
         except PointCloud2Error as exc:
@@ -252,6 +257,13 @@ class _Collector:
     def finish(self, source: LogSource, topics: dict[str, TopicInfo]) -> LogStreams:
         frames = self.cfg.frames
         static = complete_static(unique_static(self.static, self.problems), self.cfg)
+        links = {(t.parent, t.child) for t in static} | {(t.parent, t.child) for t, _ in self.dynamic}
+        cycle = tf_cycle(sorted(links))
+        if cycle is not None:
+            raise LogReadError(f"{source.path}: the TF tree has a cycle {' -> '.join(cycle)} "
+                               f"(on {self.cfg.topics.tf_static}, {self.cfg.topics.tf} or the "
+                               "definition's static_transforms); tf2 needs a tree: remove one "
+                               "of these transforms")
         dynamic = sorted(self.dynamic, key=lambda item: item[0].stamp_ns)
         poses = self.poses
         if self.cfg.topics.pose_type == "tf":

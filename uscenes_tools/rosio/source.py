@@ -97,6 +97,37 @@ class ReaderOptions:
 DEFAULT_OPTIONS = ReaderOptions()
 
 
+def reader_options(command: Callable[..., Any]) -> Callable[..., Any]:
+    """The reader's settings as options of a click command, handed to it as ``reader``."""
+    import functools
+
+    import click
+
+    @click.option("--msg-path", "msg_paths", multiple=True,
+                  type=click.Path(exists=True, file_okay=False, path_type=Path),
+                  help="A directory of <package>/msg/*.msg and <package>/srv/*.srv files (a ROS "
+                       "install's share/), for custom types of bags that do not carry their "
+                       "definitions (rosbag2 before Iron). Repeatable.")
+    @click.option("--max-message-mib", type=click.IntRange(min=1),
+                  default=DEFAULT_OPTIONS.max_message_bytes // MIB, show_default=True,
+                  help="Larger messages are skipped, counted per topic (never read into memory).")
+    @click.option("--max-chunk-mib", type=click.IntRange(min=1),
+                  default=DEFAULT_OPTIONS.max_chunk_bytes // MIB, show_default=True,
+                  help="MCAP chunks decompressing past this are skipped, their messages counted.")
+    @click.option("--max-cloud-points", type=click.IntRange(min=1),
+                  default=DEFAULT_OPTIONS.max_cloud_points, show_default=True,
+                  help="PointCloud2 messages of more points (width x height) are skipped.")
+    @functools.wraps(command)
+    def wrapped(*args: Any, msg_paths: tuple[Path, ...], max_message_mib: int, max_chunk_mib: int,
+                max_cloud_points: int, **kwargs: Any) -> Any:
+        reader = ReaderOptions(max_message_bytes=max_message_mib * MIB,
+                               max_chunk_bytes=max_chunk_mib * MIB,
+                               max_cloud_points=max_cloud_points, msg_paths=msg_paths)
+        return command(*args, reader=reader, **kwargs)
+
+    return wrapped
+
+
 @dataclass(frozen=True, slots=True)
 class TopicInfo:
     """One topic of a log: its message type and the container's count of its messages."""

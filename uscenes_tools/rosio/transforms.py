@@ -80,6 +80,36 @@ def poses_from_tf(dynamic: list[tuple[Transform, int]], static: list[Transform],
     return poses
 
 
+def tf_cycle(links: list[tuple[str, str]]) -> list[str] | None:
+    """The frames of a cycle in the (parent, child) links, closed (``[a, b, a]``), or None.
+
+    tf2 needs a tree: a cycle makes every lookup through it fail (or loop), whatever frame the
+    pipeline asks for, so it is refused where it is found, naming its frames.
+    """
+    children: dict[str, set[str]] = {}
+    for parent, child in links:
+        children.setdefault(parent, set()).add(child)
+    state: dict[str, int] = {}  # 1: on the current path, 2: done
+    path: list[str] = []
+
+    def visit(frame: str) -> list[str] | None:
+        state[frame] = 1
+        path.append(frame)
+        for child in sorted(children.get(frame, ())):
+            if state.get(child) == 1:
+                return [*path[path.index(child):], child]
+            if child not in state and (found := visit(child)) is not None:
+                return found
+        path.pop()
+        state[frame] = 2
+        return None
+
+    for frame in sorted(children):
+        if frame not in state and (found := visit(frame)) is not None:
+            return found
+    return None
+
+
 def _link_samples(dynamic: list[tuple[Transform, int]],
                   link: tuple[str, str]) -> dict[int, tuple[np.ndarray, int]]:
     """stamp -> (T_parent_child (4, 4), log time) of one dynamic TF link (first per stamp)."""

@@ -1,0 +1,84 @@
+"""A decompression bomb: a 4-MB MCAP whose one zstd chunk inflates to a 768 MiB PointCloud2.
+The build, in a subprocess, peaks within 64 MiB of the same build without it (the chunk is
+never inflated), and its summary says what was dropped and why. ``ru_maxrss`` is measured;
+``setrlimit`` cannot test this (Linux ignores RLIMIT_RSS; RLIMIT_AS trips on what numba,
+torch and open3d reserve)."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from mcap.reader import SeekingReader
+from mcap.writer import CompressionType
+from mcap.writer import Writer as McapWriter
+from test_build import CFG, OVERRIDES, write_wall_scene
+
+from uscenes_tools.rosio._ros import typestore
+
+BOMB_BYTES = 768 << 20
+MIB = 1 << 20
+_BUILD = """
+import json, resource, sys
+from pathlib import Path
+from uscenes_tools.build import build_session
+from uscenes_tools.config import load_pipeline
+raw, out, overrides = sys.argv[1], sys.argv[2], json.loads(sys.argv[3])
+summary = build_session(4, Path(raw), Path(out), load_pipeline("uscenes", overrides), workers=1)
+print(json.dumps({"rss_kib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss,
+                  "written": summary.frames_written, "problems": list(summary.problems)}))
+"""
+
+
+def _with_bomb(clean: Path, bombed: Path) -> None:
+    """``clean`` copied, plus one 64-million-point cloud on the sonar topic in a chunk of its own."""
+    store = typestore(2)
+    ids: dict[tuple[str, int], int] = {}
+    with clean.open("rb") as source, bombed.open("wb") as target:
+        # one message a chunk: the bomb inflates alone, as a recorder writes a message larger
+        # than its chunk size
+        writer = McapWriter(target, compression=CompressionType.ZSTD, chunk_size=1)
+        writer.start(profile="ros2", library="test")
+        bomb = None
+        for schema, channel, message in SeekingReader(source).iter_messages():
+            if ("s", schema.id) not in ids:
+                ids["s", schema.id] = writer.register_schema(schema.name, schema.encoding, schema.data)
+            if ("c", channel.id) not in ids:
+                ids["c", channel.id] = writer.register_channel(
+                    channel.topic, channel.message_encoding, ids["s", schema.id], channel.metadata)
+            if channel.topic == CFG.topics.sonar and bomb is None:
+                msg = store.deserialize_cdr(message.data, "sensor_msgs/msg/PointCloud2")
+                msg.width, msg.height = BOMB_BYTES // msg.point_step, 1
+                msg.row_step = msg.width * msg.point_step
+                msg.data = np.zeros(BOMB_BYTES, np.uint8)
+                bomb = bytes(store.serialize_cdr(msg, "sensor_msgs/msg/PointCloud2"))
+                writer.add_message(ids["c", channel.id], message.log_time - 1, bomb,
+                                   message.publish_time - 1)
+            writer.add_message(ids["c", channel.id], message.log_time, message.data,
+                               message.publish_time)
+        writer.finish()
+
+
+def _build(raw: Path, out: Path) -> dict:
+    result = subprocess.run([sys.executable, "-c", _BUILD, str(raw), str(out), json.dumps(OVERRIDES)],
+                            capture_output=True, text=True, check=True, timeout=300)
+    return json.loads(result.stdout.strip().splitlines()[-1])
+
+
+@pytest.mark.slow
+def test_bomb_stays_within_64_mib_of_a_normal_build_and_says_why(tmp_path: Path) -> None:
+    clean = write_wall_scene(tmp_path / "clean" / "session_04" / "scene_000.mcap", seconds=2.0)
+    bombed = tmp_path / "bombed" / "session_04" / "scene_000.mcap"
+    bombed.parent.mkdir(parents=True)
+    _with_bomb(clean, bombed)
+    assert bombed.stat().st_size < 8 * MIB
+    normal, attacked = (_build(tmp_path / name, tmp_path / f"out_{name}")
+                        for name in ("clean", "bombed"))
+    assert attacked["written"] == normal["written"] > 0
+    assert (attacked["rss_kib"] - normal["rss_kib"]) * 1024 < 64 * MIB, (normal, attacked)
+    (line,) = [p for p in attacked["problems"] if "decompresses to 768 MiB" in p]
+    assert f"on {CFG.topics.sonar} skipped: their chunk decompresses past the reader's limit" in line
