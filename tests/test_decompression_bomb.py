@@ -1,6 +1,7 @@
 """A decompression bomb: a 4-MB MCAP whose one zstd chunk inflates to a 768 MiB PointCloud2.
 The build, in a subprocess, peaks within 64 MiB of the same build without it (the chunk is
-never inflated), and its summary says what was dropped and why. ``ru_maxrss`` is measured;
+never inflated), and its summary says what was dropped and why. The peak is the build
+process's own (``VmHWM``);
 ``setrlimit`` cannot test this (Linux ignores RLIMIT_RSS; RLIMIT_AS trips on what numba,
 torch and open3d reserve)."""
 
@@ -23,13 +24,16 @@ from uscenes_tools.rosio._ros import typestore
 BOMB_BYTES = 768 << 20
 MIB = 1 << 20
 _BUILD = """
-import json, resource, sys
+import json, sys
 from pathlib import Path
 from uscenes_tools.build import build_session
 from uscenes_tools.config import load_pipeline
 raw, out, overrides = sys.argv[1], sys.argv[2], json.loads(sys.argv[3])
 summary = build_session(4, Path(raw), Path(out), load_pipeline("uscenes", overrides), workers=1)
-print(json.dumps({"rss_kib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss,
+# VmHWM, the peak of this process's own memory: ru_maxrss would include the parent's at the
+# fork (Linux keeps the high-water mark across exec), here pytest's with its 768 MiB buffer
+hwm = next(line for line in open("/proc/self/status") if line.startswith("VmHWM:"))
+print(json.dumps({"rss_kib": int(hwm.split()[1]),
                   "written": summary.frames_written, "problems": list(summary.problems)}))
 """
 

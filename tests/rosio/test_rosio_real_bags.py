@@ -118,3 +118,21 @@ def test_metadata_versions_rosbag2_documents(tmp_path: Path, version: int) -> No
         yaml.dump(data, stream)
     read, _, short = _read(bag, ReaderOptions())
     assert read == {"/rosout": 10, "/topic": 10} and short == []
+
+
+def test_qa_lists_the_topics_that_read_short() -> None:
+    from uscenes_tools.qa.inputs import read_topic_samples
+
+    samples, problems = read_topic_samples(DATA / "rosbag2" / "sqlite3" / "convert_a")
+    assert samples["a_empty"].stamps_ns.size == 0
+    assert ("topic a_empty: read 0 of 100 messages (count in metadata.yaml: 100): 100 not "
+            "decoded (no definition)") in problems
+
+
+def test_inspect_times_topics_it_cannot_decode() -> None:
+    from uscenes_tools.rosio.inspect import inspect_log
+
+    summary = inspect_log(DATA / "rosbag2" / "sqlite3" / "convert_a")
+    (empty,) = [t for t in summary.topics if t.name == "a_empty"]
+    assert (empty.count, empty.container_count) == (0, 100)
+    assert empty.rate_hz is not None and empty.first_log_time_ns is not None

@@ -257,7 +257,7 @@ def _inputs_check(flags: Sequence[Flag], inputs: Sequence[FileInputs], cfg: Pipe
     verdict = "fail" if missing or not inputs else worst(
         [_severity(flags, ["message_gap", "duplicate_messages"]), "warn" if problems else "pass"])
     summary = (f"{len(inputs)} log file(s); {gaps} gap(s), {dups} duplicate message(s), "
-               f"{problems} undecodable message(s)")
+               f"{problems} reader problem(s) (messages skipped or not decoded, counts short)")
     if missing:
         summary += "; no messages on " + ", ".join(missing)
     return Check("inputs", verdict, summary, "inputs")

@@ -19,6 +19,7 @@ import numpy as np
 from ..errors import FormatError, LogReadError
 from ..files import scene_name, sha256_of
 from ..rosio import open_log
+from ..rosio.source import shortfalls
 from .findings import FileInputs, topic_timing
 
 log = logging.getLogger(__name__)
@@ -60,18 +61,20 @@ def message_stamp_ns(msg: Any, log_time_ns: int) -> int:
 
 
 def read_topic_samples(path: Path) -> tuple[dict[str, TopicSamples], list[str]]:
-    """Every topic's stamps and log times, and the reader's problems (skipped messages)."""
+    """Every topic's stamps and log times, and the reader's problems: skipped messages, and
+    every topic that read another number of messages than its container holds."""
     stamps: dict[str, list[int]] = {}
     log_times: dict[str, list[int]] = {}
     types: dict[str, str] = {}
     with open_log(path) as source:
-        for name, info in source.topics().items():
+        topics = source.topics()
+        for name, info in topics.items():
             types[name] = info.msgtype
             stamps[name], log_times[name] = [], []
         for m in source.messages():
             stamps[m.topic].append(message_stamp_ns(m.msg, m.log_time_ns))
             log_times[m.topic].append(m.log_time_ns)
-        problems = list(source.problems)
+        problems = [*source.problems, *(s.line() for s in shortfalls(source, topics, topics))]
     samples = {name: TopicSamples(name, types[name], np.asarray(stamps[name], dtype=np.int64),
                                   np.asarray(log_times[name], dtype=np.int64)) for name in types}
     return samples, problems

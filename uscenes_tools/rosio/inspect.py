@@ -107,12 +107,14 @@ class _TopicStats:
         if isinstance(child, str) and not hasattr(message.msg, "transforms"):
             self.child_frames.add(child)
 
-    def summary(self, name: str, msgtype: str, container_count: int | None) -> TopicSummary:
-        times = self.log_times
+    def summary(self, name: str, msgtype: str, container_count: int | None,
+                undecoded_log_times: list[int] | None = None) -> TopicSummary:
+        """``count`` is the decoded messages; rate and time range count every message."""
+        times = sorted([*self.log_times, *(undecoded_log_times or ())])
         span = (times[-1] - times[0]) if len(times) > 1 else 0
         rate = (len(times) - 1) / (span / 1e9) if span > 0 else None
         latency = float(np.median(self.latencies)) / 1e6 if self.latencies else None
-        return TopicSummary(name, msgtype, len(times), rate, times[0] if times else None,
+        return TopicSummary(name, msgtype, len(self.log_times), rate, times[0] if times else None,
                             times[-1] if times else None, tuple(self.frame_ids), latency,
                             container_count)
 
@@ -181,8 +183,10 @@ def inspect_log(path: Path, options: ReaderOptions = DEFAULT_OPTIONS) -> LogSumm
                 tf.add(message)
         problems = [*source.problems, *(s.line() for s in shortfalls(source, topics, topics))]
         kind = source.kind
+        undecoded = source.account.undecoded_log_times
     summaries = [stats[name].summary(name, topics[name].msgtype if name in topics else "",
-                                     topics[name].count if name in topics else None)
+                                     topics[name].count if name in topics else None,
+                                     undecoded.get(name))
                  for name in sorted(stats)]
     firsts = [s.first_log_time_ns for s in summaries if s.first_log_time_ns is not None]
     lasts = [s.last_log_time_ns for s in summaries if s.last_log_time_ns is not None]

@@ -64,13 +64,13 @@ class McapSource(LogSource):
     kind = "mcap"
 
     def __init__(self, path: Path, files: list[Path] | None = None, *,
-                 limits: ReaderOptions = DEFAULT_OPTIONS,
+                 options: ReaderOptions = DEFAULT_OPTIONS,
                  decompress: Callable[[bytes], bytes] | None = None,
                  counts: dict[str, int] | None = None, count_source: str = "") -> None:
         """``decompress``: applied to each message's bytes (rosbag2's message compression);
         ``counts``: the container's count per topic when another index than the MCAP
         statistics holds it (a rosbag2 directory's metadata.yaml)."""
-        super().__init__(path, limits)
+        super().__init__(path, options)
         self.files = files or [self.path]
         self._decompress = decompress
         self._counts, self._count_source = counts, count_source
@@ -165,7 +165,7 @@ class McapSource(LogSource):
         the same cached object each time, so the chunks left out here are never read.
         """
         summary = self._summary(reader, index)
-        limit = self.limits.max_chunk_bytes
+        limit = self.options.max_chunk_bytes
         kept = [c for c in summary.chunk_indexes if c.uncompressed_size <= limit]
         if len(kept) == len(summary.chunk_indexes):
             return
@@ -225,7 +225,7 @@ class McapSource(LogSource):
         deserialize = self._deserializers.get(key)
         if deserialize is None:
             deserialize = self._deserializers[key] = decoder_or_reason(
-                _schema_name(schema), encoding, _definition(schema), self.limits.msg_paths)
+                _schema_name(schema), encoding, _definition(schema), self.options.msg_paths)
         return deserialize
 
     def _summary(self, reader: SeekingReader, index: int) -> Any:

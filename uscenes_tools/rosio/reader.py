@@ -53,21 +53,21 @@ SUPPORTED = ".mcap file, rosbag2 directory (metadata.yaml), ROS 1 .bag or native
 
 
 # -- opening ---------------------------------------------------------------------------------
-def open_log(path: Path, limits: ReaderOptions = DEFAULT_OPTIONS) -> LogSource:
+def open_log(path: Path, options: ReaderOptions = DEFAULT_OPTIONS) -> LogSource:
     """The reader for ``path`` (not yet open: use it as a context manager)."""
     path = Path(path)
     if path.is_dir():
-        return Rosbag2Source(path, limits)
+        return Rosbag2Source(path, options)
     if not path.exists():
         raise LogReadError(f"{path}: no such file or directory (expected a {SUPPORTED})")
     if path.name == "metadata.yaml" or path.suffix == ".db3":
-        return Rosbag2Source(path.parent, limits)
+        return Rosbag2Source(path.parent, options)
     readers = {".mcap": McapSource, ".bag": RosbagsSource, ".sonar": NativeSonarSource}
     reader = readers.get(path.suffix)
     if reader is None:
         raise LogReadError(f"{path}: unknown log format {path.suffix or '(no suffix)'!r}; "
                            f"expected a {SUPPORTED}")
-    return reader(path, limits=limits)
+    return reader(path, options=options)
 
 
 # -- streams ---------------------------------------------------------------------------------

@@ -125,8 +125,8 @@ def _metadata_from_files(directory: Path) -> Rosbag2Metadata:
 class Rosbag2Source(LogSource):
     """A rosbag2 directory (``kind``: "rosbag2" for sqlite3 storage, "mcap" for mcap)."""
 
-    def __init__(self, directory: Path, limits: ReaderOptions = DEFAULT_OPTIONS) -> None:
-        super().__init__(directory, limits)
+    def __init__(self, directory: Path, options: ReaderOptions = DEFAULT_OPTIONS) -> None:
+        super().__init__(directory, options)
         self.metadata = read_metadata(self.path)
         if self.metadata.storage not in ("sqlite3", "mcap"):
             raise LogReadError(f"{self.path}: rosbag2 storage {self.metadata.storage!r}; "
@@ -151,10 +151,10 @@ class Rosbag2Source(LogSource):
         counts, source = self.metadata.counts, "metadata.yaml"
         inner: LogSource
         if self.metadata.storage == "mcap":
-            inner = McapSource(self.path, files, limits=self.limits, decompress=decompress,
+            inner = McapSource(self.path, files, options=self.options, decompress=decompress,
                                counts=counts, count_source=source)
         else:
-            inner = Sqlite3Source(self.path, files, limits=self.limits, decompress=decompress,
+            inner = Sqlite3Source(self.path, files, options=self.options, decompress=decompress,
                                   metadata=self.metadata)
         inner.account = self.account
         inner.open()
@@ -201,7 +201,7 @@ class Rosbag2Source(LogSource):
         return out
 
     def _inflate_message(self, data: bytes) -> bytes:
-        return inflate_bounded(data, self.limits.max_message_bytes)
+        return inflate_bounded(data, self.options.max_message_bytes)
 
 
 def inflate_bounded(data: bytes, limit: int) -> bytes:
@@ -220,9 +220,9 @@ class Sqlite3Source(LogSource):
 
     kind = "rosbag2"
 
-    def __init__(self, path: Path, files: list[Path], *, limits: ReaderOptions,
+    def __init__(self, path: Path, files: list[Path], *, options: ReaderOptions,
                  decompress: Callable[[bytes], bytes] | None, metadata: Rosbag2Metadata) -> None:
-        super().__init__(path, limits)
+        super().__init__(path, options)
         self.files = files
         self.metadata = metadata
         self._decompress = decompress
@@ -305,7 +305,7 @@ class Sqlite3Source(LogSource):
                  "FROM messages JOIN topics ON messages.topic_id = topics.id "
                  f"WHERE topics.name IN ({marks}) ORDER BY messages.timestamp, messages.id")
         try:
-            yield from db.execute(query, (self.limits.max_message_bytes, *sorted(wanted)))
+            yield from db.execute(query, (self.options.max_message_bytes, *sorted(wanted)))
         except sqlite3.Error as exc:
             raise self.corrupt(f"damaged rosbag2 sqlite3 data in {file.name}", exc) from None
 
@@ -319,5 +319,5 @@ class Sqlite3Source(LogSource):
         deserialize = self._decoders.get(msgtype)
         if deserialize is None:
             deserialize = self._decoders[msgtype] = decoder_or_reason(
-                msgtype, "cdr", self._definitions.get(msgtype), self.limits.msg_paths)
+                msgtype, "cdr", self._definitions.get(msgtype), self.options.msg_paths)
         return deserialize

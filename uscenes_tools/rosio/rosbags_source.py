@@ -54,8 +54,8 @@ class RosbagsSource(LogSource):
 
     kind = "rosbag1"
 
-    def __init__(self, path: Path, limits: ReaderOptions = DEFAULT_OPTIONS) -> None:
-        super().__init__(path, limits)
+    def __init__(self, path: Path, options: ReaderOptions = DEFAULT_OPTIONS) -> None:
+        super().__init__(path, options)
         self._reader: Bag1Reader | None = None
         self._decoders: dict[int, Callable[[bytes], Any] | DefinitionError] = {}
 
@@ -109,7 +109,7 @@ class RosbagsSource(LogSource):
             text = getattr(connection.msgdef, "data", "") or ""
             deserialize = self._decoders[connection.id] = decoder_or_reason(
                 connection.msgtype, "ros1", Definition(connection.msgtype, "ros1msg", text),
-                self.limits.msg_paths)
+                self.options.msg_paths)
         return deserialize
 
     def _require_open(self) -> Bag1Reader:

@@ -33,8 +33,8 @@ class NativeSonarSource(LogSource):
 
     kind = "sonar"
 
-    def __init__(self, path: Path, limits: ReaderOptions = DEFAULT_OPTIONS) -> None:
-        super().__init__(path, limits)
+    def __init__(self, path: Path, options: ReaderOptions = DEFAULT_OPTIONS) -> None:
+        super().__init__(path, options)
         self._stream: IO[bytes] | None = None
 
     def open(self) -> None:

@@ -165,6 +165,8 @@ class ReadAccount:
 
     read: Counter[str] = field(default_factory=Counter)
     skipped: dict[tuple[str, str], _Skipped] = field(default_factory=dict)  # (topic, cause)
+    # log times of messages without a usable definition: inspect still times those topics
+    undecoded_log_times: dict[str, list[int]] = field(default_factory=dict)
 
     def skip(self, topic: str, cause: str, log_time_ns: int, detail: str = "", *,
              count: int = 1) -> None:
@@ -189,9 +191,9 @@ class LogSource(abc.ABC):
 
     kind: str = ""  # "mcap", "rosbag2", "rosbag1" or "sonar"
 
-    def __init__(self, path: Path, limits: ReaderOptions = DEFAULT_OPTIONS) -> None:
+    def __init__(self, path: Path, options: ReaderOptions = DEFAULT_OPTIONS) -> None:
         self.path = Path(path)
-        self.limits = limits
+        self.options = options
         self.account = ReadAccount()
         self._problems: list[str] = []  # container-level notes (one line each)
 
@@ -250,12 +252,13 @@ class LogSource(abc.ABC):
         ``size`` then says how large it is), bytes that do not decompress or decode."""
         if isinstance(deserialize, DefinitionError):
             self.account.skip(topic, deserialize.cause, log_time_ns, str(deserialize))
+            self.account.undecoded_log_times.setdefault(topic, []).append(log_time_ns)
             return None
         size = len(data) if data is not None else size or 0
-        if data is None or size > self.limits.max_message_bytes:
+        if data is None or size > self.options.max_message_bytes:
             self.account.skip(topic, OVER_MESSAGE_LIMIT, log_time_ns,
                               f"{size / MIB:.0f} MiB, over max_message_bytes = "
-                              f"{self.limits.max_message_bytes / MIB:.0f} MiB")
+                              f"{self.options.max_message_bytes / MIB:.0f} MiB")
             return None
         try:
             msg = deserialize(decompress(data) if decompress is not None else data)
