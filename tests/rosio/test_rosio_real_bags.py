@@ -136,3 +136,50 @@ def test_inspect_times_topics_it_cannot_decode() -> None:
     (empty,) = [t for t in summary.topics if t.name == "a_empty"]
     assert (empty.count, empty.container_count) == (0, 100)
     assert empty.rate_hz is not None and empty.first_log_time_ns is not None
+
+
+@pytest.mark.parametrize("storage", ["sqlite3", "mcap"])
+def test_message_compression_reads_the_same_messages(tmp_path: Path, storage: str) -> None:
+    """rosbag2's ``message`` compression mode (each message a zstd frame), made from the real
+    talker bag: the same messages decode as from the uncompressed one."""
+    import shutil
+
+    import zstandard
+    from mcap.reader import SeekingReader
+    from mcap.writer import Writer as McapWriter
+
+    bag = shutil.copytree(DATA / "rosbag2" / storage / "talker", tmp_path / "talker")
+    compress = zstandard.ZstdCompressor().compress
+    if storage == "sqlite3":
+        with sqlite3.connect(bag / "talker.db3") as db:
+            rows = db.execute("SELECT id, data FROM messages").fetchall()
+            db.executemany("UPDATE messages SET data = ? WHERE id = ?",
+                           [(compress(data), key) for key, data in rows])
+    else:
+        source_bytes = (bag / "talker.mcap").read_bytes()
+        (bag / "plain.mcap").write_bytes(source_bytes)
+        with (bag / "plain.mcap").open("rb") as source, (bag / "talker.mcap").open("wb") as target:
+            writer, ids = McapWriter(target), {}
+            writer.start(profile="ros2", library="test")
+            for schema, channel, message in SeekingReader(source).iter_messages():
+                if ("s", schema.id) not in ids:
+                    ids["s", schema.id] = writer.register_schema(schema.name, schema.encoding,
+                                                                 schema.data)
+                if ("c", channel.id) not in ids:
+                    ids["c", channel.id] = writer.register_channel(
+                        channel.topic, channel.message_encoding, ids["s", schema.id])
+                writer.add_message(ids["c", channel.id], message.log_time,
+                                   compress(message.data), message.publish_time)
+            writer.finish()
+        (bag / "plain.mcap").unlink()
+    yaml = YAML(typ="safe")
+    data = yaml.load((bag / "metadata.yaml").read_text())
+    data["rosbag2_bagfile_information"].update(compression_format="zstd", compression_mode="message")
+    with (bag / "metadata.yaml").open("w") as stream:
+        yaml.dump(data, stream)
+
+    def texts(path: Path) -> list[str]:
+        with open_log(path) as source:
+            return [m.msg.data for m in source.messages(["/topic"])]
+
+    assert texts(bag) == texts(DATA / "rosbag2" / storage / "talker") and len(texts(bag)) == 10

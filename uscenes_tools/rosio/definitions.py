@@ -72,39 +72,38 @@ def decoder(msgtype: str, serialization: str, definition: Definition | None,
             msg_paths: Sequence[Path] = ()) -> Callable[[bytes], Any]:
     """A function bytes -> message of ``msgtype``; raises ``DefinitionError`` when there is none.
 
-    ``serialization`` is "cdr" (ROS 2) or "ros1". Tried in turn: ``definition`` (the log's
-    own; an empty text is a message without fields), the ``msg_paths`` files, the standard
-    store of the ROS version.
+    ``serialization`` is "cdr" (ROS 2) or "ros1". ``definition`` is the log's own (an empty
+    text is a message without fields); where it does not parse or does not fit, the
+    ``msg_paths`` files (ROS 2) or the standard store of the ROS version take over.
     """
     name = normalize_msgtype(msgtype)
-    store: Typestore | None = None
-    if definition is not None:
-        try:
-            store = _embedded_store(name, definition.encoding, definition.text)
-        except DefinitionError as exc:
-            standard = typestore(1 if serialization == "ros1" else 2)
-            if name not in standard.types:
-                raise
-            fallback = FallbackDecoder(name, _method(standard, serialization, name), None)
-            fallback.note = (f"{exc}; messages of {name} are decoded with the standard "
-                             "definition")
-            return fallback
-    elif msg_paths and name in (local := _local_store(tuple(msg_paths))).types:
-        store = local
-    else:
-        standard = typestore(1 if serialization == "ros1" else 2)
-        if name in standard.types:
-            store = standard
-    if store is None:
-        raise DefinitionError(NO_DEFINITION, f"type {name} is neither defined in the log nor a "
-                                             "standard ROS message (give its package's .msg "
-                                             "files with --msg-path)")
-    primary = _method(store, serialization, name)
+    standard = _standard_decoder(name, serialization, msg_paths)
     if definition is None:
-        return primary
-    standard = typestore(1 if serialization == "ros1" else 2)
-    fallback = _method(standard, serialization, name) if name in standard.types else None
-    return FallbackDecoder(name, primary, fallback)
+        if standard is None:
+            raise DefinitionError(NO_DEFINITION, f"type {name} is neither defined in the log nor "
+                                                 "a standard ROS message (give its package's "
+                                                 ".msg files with --msg-path)")
+        return standard
+    try:
+        own = _method(_embedded_store(name, definition.encoding, definition.text),
+                      serialization, name)
+    except DefinitionError as exc:
+        if standard is None:
+            raise
+        fallback = FallbackDecoder(name, standard, None)
+        fallback.note = f"{exc}; messages of {name} are decoded with the standard definition"
+        return fallback
+    return FallbackDecoder(name, own, standard)
+
+
+def _standard_decoder(name: str, serialization: str,
+                      msg_paths: Sequence[Path]) -> Callable[[bytes], Any] | None:
+    """The decoder of ``name`` outside the log: the user's ``msg_paths`` (ROS 2 only: a ROS 1
+    bag always carries its definitions), then the Humble or Noetic store; None if neither."""
+    stores = [_local_store(tuple(msg_paths))] if msg_paths and serialization != "ros1" else []
+    stores.append(typestore(1 if serialization == "ros1" else 2))
+    store = next((s for s in stores if name in s.types), None)
+    return _method(store, serialization, name) if store is not None else None
 
 
 def decoder_or_reason(msgtype: str, serialization: str, definition: Definition | None,

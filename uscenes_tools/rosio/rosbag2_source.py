@@ -139,6 +139,13 @@ class Rosbag2Source(LogSource):
         self._tmp: tempfile.TemporaryDirectory[str] | None = None
 
     def open(self) -> None:
+        try:
+            self._open()
+        except BaseException:  # the caller's ``with`` never reaches __exit__: clean up here
+            self.close()
+            raise
+
+    def _open(self) -> None:
         files = list(self.metadata.files)
         missing = [f.name for f in files if not f.is_file()]
         if missing:
@@ -156,23 +163,17 @@ class Rosbag2Source(LogSource):
         else:
             inner = Sqlite3Source(self.path, files, options=self.options, decompress=decompress,
                                   metadata=self.metadata)
-        inner.account = self.account
+        self.records_into(inner)
         inner.open()
         self._inner = inner
 
     def close(self) -> None:
         inner, self._inner = self._inner, None
         if inner is not None:
-            self._problems.extend(inner._problems)
             inner.close()
         if self._tmp is not None:
             self._tmp.cleanup()
             self._tmp = None
-
-    @property
-    def problems(self) -> list[str]:
-        inner = self._inner._problems if self._inner is not None else []
-        return [*self._problems, *inner, *self.account.lines()]
 
     def topics(self) -> dict[str, TopicInfo]:
         return self._require_open().topics()

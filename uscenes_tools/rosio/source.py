@@ -14,6 +14,7 @@ where the two differ, with why. ``ReaderOptions`` bound what one hostile message
 from __future__ import annotations
 
 import abc
+import functools
 from collections import Counter
 from collections.abc import Callable, Collection, Iterable, Iterator
 from dataclasses import dataclass, field
@@ -21,6 +22,7 @@ from pathlib import Path
 from types import TracebackType
 from typing import Any, Self
 
+import click
 from rosbags.serde import SerdeError
 from zstandard import ZstdError
 
@@ -99,9 +101,6 @@ DEFAULT_OPTIONS = ReaderOptions()
 
 def reader_options(command: Callable[..., Any]) -> Callable[..., Any]:
     """The reader's settings as options of a click command, handed to it as ``reader``."""
-    import functools
-
-    import click
 
     @click.option("--msg-path", "msg_paths", multiple=True,
                   type=click.Path(exists=True, file_okay=False, path_type=Path),
@@ -238,10 +237,14 @@ class LogSource(abc.ABC):
         cause = f": {type(exc).__name__}: {exc}" if exc is not None else ""
         return LogReadError(f"{self.path}: {what}{where}{cause}")
 
-    def skip_message(self, topic: str, log_time_ns: int, exc: BaseException,
-                     cause: str = "skipped: they do not decode") -> None:
-        """Count a message left out of ``messages()``; the first of each cause is described."""
-        self.account.skip(topic, cause, log_time_ns, f"{type(exc).__name__}: {exc}")
+    def skip_message(self, topic: str, log_time_ns: int, exc: BaseException) -> None:
+        """Count a message whose bytes do not decode; the first of a topic is described."""
+        self.account.skip(topic, "skipped: they do not decode", log_time_ns,
+                          f"{type(exc).__name__}: {exc}")
+
+    def records_into(self, inner: LogSource) -> None:
+        """Make ``inner`` (a reader this one delegates to) count and note into this one."""
+        inner.account, inner._problems = self.account, self._problems
 
     def decode(self, topic: str, msgtype: str, log_time_ns: int,
                deserialize: Callable[[bytes], Any] | DefinitionError, data: bytes | None, *,
