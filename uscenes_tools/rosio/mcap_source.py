@@ -77,6 +77,7 @@ class McapSource(LogSource):
         self._streams: list[IO[bytes]] = []
         self._readers: list[SeekingReader] = []
         self._topics: dict[str, TopicInfo] | None = None
+        self._oversized: dict[int, list[Any]] = {}  # file index -> its chunks past the limit
         self._deserializers: dict[tuple[int, int], Callable[[bytes], Any] | DefinitionError] = {}
 
     def open(self) -> None:
@@ -117,6 +118,7 @@ class McapSource(LogSource):
         self._streams.clear()
         self._readers.clear()
         self._topics = None
+        self._oversized.clear()
 
     def topics(self) -> dict[str, TopicInfo]:
         if self._topics is None:  # without statistics the records are counted: do it once
@@ -158,20 +160,20 @@ class McapSource(LogSource):
 
     def _drop_oversized_chunks(self, index: int, reader: SeekingReader,
                                wanted: list[str] | None) -> None:
-        """Remove from the reader's (cached) summary every chunk that would decompress past
-        the limit, so that mcap never inflates it; count its messages as skipped.
+        """Keep mcap from inflating every chunk that would decompress past the limit, and
+        count its messages of ``wanted`` as skipped (on every call: each names its topics).
 
         mcap's ``iter_messages`` walks ``summary.chunk_indexes``, and ``get_summary`` returns
-        the same cached object each time, so the chunks left out here are never read.
+        the same cached object each time, so the chunks taken out of it here are never read.
         """
         summary = self._summary(reader, index)
         limit = self.options.max_chunk_bytes
-        kept = [c for c in summary.chunk_indexes if c.uncompressed_size <= limit]
-        if len(kept) == len(summary.chunk_indexes):
-            return
-        for chunk in summary.chunk_indexes:
-            if chunk.uncompressed_size <= limit:
-                continue
+        if index not in self._oversized:
+            self._oversized[index] = [c for c in summary.chunk_indexes
+                                      if c.uncompressed_size > limit]
+            summary.chunk_indexes[:] = [c for c in summary.chunk_indexes
+                                        if c.uncompressed_size <= limit]
+        for chunk in self._oversized[index]:
             for channel_id, count in self._chunk_counts(index, chunk).items():
                 channel = summary.channels.get(channel_id)
                 if channel is None or (wanted is not None and channel.topic not in wanted):
@@ -181,7 +183,6 @@ class McapSource(LogSource):
                     f"the chunk at byte {chunk.chunk_start_offset} decompresses to "
                     f"{chunk.uncompressed_size / MIB:.0f} MiB, over max_chunk_bytes = "
                     f"{limit / MIB:.0f} MiB", count=count)
-        summary.chunk_indexes[:] = kept
 
     def _chunk_counts(self, index: int, chunk: Any) -> dict[int, int]:
         """Messages per channel of a chunk, from its message index records (not the chunk)."""
