@@ -88,3 +88,19 @@ def test_absurd_intrinsics_never_reach_a_complete_store(tmp_path: Path,
     assert diagnosis.cause == f"every camera_info message on {CFG.topics.camera_info} was refused"
     assert f"skipped camera_info message on {CFG.topics.camera_info} at log time {T0 // 10**9}." \
         in diagnosis.evidence
+
+
+@pytest.mark.parametrize("rotation", [[0.0, 0, 0, 0], [np.nan, 0, 0, 1], [0.0, 0, 0, 3.0]])
+def test_non_rigid_static_transform_is_left_out_with_its_link_and_time(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch, rotation: list[float]) -> None:
+    """A transform validate would reject never reaches a store: left out, so the frames drop
+    as missing_extrinsics, and the reader says which link, topic and time."""
+    broken = dataclasses.replace(STATICS[0], rotation=np.array(rotation))
+    monkeypatch.setattr(test_build, "STATICS", [broken, *STATICS[1:]])
+    path = write_wall_scene(tmp_path / "scene.mcap", seconds=1.0)
+    streams, targets = _scene_targets(path)
+    assert targets.num_written == 0
+    assert {r.drop_reason for r in targets.rows} == {"missing_extrinsics"}
+    (line,) = [p for p in streams.problems if p.startswith("base_link -> sonar_link on ")]
+    assert line.startswith(f"base_link -> sonar_link on {CFG.topics.tf_static} at log time "
+                           f"{T0 // 10**9}.") and line.endswith("; left out")

@@ -1,8 +1,8 @@
 """The checks of camera geometry that both the build and ``validate`` apply: one definition.
 
-The build refuses what validate would reject (a camera_info with absurd intrinsics is left
-out, with the log, topic and time, so its frames drop instead of reaching a store marked
-complete), and validate rejects stores that were written otherwise.
+The build refuses what validate would reject (a camera_info with absurd intrinsics, a
+transform that is not rigid: left out, with the log, topic and time, so their frames drop
+instead of reaching a store marked complete), and validate rejects stores written otherwise.
 """
 
 from __future__ import annotations
@@ -10,6 +10,7 @@ from __future__ import annotations
 import numpy as np
 
 RIGID_TOLERANCE = 1e-6  # |R R^T - I| of a rotation (float64 products of unit quaternions)
+QUATERNION_TOLERANCE = 1e-2  # | |q| - 1 | a driver's rounding may leave (normalised on use)
 
 
 def rigid_transforms(T: np.ndarray) -> np.ndarray:
@@ -34,4 +35,15 @@ def intrinsics_problem(K: np.ndarray, D: np.ndarray, width: int, height: int) ->
         return f"principal point ({cx:.1f}, {cy:.1f}) outside the {width} x {height} image"
     if np.any(K[2] != [0, 0, 1]) or K[1, 0] != 0:
         return "camera_K is not a pinhole matrix (K[1, 0] = 0, K[2] = (0, 0, 1))"
+    return ""
+
+
+def transform_problem(translation: np.ndarray, rotation_xyzw: np.ndarray) -> str:
+    """What keeps a TF transform from being rigid (``""`` when nothing): finite values and a
+    unit quaternion (within ``QUATERNION_TOLERANCE``; tf2 normalises what is close)."""
+    if not (np.isfinite(translation).all() and np.isfinite(rotation_xyzw).all()):
+        return "translation or rotation is not finite"
+    norm = float(np.linalg.norm(rotation_xyzw))
+    if abs(norm - 1.0) > QUATERNION_TOLERANCE:
+        return f"rotation quaternion of norm {norm:.3g}, not a unit quaternion"
     return ""

@@ -28,7 +28,7 @@ from typing import Any
 
 import numpy as np
 
-from ..camera_checks import intrinsics_problem
+from ..camera_checks import intrinsics_problem, transform_problem
 from ..config import PipelineConfig
 from ..errors import LogReadError, format_stamp
 from ..names import set_key, topic_suggestions
@@ -249,10 +249,26 @@ class _Collector:
                                               self.cfg.frames.base))
 
     def _add_tf(self, message: RawMessage) -> None:
-        self.dynamic.extend((t, message.log_time_ns) for t in convert.transforms(message.msg))
+        self.dynamic.extend((t, message.log_time_ns) for t in self._rigid(message))
 
     def _add_tf_static(self, message: RawMessage) -> None:
-        self.static.extend(convert.transforms(message.msg))
+        self.static.extend(self._rigid(message))
+
+    def _rigid(self, message: RawMessage) -> list[Transform]:
+        """The message's transforms that are rigid; each other one left out, described once
+        per link and counted (validate would reject the poses built from it)."""
+        kept = []
+        for t in convert.transforms(message.msg):
+            problem = transform_problem(t.translation, t.rotation)
+            if not problem:
+                kept.append(t)
+                continue
+            refused = f"transforms {t.parent} -> {t.child} on {message.topic} refused"
+            self.counts[refused] += 1
+            if self.counts[refused] == 1:
+                self.problems.append(f"{t.parent} -> {t.child} on {message.topic} at log time "
+                                     f"{format_stamp(message.log_time_ns)}: {problem}; left out")
+        return kept
 
     def finish(self, source: LogSource, topics: dict[str, TopicInfo]) -> LogStreams:
         frames = self.cfg.frames
