@@ -64,7 +64,7 @@ def demo_command(ctx: click.Context, root: Path, session_spec: str, scenes_per_s
     _step(f"4/4 qa: session {qa_session}")
     ctx.invoke(qa_command, session_spec=str(qa_session), raw_root=raw, out_root=targets)
     click.echo("\nNext: aquabev train --shards "
-               f"{targets} --config tiny --out runs/tiny   (see README)")
+               f"{targets} --config tiny_pretrained --out runs/tiny_pretrained   (README, \"Training AquaBEV\")")
 
 
 def _step(text: str) -> None:
