@@ -19,13 +19,8 @@ import tempfile
 import time
 from pathlib import Path
 
-import numpy as np
-from mcap.reader import SeekingReader
-from mcap.writer import CompressionType
-from mcap.writer import Writer as McapWriter
-
 from uscenes_tools.config import load_pipeline
-from uscenes_tools.rosio._ros import typestore
+from uscenes_tools.sim.hostile import with_decompression_bomb
 
 MIB = 1 << 20
 _BUILD = """
@@ -42,35 +37,6 @@ print(json.dumps({"rss_mib": round(int(hwm.split()[1]) / 1024),
                   "written": summary.frames_written,
                   "dropped_why": [p for p in summary.problems if "decompresses" in p]}))
 """
-
-
-def add_bomb(clean: Path, bombed: Path, topic: str, size: int) -> None:
-    """``clean`` copied one message a chunk, with a ``size``-byte PointCloud2 before the first scan."""
-    store = typestore(2)
-    ids: dict[tuple[str, int], int] = {}
-    bombed.parent.mkdir(parents=True, exist_ok=True)
-    with clean.open("rb") as source, bombed.open("wb") as target:
-        writer = McapWriter(target, compression=CompressionType.ZSTD, chunk_size=1)
-        writer.start(profile="ros2", library="bench_bomb")
-        placed = False
-        for schema, channel, message in SeekingReader(source).iter_messages():
-            if ("s", schema.id) not in ids:
-                ids["s", schema.id] = writer.register_schema(schema.name, schema.encoding, schema.data)
-            if ("c", channel.id) not in ids:
-                ids["c", channel.id] = writer.register_channel(
-                    channel.topic, channel.message_encoding, ids["s", schema.id], channel.metadata)
-            if channel.topic == topic and not placed:
-                msg = store.deserialize_cdr(message.data, "sensor_msgs/msg/PointCloud2")
-                msg.width, msg.height = size // msg.point_step, 1
-                msg.row_step = msg.width * msg.point_step
-                msg.data = np.zeros(size, np.uint8)
-                writer.add_message(ids["c", channel.id], message.log_time - 1,
-                                   bytes(store.serialize_cdr(msg, "sensor_msgs/msg/PointCloud2")),
-                                   message.publish_time - 1)
-                placed = True
-            writer.add_message(ids["c", channel.id], message.log_time, message.data,
-                               message.publish_time)
-        writer.finish()
 
 
 def build(raw: Path, out: Path, chunk_mib: int) -> dict:
@@ -97,7 +63,7 @@ def main() -> None:
                         "--no-progress"], check=True, capture_output=True)
         (clean,) = (root / "clean" / "session_04").glob("*.mcap")
         bombed = root / "bombed" / "session_04" / clean.name
-        add_bomb(clean, bombed, topic, args.bomb_mib * MIB)
+        with_decompression_bomb(clean, bombed, topic, args.bomb_mib * MIB)
         print(f"log: {clean.stat().st_size / MIB:.1f} MiB clean, {bombed.stat().st_size / MIB:.1f} "
               f"MiB with the {args.bomb_mib} MiB bomb")
         runs = [("clean", root / "clean", 512), ("bomb, default limits", root / "bombed", 512)]

@@ -12,14 +12,10 @@ import subprocess
 import sys
 from pathlib import Path
 
-import numpy as np
 import pytest
-from mcap.reader import SeekingReader
-from mcap.writer import CompressionType
-from mcap.writer import Writer as McapWriter
 from test_build import CFG, OVERRIDES, write_wall_scene
 
-from uscenes_tools.rosio._ros import typestore
+from uscenes_tools.sim.hostile import with_decompression_bomb
 
 BOMB_BYTES = 768 << 20
 MIB = 1 << 20
@@ -38,35 +34,6 @@ print(json.dumps({"rss_kib": int(hwm.split()[1]),
 """
 
 
-def _with_bomb(clean: Path, bombed: Path) -> None:
-    """``clean`` copied, plus one 64-million-point cloud on the sonar topic in a chunk of its own."""
-    store = typestore(2)
-    ids: dict[tuple[str, int], int] = {}
-    with clean.open("rb") as source, bombed.open("wb") as target:
-        # one message a chunk: the bomb inflates alone, as a recorder writes a message larger
-        # than its chunk size
-        writer = McapWriter(target, compression=CompressionType.ZSTD, chunk_size=1)
-        writer.start(profile="ros2", library="test")
-        bomb = None
-        for schema, channel, message in SeekingReader(source).iter_messages():
-            if ("s", schema.id) not in ids:
-                ids["s", schema.id] = writer.register_schema(schema.name, schema.encoding, schema.data)
-            if ("c", channel.id) not in ids:
-                ids["c", channel.id] = writer.register_channel(
-                    channel.topic, channel.message_encoding, ids["s", schema.id], channel.metadata)
-            if channel.topic == CFG.topics.sonar and bomb is None:
-                msg = store.deserialize_cdr(message.data, "sensor_msgs/msg/PointCloud2")
-                msg.width, msg.height = BOMB_BYTES // msg.point_step, 1
-                msg.row_step = msg.width * msg.point_step
-                msg.data = np.zeros(BOMB_BYTES, np.uint8)
-                bomb = bytes(store.serialize_cdr(msg, "sensor_msgs/msg/PointCloud2"))
-                writer.add_message(ids["c", channel.id], message.log_time - 1, bomb,
-                                   message.publish_time - 1)
-            writer.add_message(ids["c", channel.id], message.log_time, message.data,
-                               message.publish_time)
-        writer.finish()
-
-
 def _build(raw: Path, out: Path) -> dict:
     result = subprocess.run([sys.executable, "-c", _BUILD, str(raw), str(out), json.dumps(OVERRIDES)],
                             capture_output=True, text=True, check=True, timeout=300)
@@ -77,8 +44,7 @@ def _build(raw: Path, out: Path) -> dict:
 def test_bomb_stays_within_64_mib_of_a_normal_build_and_says_why(tmp_path: Path) -> None:
     clean = write_wall_scene(tmp_path / "clean" / "session_04" / "scene_000.mcap", seconds=2.0)
     bombed = tmp_path / "bombed" / "session_04" / "scene_000.mcap"
-    bombed.parent.mkdir(parents=True)
-    _with_bomb(clean, bombed)
+    with_decompression_bomb(clean, bombed, CFG.topics.sonar, BOMB_BYTES)
     assert bombed.stat().st_size < 8 * MIB
     normal, attacked = (_build(tmp_path / name, tmp_path / f"out_{name}")
                         for name in ("clean", "bombed"))
