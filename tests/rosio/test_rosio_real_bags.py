@@ -20,8 +20,6 @@ MSGS = DATA / "rosbag2" / "msgs"  # test_msgs' .msg/.srv (ros2/test_interface_fi
 ROSBAG2 = sorted(p for p in (DATA / "rosbag2").glob("*/*") if p.is_dir() and p.parent != MSGS)
 ROSBAG1 = sorted((DATA / "rosbag1").glob("*.bag"))
 NOT_CDR = {"wrong_rmw_test"}
-# rosbags' .msg parser reads string constants with quotes and backslashes as fields.
-KNOWN_UNDECODABLE = {"constants.bag": "/constants"}
 
 
 def _read(path: Path, options: ReaderOptions) -> tuple[dict[str, int], dict[str, int], list[str]]:
@@ -42,9 +40,6 @@ def test_every_message_is_decoded_with_the_containers_count(bag: Path) -> None:
             _read(bag, options)
         return
     read, expected, short = _read(bag, options)
-    if bag.name in KNOWN_UNDECODABLE:  # counted and named, never silent
-        assert short == [s for s in short if KNOWN_UNDECODABLE[bag.name] in s] and short
-        return
     assert short == []
     assert {t: n for t, n in read.items() if n} == {t: n for t, n in expected.items() if n}
     metadata = bag / "metadata.yaml"
@@ -183,3 +178,14 @@ def test_message_compression_reads_the_same_messages(tmp_path: Path, storage: st
             return [m.msg.data for m in source.messages(["/topic"])]
 
     assert texts(bag) == texts(DATA / "rosbag2" / storage / "talker") and len(texts(bag)) == 10
+
+
+def test_ros1_constants_are_left_out_of_the_wire_definition() -> None:
+    from uscenes_tools.rosio.definitions import without_ros1_constants
+
+    text = ("uint8 DEBUG=1  # a constant\nuint8 a = 1\nstring s=with # and = inside\n"
+            "Header header  # a field, x = 1 in its comment\n" + "=" * 80 + "\nMSG: std_msgs/Header\n"
+            "uint32 seq\n")
+    assert without_ros1_constants(text) == (
+        "Header header  # a field, x = 1 in its comment\n" + "=" * 80 + "\nMSG: std_msgs/Header\n"
+        "uint32 seq\n")

@@ -164,7 +164,9 @@ def _embedded_store(name: str, encoding: str, text: str) -> Typestore:
                 types.update(get_types_from_idl(part) if part.strip() else {})
         elif name.endswith(_EVENT_SUFFIX) and "/srv/" in name and _is_srv(text):
             types = service_types(name.removesuffix(_EVENT_SUFFIX), text)
-        else:  # ros2msg and ros1msg: the .msg text with its "MSG: pkg/Type" dependencies
+        elif encoding == "ros1msg":
+            types = get_types_from_msg(without_ros1_constants(text), name)
+        else:  # ros2msg: the .msg text with its "MSG: pkg/Type" dependencies
             types = get_types_from_msg(text, name)
     except (TypesysError, ValueError, IndexError) as exc:
         raise DefinitionError(BAD_DEFINITION, f"the definition of {name} does not parse: "
@@ -177,6 +179,22 @@ def _embedded_store(name: str, encoding: str, text: str) -> Typestore:
         raise DefinitionError(BAD_DEFINITION, f"the definition of {name} does not define "
                                               f"type {exc}") from None
     return store
+
+
+def without_ros1_constants(text: str) -> str:
+    """A ROS 1 definition without its constant lines (``TYPE NAME=VALUE``).
+
+    Constants are not on the wire, and rosbags' grammar reads ROS 1 constants spelled with
+    spaces around ``=`` or in lower case (``uint8 a = 1``, as ``rostopic`` records
+    ``test_roscpp_serialization/Constants``) as fields, which then fail to decode. A ROS 1
+    field line never holds ``=`` (ROS 1 has no default values), so the lines that do, before
+    any comment, are the constants.
+    """
+    def constant(line: str) -> bool:
+        code = line.split("#", 1)[0]
+        return "=" in code and not line.startswith(("MSG:", "=")) and code.strip("= ") != ""
+
+    return "\n".join(line for line in text.splitlines() if not constant(line)) + "\n"
 
 
 def _is_srv(text: str) -> bool:
