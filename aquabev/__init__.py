@@ -2,8 +2,10 @@
 
 Reads the shards that ``uscenes-tools build-targets`` writes (``targets.zarr`` +
 ``frames.parquet``) and knows nothing of ROS. The public API is importable from here
-(``from aquabev import train, evaluate``; docs/api.md), loaded on first use: ``import aquabev``
-imports no torch until a name that needs it is used.
+(``from aquabev import train_model, evaluate_checkpoint``; docs/api.md), loaded on first use:
+``import aquabev`` imports no torch until a name that needs it is used. No public name is a
+submodule's name: importing ``aquabev.train`` sets the package's ``train`` attribute to the
+module, so an export called ``train`` would be the function or the module by import order.
 """
 
 from __future__ import annotations
@@ -16,33 +18,33 @@ from typing import TYPE_CHECKING, Any
 # folder named aquabev/ would shadow this package under plain `pytest` (tests/test_packaging.py).
 __version__ = _version("uscenes-tools")
 
-_EXPORTS = {
-    "load_config": "aquabev.config",
-    "ExperimentConfig": "aquabev.config",
-    "train": "aquabev.train",
-    "evaluate": "aquabev.evaluate",
-    "predict_images": "aquabev.predict",
+_EXPORTS = {  # public name -> (module, the name there)
+    "load_config": ("aquabev.config", "load_config"),
+    "ExperimentConfig": ("aquabev.config", "ExperimentConfig"),
+    "train_model": ("aquabev.train", "train"),
+    "evaluate_checkpoint": ("aquabev.evaluate", "evaluate"),
+    "predict_images": ("aquabev.predict", "predict_images"),
 }
 __all__ = [  # the names of _EXPORTS (tests/test_public_api.py checks)
     "ExperimentConfig",
-    "evaluate",
+    "evaluate_checkpoint",
     "load_config",
     "predict_images",
-    "train",
+    "train_model",
 ]
 
 if TYPE_CHECKING:  # what editors and type checkers see; at run time __getattr__ loads these
     from .config import ExperimentConfig, load_config
-    from .evaluate import evaluate
+    from .evaluate import evaluate as evaluate_checkpoint
     from .predict import predict_images
-    from .train import train
+    from .train import train as train_model
 
 
 def __getattr__(name: str) -> Any:
-    module = _EXPORTS.get(name)
-    if module is None:
+    if name not in _EXPORTS:
         raise AttributeError(f"module 'aquabev' has no attribute {name!r}")
-    value = getattr(importlib.import_module(module), name)
+    module, attribute = _EXPORTS[name]
+    value = getattr(importlib.import_module(module), attribute)
     globals()[name] = value  # loaded once
     return value
 

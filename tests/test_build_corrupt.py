@@ -7,7 +7,7 @@ import shutil
 from pathlib import Path
 
 import pytest
-from test_build import CFG, Faults, write_and_build, write_session
+from helpers.wall_scene import CFG, Faults, write_and_build, write_session
 
 from uscenes_tools import store
 from uscenes_tools.build import BuildSummary, EmptySessionError, build_session

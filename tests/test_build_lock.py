@@ -10,7 +10,7 @@ import time
 from pathlib import Path
 
 import pytest
-from test_build import CFG, OVERRIDES, assert_same_arrays, write_and_build
+from helpers.wall_scene import CFG, OVERRIDES, assert_same_arrays, write_and_build
 
 import uscenes_tools
 from uscenes_tools.build import build_session

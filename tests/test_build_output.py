@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import zarr.storage
-from test_build import CFG, OVERRIDES, assert_same_arrays, write_and_build
+from helpers.wall_scene import CFG, OVERRIDES, assert_same_arrays, write_and_build
 
 import uscenes_tools
 from uscenes_tools import store

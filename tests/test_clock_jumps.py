@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 import pyarrow.parquet as pq
 import pytest
-from test_build import (
+from helpers.wall_scene import (
     CAMERA,
     CFG,
     MS,

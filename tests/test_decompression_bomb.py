@@ -13,7 +13,7 @@ import sys
 from pathlib import Path
 
 import pytest
-from test_build import CFG, OVERRIDES, write_wall_scene
+from helpers.wall_scene import CFG, OVERRIDES, write_wall_scene
 
 from uscenes_tools.sim.hostile import with_decompression_bomb
 

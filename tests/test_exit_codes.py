@@ -19,7 +19,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
-from test_build import CFG, OVERRIDES, Faults, write_session, write_wall_scene
+from helpers.wall_scene import CFG, OVERRIDES, Faults, write_session, write_wall_scene
 
 from uscenes_tools import store
 from uscenes_tools.build import build_session

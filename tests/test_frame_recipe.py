@@ -6,7 +6,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
-from test_build import CFG, write_session
+from helpers.wall_scene import CFG, write_session
 
 from uscenes_tools.build import build_session
 from uscenes_tools.frame_recipe import frame_cloud, frame_targets

@@ -9,8 +9,16 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-import test_build
-from test_build import CAMERA, CFG, STATICS, T0, assert_same_arrays, write_session, write_wall_scene
+from helpers import wall_scene
+from helpers.wall_scene import (
+    CAMERA,
+    CFG,
+    STATICS,
+    T0,
+    assert_same_arrays,
+    write_session,
+    write_wall_scene,
+)
 
 from uscenes_tools.build import build_session, targets_from_streams
 from uscenes_tools.errors import LogReadError
@@ -48,7 +56,7 @@ def test_image_of_another_size_than_camera_info_is_dropped_with_its_reason(
         tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     """The images are 64 x 36; camera_info says 640 x 360: K is not theirs, so they drop."""
     K = np.array([[300.0, 0, 320], [0, 300, 180], [0, 0, 1]])
-    monkeypatch.setattr(test_build, "CAMERA", dataclasses.replace(CAMERA, width=640, height=360,
+    monkeypatch.setattr(wall_scene, "CAMERA", dataclasses.replace(CAMERA, width=640, height=360,
                                                                   K=K))
     path = write_wall_scene(tmp_path / "scene.mcap", seconds=1.0)
     _, targets = _scene_targets(path)
@@ -62,7 +70,7 @@ def test_image_of_another_size_than_camera_info_is_dropped_with_its_reason(
 
 def test_tf_cycle_is_an_error_naming_its_frames(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     back = Transform(0, "sonar_link", "base_link", np.zeros(3), np.array([0.0, 0, 0, 1]))
-    monkeypatch.setattr(test_build, "STATICS", [*STATICS, back])
+    monkeypatch.setattr(wall_scene, "STATICS", [*STATICS, back])
     path = write_wall_scene(tmp_path / "scene.mcap", seconds=1.0)
     with pytest.raises(LogReadError, match=r"the TF tree has a cycle base_link -> sonar_link -> "
                                            r"base_link"):
@@ -80,7 +88,7 @@ def test_cloud_over_the_point_limit_is_skipped_before_decoding(tmp_path: Path) -
 
 def test_absurd_intrinsics_never_reach_a_complete_store(tmp_path: Path,
                                                         monkeypatch: pytest.MonkeyPatch) -> None:
-    monkeypatch.setattr(test_build, "CAMERA", dataclasses.replace(CAMERA, K=np.full((3, 3), 1e30)))
+    monkeypatch.setattr(wall_scene, "CAMERA", dataclasses.replace(CAMERA, K=np.full((3, 3), 1e30)))
     path = write_wall_scene(tmp_path / "scene.mcap", seconds=1.0)
     streams, targets = _scene_targets(path)
     assert streams.camera_info is None and targets.num_written == 0
@@ -96,7 +104,7 @@ def test_non_rigid_static_transform_is_left_out_with_its_link_and_time(
     """A transform validate would reject never reaches a store: left out, so the frames drop
     as missing_extrinsics, and the reader says which link, topic and time."""
     broken = dataclasses.replace(STATICS[0], rotation=np.array(rotation))
-    monkeypatch.setattr(test_build, "STATICS", [broken, *STATICS[1:]])
+    monkeypatch.setattr(wall_scene, "STATICS", [broken, *STATICS[1:]])
     path = write_wall_scene(tmp_path / "scene.mcap", seconds=1.0)
     streams, targets = _scene_targets(path)
     assert targets.num_written == 0

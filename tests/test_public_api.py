@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import contextlib
 import doctest
+import importlib
 import subprocess
 import sys
 from pathlib import Path
@@ -20,7 +22,12 @@ HEAVY = ("torch", "zarr", "numba", "open3d", "dask")
 def test_every_exported_name_resolves(package) -> None:
     assert package.__all__ == sorted(package._EXPORTS)
     for name in package.__all__:
-        assert getattr(package, name).__name__ == name
+        value = getattr(package, name)
+        assert callable(value) and not isinstance(value, type(package)), name  # never a module
+    with contextlib.suppress(ImportError):  # importing a submodule must not change an export
+        importlib.import_module(f"{package.__name__}.train")
+        importlib.import_module(f"{package.__name__}.evaluate")
+    assert all(callable(getattr(package, name)) for name in package.__all__)
     with pytest.raises(AttributeError, match="no attribute 'nope'"):
         package.nope  # noqa: B018 - the attribute access is the test
 

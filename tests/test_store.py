@@ -10,7 +10,7 @@ import numpy as np
 import pyarrow.parquet as pq
 import pytest
 import zarr
-from frame_cameras import level_camera
+from helpers.frame_cameras import level_camera
 
 from uscenes_tools import store
 from uscenes_tools.config import PipelineConfig, StoreConfig

@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from test_build import CFG, assert_same_arrays, write_and_build
+from helpers.wall_scene import CFG, assert_same_arrays, write_and_build
 from test_store import _block
 
 from uscenes_tools import store

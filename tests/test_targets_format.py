@@ -12,9 +12,9 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
-import test_build
 import zarr
-from test_build import CFG, write_session
+from helpers import wall_scene
+from helpers.wall_scene import CFG, write_session
 
 from uscenes_tools import targets_format as fmt
 from uscenes_tools.build import build_session
@@ -27,17 +27,17 @@ REPO = Path(__file__).resolve().parents[1]
 
 # A camera narrower than the sonar (56 deg against 90 deg), so that the wall has occupied cells
 # both inside and outside the visible wedge.
-NARROW = dataclasses.replace(test_build.CAMERA, K=np.array([[60.0, 0, 32], [0, 60, 18], [0, 0, 1]]))
+NARROW = dataclasses.replace(wall_scene.CAMERA, K=np.array([[60.0, 0, 32], [0, 60, 18], [0, 0, 1]]))
 
 
 @pytest.fixture(scope="module")
 def built(tmp_path_factory: pytest.TempPathFactory) -> Path:
     root = tmp_path_factory.mktemp("format")
-    wide, test_build.CAMERA = test_build.CAMERA, NARROW
+    wide, wall_scene.CAMERA = wall_scene.CAMERA, NARROW
     try:
         write_session(root / "raw", scenes=1)
     finally:
-        test_build.CAMERA = wide
+        wall_scene.CAMERA = wide
     return build_session(4, root / "raw", root / "targets", CFG).out_dir
 
 

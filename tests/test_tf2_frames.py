@@ -1,6 +1,6 @@
 """tf2 frame semantics and diagnoses that point at the fix (issue 10, items 1 and 2).
 
-Logs are the wall scenes of ``test_build`` written by the project's ``LogWriter``; with
+Logs are the wall scenes of ``helpers.wall_scene`` written by the project's ``LogWriter``; with
 ``leading_slash=True`` every frame id in TF and headers is written ``/base_link``, as many
 ROS 1 drivers publish them.
 """
@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 import zarr
 from click.testing import CliRunner
-from test_build import CFG, OVERRIDES, Faults, write_session, write_wall_scene
+from helpers.wall_scene import CFG, OVERRIDES, Faults, write_session, write_wall_scene
 
 from uscenes_tools.build import build_session, targets_from_streams
 from uscenes_tools.cli import cli

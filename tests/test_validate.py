@@ -10,7 +10,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 import zarr
-from test_build import CFG, write_session
+from helpers.wall_scene import CFG, write_session
 
 from uscenes_tools import store
 from uscenes_tools.build import build_session

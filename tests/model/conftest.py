@@ -16,7 +16,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
-from frame_cameras import level_camera
+from helpers.frame_cameras import level_camera
 
 from uscenes_tools import store
 from uscenes_tools.config import PipelineConfig, StoreConfig

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
-from frame_cameras import level_camera
+from helpers.frame_cameras import level_camera
 
 from uscenes_tools.config import GridConfig
 from uscenes_tools.qa.gallery import grid_lines, project_with_camera

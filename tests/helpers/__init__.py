@@ -1,0 +1,1 @@
+"""Shared test helpers: scenes, stores and cameras that several test modules build."""
