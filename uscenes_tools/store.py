@@ -274,6 +274,12 @@ def grid_attrs(grid: GridConfig) -> dict[str, Any]:
             "y_min": grid.y_min, "y_max": grid.y_max, "shape": list(grid.shape)}
 
 
+def grid_from_attrs(attrs: dict[str, Any]) -> GridConfig:
+    """The ``GridConfig`` of a store's ``grid`` attribute (``grid_attrs`` the other way;
+    ``shape`` is derived, not a field)."""
+    return GridConfig(**{k: v for k, v in attrs.items() if k != "shape"})
+
+
 def polar_attrs(polar: PolarConfig) -> dict[str, Any]:
     return {"range_min": polar.range_min, "range_max": polar.range_max,
             "azimuth_max_deg": polar.azimuth_max_deg, "num_azimuth": polar.num_azimuth,
@@ -609,7 +615,7 @@ class TargetsReader:
                               + "; ".join(problems))
         self.session: int = int(self.attrs["session"])
         self.scenes: tuple[str, ...] = tuple(self.attrs["scenes"])
-        self.grid = GridConfig(**{k: v for k, v in self.attrs["grid"].items() if k != "shape"})
+        self.grid = grid_from_attrs(self.attrs["grid"])
         self.polar = PolarConfig(**self.attrs["polar"])
         self._arrays = self._open_arrays()
         self._check_files()

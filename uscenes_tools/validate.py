@@ -52,6 +52,7 @@ from .store import (
     ZARR_NAME,
     attrs_problems,
     check_format,
+    grid_from_attrs,
     index_problems,
     manifest_problems,
     missing_shards,
@@ -398,7 +399,7 @@ class _Checker:
         return self._visible_cache[key]
 
     def _grid_config(self) -> GridConfig:
-        return GridConfig(**{k: v for k, v in self.attrs["grid"].items() if k != "shape"})
+        return grid_from_attrs(self.attrs["grid"])
 
     def _offsets(self) -> np.ndarray | None:
         offsets = self._read("rgb_offsets", 0, self.num_frames + 1)
