@@ -71,7 +71,7 @@ def test_disk_full_while_merging_is_one_line_and_leaves_only_parts(
     session_dir = tmp_path / "session_04"
     assert line.startswith(f"error: cannot write {session_dir}/.targets.zarr.tmp/")
     assert line.endswith(f"No space left on device (ENOSPC); free space (or pass another --out) and re-run "
-                         f"build-targets; scenes already finished are kept in {session_dir / '.parts'} and reused")
+                         f"`uscenes-tools build-targets`; scenes already finished are kept in {session_dir / '.parts'} and reused")
     assert _leftovers(session_dir) == []
     assert sorted(p.name for p in (session_dir / ".parts").iterdir()) == [
         "scene_000.json", "scene_000.npz", "scene_001.json", "scene_001.npz"]

@@ -52,7 +52,15 @@ from .align import AlignedFrame, DropReason, SceneAlignment, align_scene
 from .clocks import MS
 from .config import PipelineConfig, StoreConfig, load_pipeline
 from .diagnose import Diagnosis, diagnose_scene
-from .errors import ConfigError, LogReadError, OutputError, StageError, UScenesError, format_stamp
+from .errors import (
+    ConfigError,
+    LogReadError,
+    OutputError,
+    StageError,
+    UScenesError,
+    format_stamp,
+    rerun_build_targets,
+)
 from .files import atomic_output, files_of, scene_name, sha256_of, write_json_atomic
 from .frame_recipe import frame_targets
 from .locks import LOCK_NAME, exclusive_lock
@@ -692,10 +700,11 @@ def _output_errors(out_dir: Path) -> Iterator[None]:
         reason = f"{exc.strerror or exc}{f' ({code})' if code else ''}"
         kept = f"scenes already finished are kept in {out_dir / PARTS_DIR} and reused"
         if not where.is_relative_to(out_dir):  # e.g. a log removed while the build ran
-            raise OutputError(f"cannot access {where}: {reason}; re-run build-targets when it is "
-                              f"readable; {kept}") from exc
-        hint = ("free space (or pass another --out) and re-run build-targets" if exc.errno in _FULL
-                else "check the permissions of --out (or pass another) and re-run build-targets")
+            raise OutputError(f"cannot access {where}: {reason}; "
+                              f"{rerun_build_targets('when it is readable')}; {kept}") from exc
+        hint = ("free space (or pass another --out)" if exc.errno in _FULL
+                else "check the permissions of --out (or pass another)")
+        hint += f" and {rerun_build_targets()}"
         raise OutputError(f"cannot write {where}: {reason}; {hint}; {kept}") from exc
 
 

@@ -32,6 +32,12 @@ class StageError(UScenesError):
     """A pipeline stage could not process its input (names the scene and frame)."""
 
 
+def rerun_build_targets(purpose: str = "") -> str:
+    """How every message tells the user to build again, in one wording:
+    ``re-run `uscenes-tools build-targets` to repair it`` (``purpose`` "to repair it")."""
+    return "re-run `uscenes-tools build-targets`" + (f" {purpose}" if purpose else "")
+
+
 def format_stamp(stamp_ns: int) -> str:
     """``1716815835840639990`` -> ``'1716815835.840639990'``: exact, for error messages."""
     sign = "-" if stamp_ns < 0 else ""

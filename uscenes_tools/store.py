@@ -54,7 +54,7 @@ from zarr.codecs import Crc32cCodec, ZstdCodec
 
 from ._package_data import load_schema
 from .config import GridConfig, PipelineConfig, PolarConfig, StoreConfig, definition_from_dict
-from .errors import FormatError
+from .errors import FormatError, rerun_build_targets
 from .files import sha256_of
 from .masks import cell_centres
 from .records import CameraInfo
@@ -555,7 +555,8 @@ def read_success(session_dir: Path) -> dict[str, Any] | None:
     except FileNotFoundError:
         return None
     except (OSError, json.JSONDecodeError) as exc:
-        raise FormatError(f"{path}: unreadable completion marker ({exc}); re-run build-targets") from exc
+        raise FormatError(f"{path}: unreadable completion marker ({exc}); "
+                          f"{rerun_build_targets()}") from exc
 
 
 def check_format(attrs: dict[str, Any], where: Path) -> None:
@@ -636,7 +637,7 @@ class TargetsReader:
         marker = read_success(self.path)
         if marker is None:
             raise FormatError(f"{self.path}: incomplete session (no {SUCCESS_NAME} marker); "
-                              "re-run `uscenes-tools build-targets` to resume it")
+                              f"{rerun_build_targets('to resume it')}")
         return marker
 
     def _open_group(self) -> zarr.Group:
@@ -670,13 +671,12 @@ class TargetsReader:
             listed = ", ".join(f"{f.array}/{f.key} ({self._rows(f.array, f.start, f.stop)})" for f in missing[:5])
             more = f" and {len(missing) - 5} more" if len(missing) > 5 else ""
             raise FormatError(f"{zarr_path}: {len(missing)} shard file(s) missing: {listed}{more}; zarr would "
-                              "read them as zeros; the store is damaged: re-run `uscenes-tools build-targets` "
-                              "to rebuild it")
+                              f"read them as zeros; the store is damaged: {rerun_build_targets('to rebuild it')}")
         if "manifest" in self._marker:
             problems = manifest_problems(self.path, self._marker["manifest"], content="none")
             if problems:
                 raise FormatError(f"{self.path}: the store differs from what the build wrote: "
-                                  + "; ".join(problems[:5]) + "; re-run `uscenes-tools build-targets` to repair it")
+                                  + "; ".join(problems[:5]) + f"; {rerun_build_targets('to repair it')}")
 
     def _rows(self, name: str, start: int, stop: int) -> str:
         """What rows ``[start, stop)`` of array ``name`` are, in frames."""
@@ -701,7 +701,7 @@ class TargetsReader:
             if not (self.path / ZARR_NAME / name / shard.key).is_file():
                 raise FormatError(f"{self.path / ZARR_NAME}: array {name!r}: shard file {shard.key} "
                                   f"({self._rows(name, shard.start, shard.stop)}) missing; zarr would read it "
-                                  "as zeros; the store is damaged: re-run `uscenes-tools build-targets` to rebuild it")
+                                  f"as zeros; the store is damaged: {rerun_build_targets('to rebuild it')}")
         try:
             with zarr.config.set(_ZARR_IO):
                 return array[start:stop]
@@ -715,8 +715,8 @@ class TargetsReader:
         path = self.path / ZARR_NAME / name / bad[0].key if bad else self.path / ZARR_NAME / name
         rows = self._rows(name, bad[0].start, bad[0].stop) if bad else f"rows {start}..{stop - 1}"
         return FormatError(f"{self.path / ZARR_NAME}: array {name!r}: shard {path} ({rows}) cannot be read "
-                           f"({type(exc).__name__}: {exc}); the store is damaged: re-run "
-                           "`uscenes-tools build-targets` to rebuild it")
+                           f"({type(exc).__name__}: {exc}); the store is damaged: "
+                           f"{rerun_build_targets('to rebuild it')}")
 
     @staticmethod
     def _readable(array: zarr.Array, shard: ShardFile) -> bool:

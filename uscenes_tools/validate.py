@@ -43,7 +43,7 @@ import zarr
 from .align import DropReason, check_image
 from .camera_checks import intrinsics_problem, rigid_transforms
 from .config import GridConfig, PolarConfig
-from .errors import FormatError
+from .errors import FormatError, rerun_build_targets
 from .masks import camera_visible_mask, cell_centres, sector_mask
 from .records import CameraInfo, ImageFrame
 from .store import (
@@ -149,7 +149,8 @@ class _Checker:
     def _completeness(self) -> dict[str, Any] | None:
         path = self.dir / SUCCESS_NAME
         if not path.is_file():
-            self.p.add("completeness", f"{path} missing: the build did not finish; re-run build-targets")
+            self.p.add("completeness", f"{path} missing: the build did not finish; "
+                                              f"{rerun_build_targets()}")
             return None
         try:
             return json.loads(path.read_text())
