@@ -13,6 +13,7 @@ import zarr
 from helpers.frame_cameras import level_camera
 
 from uscenes_tools import store
+from uscenes_tools._package_data import load_schema
 from uscenes_tools.config import PipelineConfig, StoreConfig
 from uscenes_tools.errors import FormatError
 
@@ -223,7 +224,7 @@ def test_pipeline_schema_matches_config_dataclasses() -> None:
 
     from uscenes_tools.config import _SECTIONS, StaticTransformConfig, load_pipeline
 
-    schema = store.load_schema("pipeline")
+    schema = load_schema("pipeline")
     top = {f.name for f in dataclasses.fields(PipelineConfig)}
     assert set(schema["properties"]) == top
     for (_, name), section in _SECTIONS.items():

@@ -72,7 +72,6 @@ from .rosio.rosbag2_source import storage_files
 from .rosio.source import DEFAULT_OPTIONS, ReaderOptions, reader_options
 from .sessions import DEFAULT_RAW_ROOT, DEFAULT_TARGETS_ROOT, parse_sessions, session_dirname
 from .store import (
-    FORMAT_VERSION,
     INDEX_NAME,
     SUCCESS_NAME,
     ZARR_NAME,
@@ -85,7 +84,7 @@ from .store import (
     write_index,
 )
 from .targets_format import ARRAYS as FORMAT_ARRAYS
-from .targets_format import FREE, NUM_DISTORTION, OCCUPIED, UNKNOWN
+from .targets_format import FORMAT_VERSION, FREE, NUM_DISTORTION, OCCUPIED, UNKNOWN
 
 log = logging.getLogger(__name__)
 
