@@ -10,15 +10,16 @@ module, so an export called ``train`` would be the function or the module by imp
 
 from __future__ import annotations
 
-import importlib
 from importlib.metadata import version as _version
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING
+
+from uscenes_tools._lazy import Exports, lazy_exports
 
 # One distribution (uscenes-tools) ships both packages. The tests live in tests/model/: a test
 # folder named aquabev/ would shadow this package under plain `pytest` (tests/test_packaging.py).
 __version__ = _version("uscenes-tools")
 
-_EXPORTS = {  # public name -> (module, the name there)
+_EXPORTS: Exports = {  # public name -> (module, the name there)
     "load_config": ("aquabev.config", "load_config"),
     "ExperimentConfig": ("aquabev.config", "ExperimentConfig"),
     "train_model": ("aquabev.train", "train"),
@@ -40,14 +41,4 @@ if TYPE_CHECKING:  # what editors and type checkers see; at run time __getattr__
     from .train import train as train_model
 
 
-def __getattr__(name: str) -> Any:
-    if name not in _EXPORTS:
-        raise AttributeError(f"module 'aquabev' has no attribute {name!r}")
-    module, attribute = _EXPORTS[name]
-    value = getattr(importlib.import_module(module), attribute)
-    globals()[name] = value  # loaded once
-    return value
-
-
-def __dir__() -> list[str]:
-    return sorted({*globals(), *_EXPORTS})
+__getattr__, __dir__ = lazy_exports(__name__, _EXPORTS)

@@ -11,13 +11,14 @@ deployment path, pays for what it uses.
 
 from __future__ import annotations
 
-import importlib
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING
+
+from ._lazy import Exports, lazy_exports
 
 __version__ = "0.1.0"
 
 # public name -> the module that defines it
-_EXPORTS = {
+_EXPORTS: Exports = {
     "open_log": "uscenes_tools.rosio.reader",
     "read_streams": "uscenes_tools.rosio.reader",
     "ReaderOptions": "uscenes_tools.rosio.source",
@@ -71,14 +72,4 @@ if TYPE_CHECKING:  # what editors and type checkers see; at run time __getattr__
     from .validate import validate_session
 
 
-def __getattr__(name: str) -> Any:
-    module = _EXPORTS.get(name)
-    if module is None:
-        raise AttributeError(f"module 'uscenes_tools' has no attribute {name!r}")
-    value = getattr(importlib.import_module(module), name)
-    globals()[name] = value  # loaded once
-    return value
-
-
-def __dir__() -> list[str]:
-    return sorted({*globals(), *_EXPORTS})
+__getattr__, __dir__ = lazy_exports(__name__, _EXPORTS)
