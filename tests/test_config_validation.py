@@ -84,13 +84,14 @@ def test_definitions_read_back_from_attributes_are_checked_too() -> None:
 @pytest.mark.parametrize("override", [*BAD, "polar.num_azimut=3"])
 def test_cli_refuses_before_reading_any_log(tmp_path: Path, override: str, capsys: pytest.CaptureFixture[str],
                                             monkeypatch: pytest.MonkeyPatch) -> None:
-    from uscenes_tools import build
+    from uscenes_tools.build import console, session, workers
 
     def no_log_may_be_read(*args: object, **kwargs: object) -> None:
         raise AssertionError("a log was read before the definition was checked")
 
-    monkeypatch.setattr(build, "read_streams", no_log_may_be_read)
-    monkeypatch.setattr(build, "discover_scenes", no_log_may_be_read)
+    monkeypatch.setattr(workers, "read_streams", no_log_may_be_read)  # where they are looked up
+    monkeypatch.setattr(session, "discover_scenes", no_log_may_be_read)
+    monkeypatch.setattr(console, "discover_scenes", no_log_may_be_read)
     with pytest.raises(SystemExit) as exit_info:
         main(["build-targets", "--session", "4", "--raw-root", str(tmp_path), "--out", str(tmp_path / "out"),
               "--workers", "1", "--set", override])

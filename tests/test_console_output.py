@@ -6,7 +6,7 @@ from pathlib import Path
 
 import pytest
 
-from uscenes_tools.build import BuildSummary, _print_summary
+from uscenes_tools.build import BuildSummary, print_summary
 from uscenes_tools.diagnose import Diagnosis
 from uscenes_tools.sim.manifest import Manifest, fault_summary
 
@@ -21,7 +21,7 @@ SUMMARY = BuildSummary(
 
 
 def test_brief_summary_is_one_line_with_counts_and_the_diagnosis_under_it(capsys: pytest.CaptureFixture[str]) -> None:
-    _print_summary(SUMMARY, brief=True)
+    print_summary(SUMMARY, brief=True)
     lines = capsys.readouterr().out.splitlines()
     assert len(lines) == 2, lines
     assert lines[0].startswith("session_02: 695 of 708 frames written")
@@ -30,7 +30,7 @@ def test_brief_summary_is_one_line_with_counts_and_the_diagnosis_under_it(capsys
 
 
 def test_full_summary_lists_every_drop_jump_and_warning(capsys: pytest.CaptureFixture[str]) -> None:
-    _print_summary(SUMMARY)
+    print_summary(SUMMARY)
     out = capsys.readouterr().out
     assert "dropped     13  no_sonar_in_tolerance" in out
     assert out.count("  warning: scene_") == 2 and "  clock jump: scene_001" in out

@@ -85,13 +85,13 @@ child.wait()
 """
 _WORKER = """
 import pathlib, sys, time, types
-from uscenes_tools import build
+from uscenes_tools.build import workers as build
 
 def no_prctl(*args, **kwargs):
     raise OSError("no prctl here")
 
 build.ctypes = types.SimpleNamespace(CDLL=no_prctl)  # as where prctl is missing
-build._die_with_parent(int(sys.argv[1]))
+build.die_with_parent(int(sys.argv[1]))
 pathlib.Path(sys.argv[2]).write_text("watching")
 time.sleep(120)
 """
