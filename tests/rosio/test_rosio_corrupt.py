@@ -20,8 +20,8 @@ from uscenes_tools.errors import LogReadError, LogWriteError
 from uscenes_tools.records import SonarScan
 from uscenes_tools.rosio import LogWriter, convert, open_log, read_streams
 from uscenes_tools.rosio.mcap_source import McapSource
+from uscenes_tools.rosio.rosbag1_source import Rosbag1Source
 from uscenes_tools.rosio.rosbag2_source import Sqlite3Source
-from uscenes_tools.rosio.rosbags_source import RosbagsSource
 
 from .conftest import REAL_DATA, T0, log_path, make_rig_log, write_rig_log
 
@@ -239,7 +239,7 @@ def test_bug_in_a_decoder_surfaces(tmp_path: Path, fmt: str,
     def buggy(*args: object) -> object:
         return undefined_name  # type: ignore[name-defined]  # noqa: F821 - the bug
 
-    source = {"mcap": McapSource, "db3": Sqlite3Source, "bag": RosbagsSource}[fmt]
+    source = {"mcap": McapSource, "db3": Sqlite3Source, "bag": Rosbag1Source}[fmt]
     attribute = "_deserializer" if fmt == "mcap" else "_decoder"
     monkeypatch.setattr(source, attribute, lambda *args: buggy)
     with pytest.raises(NameError, match="undefined_name"):

@@ -37,8 +37,8 @@ from . import convert
 from ._ros import typestore
 from .mcap_source import McapSource
 from .pointcloud2 import PointCloud2Error
+from .rosbag1_source import Rosbag1Source
 from .rosbag2_source import Rosbag2Source
-from .rosbags_source import RosbagsSource
 from .sonar_source import BITMAP_IMAGE, RANGE_IMAGE, NativeSonarSource, range_image_to_scan
 from .source import DEFAULT_OPTIONS, LogSource, RawMessage, ReaderOptions, TopicInfo, shortfalls
 from .transforms import complete_static, poses_from_tf, tf_cycle, unique_static
@@ -62,7 +62,7 @@ def open_log(path: Path, options: ReaderOptions = DEFAULT_OPTIONS) -> LogSource:
         raise LogReadError(f"{path}: no such file or directory (expected a {SUPPORTED})")
     if path.name == "metadata.yaml" or path.suffix == ".db3":
         return Rosbag2Source(path.parent, options)
-    readers = {".mcap": McapSource, ".bag": RosbagsSource, ".sonar": NativeSonarSource}
+    readers = {".mcap": McapSource, ".bag": Rosbag1Source, ".sonar": NativeSonarSource}
     reader = readers.get(path.suffix)
     if reader is None:
         raise LogReadError(f"{path}: unknown log format {path.suffix or '(no suffix)'!r}; "

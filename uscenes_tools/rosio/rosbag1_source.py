@@ -49,7 +49,7 @@ _CONTAINER_ERRORS = (
 )
 
 
-class RosbagsSource(LogSource):
+class Rosbag1Source(LogSource):
     """A ROS 1 ``.bag`` (``kind == "rosbag1"``)."""
 
     kind = "rosbag1"
