@@ -3,10 +3,12 @@ pose in the BEV reference frame, per sample.
 
 Conventions (one for the loader, the visible mask and every projection):
 
-- Pixel coordinates span ``[0, W] x [0, H]`` (pixel k covers [k, k + 1)), as the shards' K and
-  ``uscenes_tools.masks.camera_visible_mask`` use them. Rescaling an image by ``s`` scales
-  ``fx, cx`` (``fy, cy``) by ``s``; ``F.grid_sample(align_corners=False)`` addresses the same
-  extent by ``x_n = 2 u / W - 1``.
+- Pixel centres are integers, as in OpenCV, ROS ``CameraInfo`` and the simulator: pixel k is
+  centred at u = k and covers [k - 0.5, k + 0.5), so the image spans ``[-0.5, W - 0.5]``
+  (``uscenes_tools.masks.camera_visible_mask`` uses the same extent). Resizing an image by
+  ``s`` (``cv2.resize`` aligns pixel centres) maps u to ``s (u + 0.5) - 0.5``: ``fx -> s fx``,
+  ``cx -> s (cx + 0.5) - 0.5``. ``F.grid_sample(align_corners=False)`` addresses the extent by
+  ``x_n = 2 (u + 0.5) / W - 1``. Mirroring maps column k to ``W - 1 - k``.
 - No distortion past the loader: the loader undistorts every image to its own K (one remap
   per camera, ``undistort_maps``), so the pinhole ``u = fx x / z + cx`` is exact for the image
   the model gets, and it is the pinhole the visible mask was computed with.
@@ -60,12 +62,19 @@ class CameraGeometry:
 
 
 def rescale_intrinsics(K: np.ndarray, from_wh: tuple[int, int], to_wh: tuple[int, int]) -> np.ndarray:
-    """K of an image of size ``from_wh`` -> K of the same image resized to ``to_wh`` (W, H)."""
+    """K of an image of size ``from_wh`` -> K of the same image resized to ``to_wh`` (W, H).
+
+    Integer pixel centres: ``u' + 0.5 = s (u + 0.5)``, so the principal point moves by
+    ``(s - 1) / 2`` besides scaling (a skew scales with ``sx``).
+    """
     sx, sy = to_wh[0] / from_wh[0], to_wh[1] / from_wh[1]
-    return np.diag([sx, sy, 1.0]) @ np.asarray(K, dtype=np.float64)
+    K2 = np.diag([sx, sy, 1.0]) @ np.asarray(K, dtype=np.float64)
+    K2[0, 2] += 0.5 * (sx - 1.0)
+    K2[1, 2] += 0.5 * (sy - 1.0)
+    return K2
 
 
-# Mirrors of the flip: u -> W - u in the image is x -> -x in the optical frame; y -> -y in the BEV.
+# Mirrors of the flip: u -> W - 1 - u in the image is x -> -x in the optical frame; y -> -y in the BEV.
 _FLIP_CAMERA = np.diag([-1.0, 1.0, 1.0, 1.0])
 _FLIP_BEV = np.diag([1.0, -1.0, 1.0, 1.0])
 
@@ -74,13 +83,14 @@ def flip_geometry(K: np.ndarray, T_ref_camera: np.ndarray, width: int) -> tuple[
     """The geometry of the BEV flip (image mirrored along u, BEV along y).
 
     A point p of the flipped world is ``F_bev p`` of the original; its pixel in the mirrored
-    image is ``W - u``. With ``c = T_camera_ref F_bev p'`` the original camera coordinates,
-    ``W - u = fx (-c_x) / c_z + (W - cx)``: the flipped camera is ``F_cam c`` with
-    ``cx' = W - cx``. So ``T'_ref_camera = F_bev T_ref_camera F_cam`` (still a rotation: two
-    reflections) and ``K'`` is K with ``cx -> W - cx`` (a skew would change sign too).
+    image is ``W - 1 - u`` (integer pixel centres: column k becomes column W - 1 - k). With
+    ``c = T_camera_ref F_bev p'`` the original camera coordinates,
+    ``W - 1 - u = fx (-c_x) / c_z + (W - 1 - cx)``: the flipped camera is ``F_cam c`` with
+    ``cx' = W - 1 - cx``. So ``T'_ref_camera = F_bev T_ref_camera F_cam`` (still a rotation:
+    two reflections) and ``K'`` is K with ``cx -> W - 1 - cx`` (a skew would change sign too).
     """
     K2 = np.asarray(K, dtype=np.float64).copy()
-    K2[0, 2] = width - K2[0, 2]
+    K2[0, 2] = width - 1.0 - K2[0, 2]
     K2[0, 1] = -K2[0, 1]
     return K2, _FLIP_BEV @ np.asarray(T_ref_camera, dtype=np.float64) @ _FLIP_CAMERA
 
@@ -109,7 +119,7 @@ def project_points(points_ref: torch.Tensor, geometry: CameraGeometry, image_siz
     pix = cam @ geometry.K.transpose(1, 2)
     u, v = pix[..., 0] / safe, pix[..., 1] / safe
     h, w = image_size
-    uv = torch.stack([2 * u / w - 1, 2 * v / h - 1], dim=-1)
+    uv = torch.stack([2 * (u + 0.5) / w - 1, 2 * (v + 0.5) / h - 1], dim=-1)
     inside = (uv.abs() <= 1).all(dim=-1)
     in_view = front & inside
     uv = torch.where(front[..., None], uv, torch.full_like(uv, -2.0))
@@ -119,7 +129,7 @@ def project_points(points_ref: torch.Tensor, geometry: CameraGeometry, image_siz
 def normalised_to_pixels(uv: torch.Tensor, image_size: tuple[int, int]) -> torch.Tensor:
     """Inverse of the ``grid_sample`` normalisation: ``(..., 2)`` -> pixels (u, v)."""
     h, w = image_size
-    return torch.stack([(uv[..., 0] + 1) * w / 2, (uv[..., 1] + 1) * h / 2], dim=-1)
+    return torch.stack([(uv[..., 0] + 1) * w / 2 - 0.5, (uv[..., 1] + 1) * h / 2 - 0.5], dim=-1)
 
 
 def unproject_pixels(uv_pixels: torch.Tensor, depth: torch.Tensor, geometry: CameraGeometry) -> torch.Tensor:
@@ -145,8 +155,7 @@ def undistort_maps(K: np.ndarray, D: np.ndarray, model: str, size_wh: tuple[int,
     D = np.asarray(D, dtype=np.float64)
     if not model or not np.any(D):
         return None
-    # OpenCV's maps put pixel centres at integers; ours at k + 0.5 (the [0, W] extent).
-    K = np.asarray(K, dtype=np.float64) - np.array([[0, 0, 0.5], [0, 0, 0.5], [0, 0, 0]])
+    K = np.asarray(K, dtype=np.float64)
     if model == "equidistant":
         return cv2.fisheye.initUndistortRectifyMap(K, D[:4], np.eye(3), K, size_wh, cv2.CV_32FC1)
     return cv2.initUndistortRectifyMap(K, D, np.eye(3), K, size_wh, cv2.CV_32FC1)
@@ -159,11 +168,12 @@ R_REF_OPTICAL = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
 def pinhole_camera(image_size: tuple[int, int], hfov_deg: float = 80.0, pitch_deg: float = 14.0,
                    position: tuple[float, float, float] = (-0.1, 0.0, 0.3)) -> tuple[np.ndarray, np.ndarray]:
     """(K, T_ref_camera) of a forward camera pitched down by ``pitch_deg`` at ``position`` in
-    the BEV frame, principal point at the image centre: the demo rig's kind of camera (above
+    the BEV frame, principal point at the image centre ((W - 1) / 2 with integer pixel
+    centres): the demo rig's kind of camera (above
     and a little behind the sonar), for synthetic batches (benchmarks, GPU check, tests)."""
     h, w = image_size
     f = 0.5 * w / np.tan(np.radians(hfov_deg) / 2)
-    K = np.array([[f, 0.0, w / 2], [0.0, f, h / 2], [0.0, 0.0, 1.0]])
+    K = np.array([[f, 0.0, (w - 1) / 2], [0.0, f, (h - 1) / 2], [0.0, 0.0, 1.0]])
     p = np.radians(pitch_deg)  # about the reference y axis; positive looks down
     R_pitch = np.array([[np.cos(p), 0.0, np.sin(p)], [0.0, 1.0, 0.0], [-np.sin(p), 0.0, np.cos(p)]])
     T = np.eye(4)

@@ -19,8 +19,10 @@ R_REF_OPTICAL_LEVEL = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0
 
 
 def _camera(hfov_deg: float = 60.0, width: int = 640, height: int = 480) -> CameraInfo:
+    """A centred pinhole: with integer pixel centres the image spans [-0.5, width - 0.5], so its
+    centre, and the principal point of a symmetric camera, is (width - 1) / 2."""
     fx = (width / 2) / np.tan(np.radians(hfov_deg / 2))
-    K = np.array([[fx, 0.0, width / 2], [0.0, fx, height / 2], [0.0, 0.0, 1.0]])
+    K = np.array([[fx, 0.0, (width - 1) / 2], [0.0, fx, (height - 1) / 2], [0.0, 0.0, 1.0]])
     return CameraInfo(stamp_ns=0, frame_id="camera_optical_frame", width=width, height=height,
                       K=K, D=np.zeros(5))
 

@@ -45,8 +45,9 @@ def camera_visible_mask(
     """(X, Y) bool: cells in the camera's horizontal field of view, within the polar sector.
 
     A cell is visible when the vertical line through its centre meets the camera's view
-    frustum: the undistorted pinhole of ``camera_info`` (K, width, height; the image spans
-    pixel coordinates [0, width] x [0, height], as ``CameraInfo.horizontal_fov_rad`` assumes),
+    frustum: the undistorted pinhole of ``camera_info`` (K, width, height; integer pixel
+    centres as in OpenCV and ROS, so the image spans [-0.5, width - 0.5] x
+    [-0.5, height - 0.5], as ``CameraInfo.horizontal_fov_rad`` assumes),
     optical axis = camera z, image x = camera x (OpenCV / ROS optical frame). That is the
     frustum projected onto the horizontal plane of the reference frame. For a level camera it
     is exactly the wedge between the two horizontal FOV edge rays, apex at the projected camera
@@ -103,7 +104,8 @@ def _intersect(alpha, beta, lower, upper, feasible) -> None:
 
 
 def _image_bounds(info: CameraInfo) -> tuple[float, float, float, float]:
-    """Normalised image extent (x_lo, x_hi, y_lo, y_hi) of the undistorted pinhole."""
+    """Normalised image extent (x_lo, x_hi, y_lo, y_hi) of the undistorted pinhole: the outer
+    edges of the first and last pixels, at -0.5 and width - 0.5 (integer pixel centres)."""
     K = np.asarray(info.K, dtype=np.float64)
     if K.shape != (3, 3) or not np.isfinite(K).all():
         raise StageError(f"camera_info {info.frame_id!r}: expected a finite (3, 3) K, got {K.shape}")
@@ -113,7 +115,7 @@ def _image_bounds(info: CameraInfo) -> tuple[float, float, float, float]:
             f"camera_info {info.frame_id!r}: expected fx, fy > 0 and a positive image size, "
             f"got fx={fx}, fy={fy}, {info.width} x {info.height}"
         )
-    return (-cx / fx, (info.width - cx) / fx, -cy / fy, (info.height - cy) / fy)
+    return ((-0.5 - cx) / fx, (info.width - 0.5 - cx) / fx, (-0.5 - cy) / fy, (info.height - 0.5 - cy) / fy)
 
 
 def _checked_pose(T: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

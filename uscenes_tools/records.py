@@ -63,9 +63,10 @@ class CameraInfo:
 
     @property
     def horizontal_fov_rad(self) -> float:
-        """Full horizontal field of view of the undistorted pinhole, in radians."""
+        """Full horizontal field of view of the undistorted pinhole, in radians, between the
+        outer edges of the first and last columns (integer pixel centres: -0.5 and W - 0.5)."""
         fx, cx = float(self.K[0, 0]), float(self.K[0, 2])
-        return float(np.arctan2(cx, fx) + np.arctan2(self.width - cx, fx))
+        return float(np.arctan2(cx + 0.5, fx) + np.arctan2(self.width - 0.5 - cx, fx))
 
 
 @dataclass(frozen=True, slots=True)

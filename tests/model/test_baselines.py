@@ -36,13 +36,14 @@ def _geometry(size, batch: int = 2, **camera) -> CameraGeometry:
 
 
 def _cv2_normalised(points: np.ndarray, K: np.ndarray, T_ref_camera: np.ndarray, size) -> np.ndarray:
-    """Normalised (grid_sample) coordinates of the points in front of the camera."""
+    """Normalised (grid_sample) coordinates of the points in front of the camera (integer pixel
+    centres: the image spans [-0.5, W - 0.5])."""
     T = np.linalg.inv(T_ref_camera)
     front = (points @ T[:3, :3].T + T[:3, 3])[:, 2] > 1e-3
     rvec, _ = cv2.Rodrigues(T[:3, :3])
     pixels, _ = cv2.projectPoints(points[front].reshape(-1, 1, 3).astype(np.float64), rvec, T[:3, 3], K, np.zeros(5))
     h, w = size
-    return pixels.reshape(-1, 2) / np.array([w, h]) * 2 - 1
+    return (pixels.reshape(-1, 2) + 0.5) / np.array([w, h]) * 2 - 1
 
 
 def test_every_method_is_registered_with_a_table_label() -> None:
@@ -100,7 +101,7 @@ def test_lift_splat_frustum_points_project_back_onto_their_pixels(name: str) -> 
     h, w = size
     for depth_bin in points:
         normalised = _cv2_normalised(depth_bin, K, T, size)
-        np.testing.assert_allclose((normalised + 1) / 2 * np.array([w, h]), pixels, atol=1e-3)
+        np.testing.assert_allclose((normalised + 1) / 2 * np.array([w, h]) - 0.5, pixels, atol=1e-3)
 
 
 def _randomised(model: torch.nn.Module) -> torch.nn.Module:

@@ -64,10 +64,10 @@ def test_unprojection_inverts_projection() -> None:
 
 
 def _render_points(points: np.ndarray, K: np.ndarray, T: np.ndarray) -> np.ndarray:
-    """A synthetic frame: one bright pixel per 3-D point (pixel k covers [k, k + 1))."""
+    """A synthetic frame: one bright pixel per 3-D point (pixel k covers [k - 0.5, k + 0.5))."""
     image = np.zeros((*SIZE, 3), np.uint8)
     for u, v in _cv2_pixels(points, K, T):
-        image[int(np.floor(v)), int(np.floor(u))] = 255
+        image[int(np.floor(v + 0.5)), int(np.floor(u + 0.5))] = 255
     return image
 
 
@@ -80,11 +80,11 @@ def test_flipped_geometry_is_the_geometry_of_the_flipped_image() -> None:
     mirrored = points * np.array([1.0, -1.0, 1.0])
     np.testing.assert_array_equal(_render_points(mirrored, K2, T2), flipped_image)
     np.testing.assert_allclose(np.linalg.det(T2[:3, :3]), 1.0, atol=1e-9)  # still a rotation
-    # And through the model's projection helper: u' = W - u for every point.
+    # And through the model's projection helper: u' = W - 1 - u for every point.
     uv, _, _ = project_points(torch.tensor(points), CameraGeometry.stack(K[None], T[None]), SIZE)
     uv2, _, _ = project_points(torch.tensor(mirrored), CameraGeometry.stack(K2[None], T2[None]), SIZE)
     p, p2 = normalised_to_pixels(uv, SIZE)[0], normalised_to_pixels(uv2, SIZE)[0]
-    torch.testing.assert_close(p2[:, 0], SIZE[1] - p[:, 0], atol=1e-3, rtol=0)
+    torch.testing.assert_close(p2[:, 0], SIZE[1] - 1 - p[:, 0], atol=1e-3, rtol=0)
     torch.testing.assert_close(p2[:, 1], p[:, 1], atol=1e-3, rtol=0)
 
 
@@ -96,11 +96,11 @@ def test_the_loader_undistorts_to_the_pinhole_of_the_same_K() -> None:
     u, v = _cv2_pixels(point, K, T)[0]
     assert np.hypot(u - u_d, v - v_d) > 5  # the distortion moves it visibly
     image = np.zeros((180, 320, 3), np.uint8)
-    cv2.circle(image, (round(u_d - 0.5), round(v_d - 0.5)), 2, (255, 255, 255), -1)
+    cv2.circle(image, (round(u_d), round(v_d)), 2, (255, 255, 255), -1)
     out = Undistorter()(image, Lens(K, D, "plumb_bob"), (320, 180))
     rows, cols = np.nonzero(out[..., 0] > 60)
     weights = out[rows, cols, 0].astype(float)
-    centre = np.array([(cols * weights).sum(), (rows * weights).sum()]) / weights.sum() + 0.5
+    centre = np.array([(cols * weights).sum(), (rows * weights).sum()]) / weights.sum()
     np.testing.assert_allclose(centre, [u, v], atol=0.6)
 
 
@@ -150,3 +150,54 @@ def test_mixup_partners_of_projection_models_share_the_geometry() -> None:
         assert sorted(partner) == list(range(8))  # a permutation: every frame is used once
     alone = CameraGeometry.stack(np.stack([K, K2]), np.stack([T, T2]))
     assert geometry_partners(alone, np.random.default_rng(0)).tolist() == [0, 1]  # mixed with itself
+
+
+def _simulator_camera(width: int = 640, height: int = 360):
+    """The demo rig's camera as the simulator renders it, without distortion, and its pose."""
+    from uscenes_tools.sim.camera import PinholeCamera
+    from uscenes_tools.sim.params import RigParams
+
+    camera = PinholeCamera.from_rig(RigParams(), width, height)
+    _, T = pinhole_camera((height, width), pitch_deg=10.0, position=(-0.1, 0.05, 0.3))
+    return PinholeCamera(width, height, camera.K, np.zeros(5)), T
+
+
+def _point_seen_by_pixel(camera, T_ref_camera: np.ndarray, u: int, v: int, depth: float) -> np.ndarray:
+    """The reference-frame point on the ray the simulator renders pixel (u, v) with."""
+    ray = camera.pixel_rays()[v * camera.width + u].astype(np.float64)
+    optical = ray / ray[2] * depth
+    return (T_ref_camera[:3, :3] @ optical + T_ref_camera[:3, 3])[None]
+
+
+def test_a_point_projects_onto_the_pixel_the_simulator_renders_it_at() -> None:
+    camera, T = _simulator_camera()
+    u0, v0 = 417, 93
+    point = _point_seen_by_pixel(camera, T, u0, v0, depth=4.0)
+    size = (camera.height, camera.width)
+    uv, in_view, _ = project_points(torch.tensor(point), CameraGeometry.stack(camera.K[None], T[None]), size)
+    np.testing.assert_allclose(normalised_to_pixels(uv, size)[0, 0].numpy(), [u0, v0], atol=1e-3)
+    assert in_view.all()
+
+
+def test_after_the_loaders_resize_the_point_still_lands_on_its_blob() -> None:
+    """A blob rendered around pixel (u0, v0), JPEG-coded and resized by the loader, is centred
+    where the rescaled K projects the point that pixel sees (integer pixel centres: off by
+    (s - 1) / 2 = 0.41 px at this scale under the [0, W] convention)."""
+    from aquabev.data import decode_resized
+
+    camera, T = _simulator_camera()
+    u0, v0 = 417, 93
+    point = _point_seen_by_pixel(camera, T, u0, v0, depth=4.0)
+    u, v = np.meshgrid(np.arange(camera.width), np.arange(camera.height))
+    blob = 255 * np.exp(-((u - u0) ** 2 + (v - v0) ** 2) / (2 * 6.0 ** 2))
+    ok, jpeg = cv2.imencode(".jpg", np.repeat(blob[..., None], 3, axis=2).astype(np.uint8),
+                            [cv2.IMWRITE_JPEG_QUALITY, 98])
+    assert ok
+    for size in [(64, 112), (180, 320)]:  # (H, W): a DCT-reduced decode plus area resize, and one exactly at 1/2
+        image = decode_resized(jpeg.tobytes(), "jpeg", camera.width, camera.height, size)[..., 0].astype(float)
+        rows, cols = np.nonzero(image > 8)
+        weights = image[rows, cols]
+        centre = np.array([(cols * weights).sum(), (rows * weights).sum()]) / weights.sum()
+        K = rescale_intrinsics(camera.K, (camera.width, camera.height), (size[1], size[0]))
+        uv, _, _ = project_points(torch.tensor(point), CameraGeometry.stack(K[None], T[None]), size)
+        np.testing.assert_allclose(normalised_to_pixels(uv, size)[0, 0].numpy(), centre, atol=0.08)

@@ -62,8 +62,9 @@ class LiftSplat(nn.Module):
         """Pixels of the feature map's cell centres in input pixels ``(P, 2)`` and their points
         at every depth bin in the BEV frame ``(B, D, P, 3)``."""
         (h, w), (H, W) = shape, self.image_size
-        v, u = torch.meshgrid((torch.arange(h, device=self.depths.device) + 0.5) * H / h,
-                              (torch.arange(w, device=self.depths.device) + 0.5) * W / w, indexing="ij")
+        # A feature cell spans H / h input pixels; its centre in integer-centred pixels.
+        v, u = torch.meshgrid((torch.arange(h, device=self.depths.device) + 0.5) * H / h - 0.5,
+                              (torch.arange(w, device=self.depths.device) + 0.5) * W / w - 0.5, indexing="ij")
         pixels = torch.stack([u.flatten(), v.flatten()], -1)
         return pixels, unproject_pixels(pixels, self.depths, geometry)
 
