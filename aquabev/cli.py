@@ -1,4 +1,4 @@
-"""``aquabev`` command line: train, eval, predict, benchmark.
+"""``aquabev`` command line: train, eval, predict, score, benchmark.
 
 A thin shell: each command parses options, calls one function and reports. torch and timm are
 imported inside the commands, so ``--help`` is instant.
@@ -117,22 +117,44 @@ def eval_command(checkpoint: Path, shards: Path, session_spec: str | None, out: 
 
 @cli.command("predict")
 @click.option("--checkpoint", type=click.Path(path_type=Path, dir_okay=False), required=True)
-@click.argument("images", nargs=-1, required=True, type=click.Path(path_type=Path, dir_okay=False))
-@click.option("--out", type=click.Path(path_type=Path, file_okay=False), default=Path("predictions"),
-              show_default=True)
+@click.argument("images", nargs=-1, type=click.Path(path_type=Path, dir_okay=False))
+@click.option("--shards", type=click.Path(path_type=Path, file_okay=False), default=None,
+              help="Predict every frame of a built session instead of IMAGE...: writes a predictions "
+                   "store (Zarr v3, docs/predictions_format.md) that `aquabev score` reads.")
+@click.option("--session", type=int, default=None, help="With --shards: the session to predict.")
+@click.option("--encoding", type=click.Choice(["uint8", "float16", "float32", "binary"]), default="uint8",
+              show_default=True, help="With --shards: how probabilities are stored (every encoding keeps the "
+                                      "p > 0.5 decisions exactly).")
+@click.option("--out", type=click.Path(path_type=Path, file_okay=False), default=None,
+              help="Output directory for IMAGE... (default: predictions/), or the predictions store "
+                   "with --shards (e.g. preds.zarr).")
 @click.option("--device", default=None, help="cpu, cuda, ... (default: cuda if available).")
+@click.option("--batch-size", type=int, default=None, help="With --shards; default: the config's eval_batch_size.")
+@click.option("--workers", type=int, default=2, show_default=True, help="With --shards: loader worker processes.")
 @click.option("--calibration", type=click.Path(path_type=Path, dir_okay=False), default=None,
               help="Camera of the images: CameraInfo-style YAML/JSON plus T_ref_camera (4x4, camera "
                    "optical frame -> BEV frame). Required by projection-based models.")
 @click.option("--shard-frame", default=None, metavar="SESSION_DIR:ROW",
               help="Take the camera from a frame of a built session instead of --calibration.")
-def predict_command(checkpoint: Path, images: tuple[Path, ...], out: Path, device: str | None,
-                    calibration: Path | None, shard_frame: str | None) -> None:
-    """BEV occupancy of IMAGE... as <stem>_bev.png and <stem>_bev.npz."""
+@click.option("--no-progress", is_flag=True)
+def predict_command(checkpoint: Path, images: tuple[Path, ...], shards: Path | None, session: int | None,
+                    encoding: str, out: Path | None, device: str | None, batch_size: int | None, workers: int,
+                    calibration: Path | None, shard_frame: str | None, no_progress: bool) -> None:
+    """BEV occupancy of IMAGE... (<stem>_bev.png and <stem>_bev.npz), or of every frame of a
+    built session (--shards DIR --session N --out preds.zarr)."""
     from uscenes_tools.errors import ConfigError
 
-    from .predict import predict_images, read_calibration, shard_calibration
+    from .predict import predict_images, predict_session, read_calibration, shard_calibration
 
+    if shards is not None:
+        if images or session is None or out is None:
+            raise ConfigError("predict --shards: pass --session N and --out PREDICTIONS.zarr, and no IMAGE")
+        written = predict_session(checkpoint, shards, session, out, device, batch_size, workers, encoding,
+                                  progress=not no_progress)
+        click.echo(f"predictions: {written}")
+        return
+    if not images:
+        raise ConfigError("predict: give IMAGE... files, or --shards DIR --session N --out PREDICTIONS.zarr")
     if calibration is not None and shard_frame is not None:
         raise ConfigError("predict: pass --calibration or --shard-frame, not both")
     camera = read_calibration(calibration) if calibration is not None else None
@@ -141,8 +163,37 @@ def predict_command(checkpoint: Path, images: tuple[Path, ...], out: Path, devic
         if not where or not row.isdigit():
             raise ConfigError(f"--shard-frame {shard_frame!r}: expected SESSION_DIR:ROW, e.g. data/targets/session_04:12")
         camera = shard_calibration(Path(where), int(row))
-    for path in predict_images(checkpoint, list(images), out, device, calibration=camera):
+    for path in predict_images(checkpoint, list(images), out or Path("predictions"), device, calibration=camera):
         click.echo(str(path))
+
+
+@cli.command("score")
+@click.option("--predictions", type=click.Path(path_type=Path, file_okay=False), required=True,
+              help="A predictions store (docs/predictions_format.md), e.g. from `aquabev predict --shards`.")
+@click.option("--shards", type=click.Path(path_type=Path, file_okay=False), required=True,
+              help="Directory holding session_NN/ (the targets).")
+@click.option("--session", type=int, required=True, help="The session the predictions are of.")
+@click.option("--out", type=click.Path(path_type=Path, file_okay=False), required=True,
+              help="Writes metrics.json and frames.parquet here.")
+@click.option("--allow-missing", is_flag=True, help="Score frames without a prediction as all-free "
+                                                    "(default: refuse them).")
+def score_command(predictions: Path, shards: Path, session: int, out: Path, allow_missing: bool) -> None:
+    """Score any model's predictions with the metrics of `aquabev eval`."""
+    from uscenes_tools.sessions import session_dirname
+
+    from .score import score
+
+    report = score(predictions, shards / session_dirname(session), out, allow_missing)
+    m = report.metrics
+    click.echo(f"{predictions} on session {session}, {m['frames']} frames:")
+    for key in ("visible_iou", "observed_iou", "near_iou", "mid_iou", "far_iou", "range_macro", "bf1"):
+        click.echo(f"  {key:13s} {100 * m[key]:6.2f}")
+    click.echo(f"  {'chamfer_m':13s} {m['chamfer_m']:6.3f}")
+    spread = m["logit_spread"]
+    click.echo(f"  {'logit_spread':13s} " + ("  null" if spread is None else f"{spread:6.3f}"))
+    for note in report.notes:
+        click.echo(f"note: {note}")
+    click.echo(f"written to {out}")
 
 
 @cli.command("benchmark")

@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import json
 import logging
-import math
 from collections.abc import Iterator, Sequence
 from contextlib import nullcontext
 from dataclasses import asdict, dataclass
@@ -34,7 +33,7 @@ from uscenes_tools.targets_format import encode_cells
 from . import metrics as metrics_mod
 from .checkpoint import load_model
 from .data import ShardDataset, batch_geometry, sequential_batches
-from .metrics import MetricAccumulator
+from .metrics import LogitSpread, MetricAccumulator, json_safe
 from .model.aquabev import VARIANTS, BevModel
 from .tables import results_table
 
@@ -111,30 +110,6 @@ def evaluate_model(model: BevModel, dataset: ShardDataset, indices: Sequence[int
     return EvalResult({**acc.summary(), "logit_spread": spread.value()}, rows, examples)
 
 
-class LogitSpread:
-    """How much a model's output depends on the image: the standard deviation over frames of
-    each valid cell's logit, averaged over the cells. 0 for the prior (one map for every
-    frame); a model that only learned a calibrated map scores near 0 too, whatever its IoU."""
-
-    def __init__(self, valid: np.ndarray) -> None:
-        self.valid, self.count = valid, 0
-        self.total = np.zeros(int(valid.sum()))
-        self.squares = np.zeros(int(valid.sum()))
-
-    def update(self, probs: np.ndarray) -> None:
-        p = np.clip(probs[:, self.valid].astype(np.float64), 1e-6, 1 - 1e-6)
-        logits = np.log(p) - np.log1p(-p)
-        self.count += len(logits)
-        self.total += logits.sum(axis=0)
-        self.squares += (logits ** 2).sum(axis=0)
-
-    def value(self) -> float:
-        if self.count == 0:
-            return math.nan
-        mean = self.total / self.count
-        return float(np.sqrt(np.maximum(self.squares / self.count - mean ** 2, 0.0)).mean())
-
-
 def _identity_columns(dataset: ShardDataset, rows: list[dict[str, Any]]) -> None:
     """Add scene, frame index and RGB stamp from each session's frame index (in place)."""
     by_session = {info.session: k for k, info in enumerate(dataset.sessions)}
@@ -144,19 +119,6 @@ def _identity_columns(dataset: ShardDataset, rows: list[dict[str, Any]]) -> None
         row["scene"] = index.column("scene")[r].as_py()
         row["frame"] = int(index.column("frame_index")[r].as_py())
         row["stamp_ns"] = int(index.column("stamp_ns")[r].as_py())
-
-
-def json_safe(value: Any) -> Any:
-    """NaN -> None (JSON null), recursively; numpy scalars -> Python."""
-    if isinstance(value, dict):
-        return {k: json_safe(v) for k, v in value.items()}
-    if isinstance(value, list | tuple):
-        return [json_safe(v) for v in value]
-    if isinstance(value, np.generic):
-        value = value.item()
-    if isinstance(value, float) and math.isnan(value):
-        return None
-    return value
 
 
 @dataclass(frozen=True, kw_only=True)

@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 from scipy import ndimage
@@ -162,3 +163,43 @@ class MetricAccumulator:
             out[f"{name}_iou_frame_mean"] = float(np.mean(finite)) if finite else math.nan
         out["frames"] = self.frames
         return out
+
+
+class LogitSpread:
+    """How much a model's output depends on the image: the standard deviation over frames of
+    each valid cell's logit, averaged over the cells. 0 for the prior (one map for every
+    frame); a model that only learned a calibrated map scores near 0 too, whatever its IoU."""
+
+    def __init__(self, valid: np.ndarray) -> None:
+        self.valid, self.count = valid, 0
+        self.total = np.zeros(int(valid.sum()))
+        self.squares = np.zeros(int(valid.sum()))
+
+    def update(self, probs: np.ndarray) -> None:
+        """Add frames ``(B, X, Y)``. Summed frame by frame, so the value does not depend on how
+        the frames were batched (``aquabev score`` reads other batches than ``eval``)."""
+        p = np.clip(probs[:, self.valid].astype(np.float64), 1e-6, 1 - 1e-6)
+        logits = np.log(p) - np.log1p(-p)
+        self.count += len(logits)
+        for frame in logits:
+            self.total += frame
+            self.squares += frame ** 2
+
+    def value(self) -> float:
+        if self.count == 0:
+            return math.nan
+        mean = self.total / self.count
+        return float(np.sqrt(np.maximum(self.squares / self.count - mean ** 2, 0.0)).mean())
+
+
+def json_safe(value: Any) -> Any:
+    """NaN -> None (JSON null), recursively; numpy scalars -> Python."""
+    if isinstance(value, dict):
+        return {k: json_safe(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [json_safe(v) for v in value]
+    if isinstance(value, np.generic):
+        value = value.item()
+    if isinstance(value, float) and math.isnan(value):
+        return None
+    return value

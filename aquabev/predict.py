@@ -150,3 +150,34 @@ def _write(stem: Path, prob: np.ndarray, valid: np.ndarray, grid) -> Path:
                         y_min=grid.y_min, y_max=grid.y_max)
     save_probability_png(stem.with_suffix(".png"), prob, valid)
     return npz
+
+
+def predict_session(checkpoint: Path, shards: Path, session: int, out: Path, device: str | None = None,
+                    batch_size: int | None = None, num_workers: int = 2, encoding: str = "uint8",
+                    progress: bool = True) -> Path:
+    """Every frame of a built session -> a predictions store at ``out``
+    (``aquabev.predictions_format``), in the frames' order, batched as ``aquabev eval`` batches
+    them, so that ``aquabev score`` on it reproduces ``eval``."""
+    from tqdm import tqdm
+
+    from .data import ShardDataset
+    from .evaluate import predict_batches
+    from .predictions_format import PredictionsHeader, PredictionsWriter
+
+    dev = pick_device(device)
+    model, cfg, payload = load_model(checkpoint, dev)
+    dataset = ShardDataset(shards, [session], cfg.data.image_size)
+    reader = dataset.reader(0)
+    producer = {"tool": "aquabev predict", "checkpoint": str(checkpoint), "config": cfg.name,
+                "variant": cfg.model.variant, "epoch": payload.get("epoch")}
+    header = PredictionsHeader(session=session, scenes=list(reader.scenes), grid=dataset.grid,
+                               encoding=encoding, producer=producer)
+    writer = PredictionsWriter(out, header, len(dataset), valid=model.valid.cpu().numpy())
+    batches = predict_batches(model, dataset, range(len(dataset)), batch_size or cfg.train.eval_batch_size,
+                              dev, num_workers, cfg.train.amp)
+    with tqdm(total=len(dataset), unit="frame", desc=f"session {session}", disable=not progress) as bar:
+        for batch, probs in batches:
+            rows = batch["row"].numpy()
+            writer.write(probs, reader.scene_index[rows], reader.frame_index[rows], reader.stamp_ns[rows])
+            bar.update(len(probs))
+    return writer.close()
