@@ -144,7 +144,8 @@ def predict_command(checkpoint: Path, images: tuple[Path, ...], shards: Path | N
     built session (--shards DIR --session N --out preds.zarr)."""
     from uscenes_tools.errors import ConfigError
 
-    from .predict import predict_images, predict_session, read_calibration, shard_calibration
+    from .camera import read_calibration, shard_calibration
+    from .predict import predict_images, predict_session
 
     if shards is not None:
         if images or session is None or out is None:

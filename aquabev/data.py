@@ -35,7 +35,6 @@ from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
-import cv2
 import numpy as np
 import torch
 from torch.utils.data import Dataset, Sampler
@@ -43,69 +42,13 @@ from torch.utils.data import Dataset, Sampler
 from uscenes_tools.config import GridConfig, PolarConfig
 from uscenes_tools.errors import ConfigError, FormatError
 from uscenes_tools.sessions import session_dirname
-from uscenes_tools.store import TargetsBlock, TargetsReader, decode_image
+from uscenes_tools.store import TargetsBlock, TargetsReader
 from uscenes_tools.targets_format import OCCUPIED
 
-from .geometry import CameraGeometry, flip_geometry, rescale_intrinsics, undistort_maps
+from .camera import Lens, Undistorter, decode_resized, flip_geometry, rescale_intrinsics
+from .geometry import CameraGeometry
 
 log = logging.getLogger(__name__)
-
-_REDUCED_FLAGS = ((8, cv2.IMREAD_REDUCED_COLOR_8), (4, cv2.IMREAD_REDUCED_COLOR_4),
-                  (2, cv2.IMREAD_REDUCED_COLOR_2))
-
-
-@dataclass(frozen=True)
-class Lens:
-    """A camera's intrinsics at its stored image size and its distortion (what undistorts)."""
-
-    K: np.ndarray  # (3, 3) at the stored image's pixel size
-    D: np.ndarray
-    model: str  # "" when the camera has no distortion
-
-
-class Undistorter:
-    """``cv2.remap`` maps per (camera, decoded size), built once: undistorting is one remap."""
-
-    def __init__(self) -> None:
-        self._maps: dict[tuple, tuple[np.ndarray, np.ndarray] | None] = {}
-
-    def __call__(self, rgb: np.ndarray, lens: Lens, stored_wh: tuple[int, int]) -> np.ndarray:
-        size_wh = (rgb.shape[1], rgb.shape[0])
-        key = (lens.K.tobytes(), lens.D.tobytes(), lens.model, size_wh)
-        if key not in self._maps:
-            self._maps[key] = undistort_maps(rescale_intrinsics(lens.K, stored_wh, size_wh), lens.D,
-                                             lens.model, size_wh)
-        maps = self._maps[key]
-        if maps is None:
-            return rgb
-        return cv2.remap(rgb, maps[0], maps[1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
-
-
-def decode_resized(data: bytes, encoding: str, width: int, height: int, size: tuple[int, int],
-                   lens: Lens | None = None, undistorter: Undistorter | None = None) -> np.ndarray:
-    """Image bytes -> ``(H, W, 3)`` uint8 RGB at ``size = (H, W)``.
-
-    JPEG (and PNG) are decoded at the largest power-of-two reduction that still covers the
-    output size (libjpeg's DCT scaling makes that several times cheaper than a full decode),
-    undistorted when ``lens`` has distortion (to its own K, at the decoded size), then
-    area-resized. Aspect ratio is not preserved: the model learns from what it is given.
-    """
-    out_h, out_w = size
-    if encoding in ("jpeg", "png"):
-        flag = next((f for k, f in _REDUCED_FLAGS if width >= k * out_w and height >= k * out_h),
-                    cv2.IMREAD_COLOR)
-        bgr = cv2.imdecode(np.frombuffer(data, np.uint8), flag)
-        if bgr is None:
-            raise FormatError(f"{encoding} image of {len(data)} bytes does not decode")
-        rgb = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
-    else:
-        rgb = decode_image(data, encoding, width, height)
-    if lens is not None and lens.model:
-        rgb = (undistorter or Undistorter())(rgb, lens, (width, height))
-    if rgb.shape[:2] != (out_h, out_w):
-        rgb = cv2.resize(rgb, (out_w, out_h), interpolation=cv2.INTER_AREA)
-    return rgb
-
 
 def check_flip_symmetric(grid: GridConfig) -> None:
     """The BEV flip maps y -> -y by reversing the j axis: only exact when the grid is

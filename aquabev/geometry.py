@@ -1,19 +1,8 @@
 """Camera geometry as the models see it: intrinsics at the model's input size and the camera's
 pose in the BEV reference frame, per sample.
 
-Conventions (one for the loader, the visible mask and every projection):
-
-- Pixel centres are integers, as in OpenCV, ROS ``CameraInfo`` and the simulator: pixel k is
-  centred at u = k and covers [k - 0.5, k + 0.5), so the image spans ``[-0.5, W - 0.5]``
-  (``uscenes_tools.masks.camera_visible_mask`` uses the same extent). Resizing an image by
-  ``s`` (``cv2.resize`` aligns pixel centres) maps u to ``s (u + 0.5) - 0.5``: ``fx -> s fx``,
-  ``cx -> s (cx + 0.5) - 0.5``. ``F.grid_sample(align_corners=False)`` addresses the extent by
-  ``x_n = 2 (u + 0.5) / W - 1``. Mirroring maps column k to ``W - 1 - k``.
-- No distortion past the loader: the loader undistorts every image to its own K (one remap
-  per camera, ``undistort_maps``), so the pinhole ``u = fx x / z + cx`` is exact for the image
-  the model gets, and it is the pinhole the visible mask was computed with.
-- The optical frame is OpenCV's (x right, y down, z forward); the reference frame REP-103
-  (x forward, y left, z up, origin at the sonar).
+Conventions: ``aquabev.camera``'s docstring (integer pixel centres, the flip, no distortion past
+the loader, the optical and reference frames).
 
 This module imports only numpy, OpenCV and torch (the GPU machine has no data stack).
 """
@@ -22,9 +11,10 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-import cv2
 import numpy as np
 import torch
+
+from .camera import pinhole_camera
 
 MIN_DEPTH_M = 1e-3  # points nearer than this in front of the camera count as behind it
 
@@ -59,40 +49,6 @@ class CameraGeometry:
     def stack(cls, K: np.ndarray, T_ref_camera: np.ndarray) -> CameraGeometry:
         return cls(torch.as_tensor(np.asarray(K), dtype=torch.float32),
                    torch.as_tensor(np.asarray(T_ref_camera), dtype=torch.float32))
-
-
-def rescale_intrinsics(K: np.ndarray, from_wh: tuple[int, int], to_wh: tuple[int, int]) -> np.ndarray:
-    """K of an image of size ``from_wh`` -> K of the same image resized to ``to_wh`` (W, H).
-
-    Integer pixel centres: ``u' + 0.5 = s (u + 0.5)``, so the principal point moves by
-    ``(s - 1) / 2`` besides scaling (a skew scales with ``sx``).
-    """
-    sx, sy = to_wh[0] / from_wh[0], to_wh[1] / from_wh[1]
-    K2 = np.diag([sx, sy, 1.0]) @ np.asarray(K, dtype=np.float64)
-    K2[0, 2] += 0.5 * (sx - 1.0)
-    K2[1, 2] += 0.5 * (sy - 1.0)
-    return K2
-
-
-# Mirrors of the flip: u -> W - 1 - u in the image is x -> -x in the optical frame; y -> -y in the BEV.
-_FLIP_CAMERA = np.diag([-1.0, 1.0, 1.0, 1.0])
-_FLIP_BEV = np.diag([1.0, -1.0, 1.0, 1.0])
-
-
-def flip_geometry(K: np.ndarray, T_ref_camera: np.ndarray, width: int) -> tuple[np.ndarray, np.ndarray]:
-    """The geometry of the BEV flip (image mirrored along u, BEV along y).
-
-    A point p of the flipped world is ``F_bev p`` of the original; its pixel in the mirrored
-    image is ``W - 1 - u`` (integer pixel centres: column k becomes column W - 1 - k). With
-    ``c = T_camera_ref F_bev p'`` the original camera coordinates,
-    ``W - 1 - u = fx (-c_x) / c_z + (W - 1 - cx)``: the flipped camera is ``F_cam c`` with
-    ``cx' = W - 1 - cx``. So ``T'_ref_camera = F_bev T_ref_camera F_cam`` (still a rotation:
-    two reflections) and ``K'`` is K with ``cx -> W - 1 - cx`` (a skew would change sign too).
-    """
-    K2 = np.asarray(K, dtype=np.float64).copy()
-    K2[0, 2] = width - 1.0 - K2[0, 2]
-    K2[0, 1] = -K2[0, 1]
-    return K2, _FLIP_BEV @ np.asarray(T_ref_camera, dtype=np.float64) @ _FLIP_CAMERA
 
 
 def project_points(points_ref: torch.Tensor, geometry: CameraGeometry, image_size: tuple[int, int],
@@ -141,45 +97,6 @@ def unproject_pixels(uv_pixels: torch.Tensor, depth: torch.Tensor, geometry: Cam
     cam = depth.view(1, -1, 1, 1).to(cam_dirs.dtype) * cam_dirs[:, None]  # (B, D, P, 3)
     R, t = geometry.T_ref_camera[:, :3, :3], geometry.T_ref_camera[:, :3, 3]
     return cam @ R[:, None].transpose(2, 3) + t[:, None, None]
-
-
-def undistort_maps(K: np.ndarray, D: np.ndarray, model: str, size_wh: tuple[int, int]
-                   ) -> tuple[np.ndarray, np.ndarray] | None:
-    """``cv2.remap`` maps that undistort an image of ``size_wh`` to the pinhole of its own K;
-    None when the camera has no distortion (the remap would be the identity).
-
-    ``model``: "plumb_bob" / "rational_polynomial" (OpenCV's radial-tangential model, zero
-    padded coefficients are neutral), "equidistant" (fisheye, first four coefficients), or ""
-    (none).
-    """
-    D = np.asarray(D, dtype=np.float64)
-    if not model or not np.any(D):
-        return None
-    K = np.asarray(K, dtype=np.float64)
-    if model == "equidistant":
-        return cv2.fisheye.initUndistortRectifyMap(K, D[:4], np.eye(3), K, size_wh, cv2.CV_32FC1)
-    return cv2.initUndistortRectifyMap(K, D, np.eye(3), K, size_wh, cv2.CV_32FC1)
-
-
-# Optical frame (x right, y down, z forward) in the REP-103 reference frame (x fwd, y left, z up).
-R_REF_OPTICAL = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
-
-
-def pinhole_camera(image_size: tuple[int, int], hfov_deg: float = 80.0, pitch_deg: float = 14.0,
-                   position: tuple[float, float, float] = (-0.1, 0.0, 0.3)) -> tuple[np.ndarray, np.ndarray]:
-    """(K, T_ref_camera) of a forward camera pitched down by ``pitch_deg`` at ``position`` in
-    the BEV frame, principal point at the image centre ((W - 1) / 2 with integer pixel
-    centres): the demo rig's kind of camera (above
-    and a little behind the sonar), for synthetic batches (benchmarks, GPU check, tests)."""
-    h, w = image_size
-    f = 0.5 * w / np.tan(np.radians(hfov_deg) / 2)
-    K = np.array([[f, 0.0, (w - 1) / 2], [0.0, f, (h - 1) / 2], [0.0, 0.0, 1.0]])
-    p = np.radians(pitch_deg)  # about the reference y axis; positive looks down
-    R_pitch = np.array([[np.cos(p), 0.0, np.sin(p)], [0.0, 1.0, 0.0], [-np.sin(p), 0.0, np.cos(p)]])
-    T = np.eye(4)
-    T[:3, :3] = R_pitch @ R_REF_OPTICAL
-    T[:3, 3] = position
-    return K, T
 
 
 def synthetic_geometry(batch: int, image_size: tuple[int, int], **camera) -> CameraGeometry:

@@ -15,106 +15,19 @@ image is undistorted and its K rescaled exactly as the training loader does.
 
 from __future__ import annotations
 
-import json
 from collections.abc import Sequence
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import torch
 
-from uscenes_tools.errors import ConfigError, FormatError
+from uscenes_tools.errors import ConfigError
 
+from .camera import Calibration, Undistorter, load_image
 from .checkpoint import load_model
-from .data import Lens, Undistorter, decode_resized
 from .evaluate import THRESHOLD, autocast_for, pick_device
 from .figures import save_probability_png
-from .geometry import CameraGeometry, rescale_intrinsics
-
-_ENCODINGS = {".jpg": "jpeg", ".jpeg": "jpeg", ".png": "png"}
-
-
-@dataclass(frozen=True)
-class Calibration:
-    """A camera for prediction: lens at ``width`` x ``height`` and its pose in the BEV frame."""
-
-    lens: Lens
-    width: int
-    height: int
-    T_ref_camera: np.ndarray  # (4, 4)
-
-    def geometry(self, image_size: tuple[int, int], n: int) -> CameraGeometry:
-        """``n`` copies of this camera at the model's input size (H, W)."""
-        K = rescale_intrinsics(self.lens.K, (self.width, self.height), (image_size[1], image_size[0]))
-        return CameraGeometry.stack(np.tile(K, (n, 1, 1)), np.tile(self.T_ref_camera, (n, 1, 1)))
-
-
-def _matrix(value, shape: tuple[int, ...], key: str, path: Path) -> np.ndarray:
-    data = value.get("data") if isinstance(value, dict) else value
-    try:
-        out = np.asarray(data, dtype=np.float64).reshape(shape)
-    except (TypeError, ValueError) as exc:
-        raise FormatError(f"{path}: {key} is not a {'x'.join(map(str, shape))} matrix of numbers") from exc
-    if not np.isfinite(out).all():
-        raise FormatError(f"{path}: {key} is not finite")
-    return out
-
-
-def read_calibration(path: Path) -> Calibration:
-    """A CameraInfo-style YAML / JSON calibration file plus ``T_ref_camera`` (module docstring)."""
-    try:
-        text = Path(path).read_text()
-    except OSError as exc:
-        raise FormatError(f"{path}: cannot be read ({exc})") from exc
-    if Path(path).suffix.lower() == ".json":
-        data = json.loads(text)
-    else:
-        from ruamel.yaml import YAML
-
-        data = YAML(typ="safe").load(text)
-    if not isinstance(data, dict):
-        raise FormatError(f"{path}: expected a mapping of calibration keys")
-    missing = [k for k in ("T_ref_camera",) if k not in data]
-    if missing or not any(k in data for k in ("camera_matrix", "K")):
-        raise FormatError(f"{path}: a calibration needs camera_matrix (or K), image_width / image_height "
-                          "(or width / height) and T_ref_camera (4 x 4, camera optical frame -> BEV frame)")
-    K = _matrix(data.get("camera_matrix", data.get("K")), (3, 3), "camera_matrix", path)
-    D = np.asarray((data.get("distortion_coefficients") or {}).get("data", [])
-                   if isinstance(data.get("distortion_coefficients"), dict) else data.get("D", []), np.float64)
-    width, height = data.get("image_width", data.get("width")), data.get("image_height", data.get("height"))
-    if not isinstance(width, int) or not isinstance(height, int) or width <= 0 or height <= 0:
-        raise FormatError(f"{path}: image_width and image_height must be positive integers")
-    model = str(data.get("distortion_model", "plumb_bob")) if np.any(D) else ""
-    return Calibration(Lens(K, D, model), width, height, _matrix(data["T_ref_camera"], (4, 4), "T_ref_camera", path))
-
-
-def shard_calibration(session_dir: Path, row: int) -> Calibration:
-    """The camera of frame ``row`` of a built session (``uscenes_tools.store.FrameCamera``)."""
-    from uscenes_tools.store import TargetsReader
-
-    camera = TargetsReader(session_dir).camera(row)
-    return Calibration(Lens(camera.K, camera.D, camera.distortion_model), camera.width, camera.height,
-                       camera.T_ref_camera)
-
-
-def load_image(path: Path, size: tuple[int, int], calibration: Calibration | None = None,
-               undistorter: Undistorter | None = None) -> np.ndarray:
-    """An image file -> ``(H, W, 3)`` uint8 RGB at the model's input size (undistorted with the
-    calibration's lens when one is given)."""
-    encoding = _ENCODINGS.get(path.suffix.lower())
-    if encoding is None:
-        raise FormatError(f"{path}: unsupported image type; expected {', '.join(sorted(_ENCODINGS))}")
-    try:
-        data = path.read_bytes()
-    except OSError as exc:
-        raise FormatError(f"{path}: cannot be read ({exc})") from exc
-    try:
-        if calibration is None:
-            return decode_resized(data, encoding, 0, 0, size)
-        return decode_resized(data, encoding, calibration.width, calibration.height, size, calibration.lens,
-                              undistorter)
-    except FormatError as exc:
-        raise FormatError(f"{path}: {exc}") from exc
+from .geometry import CameraGeometry
 
 
 def predict_images(checkpoint: Path, images: Sequence[Path], out: Path, device: str | None = None,
@@ -134,12 +47,18 @@ def predict_images(checkpoint: Path, images: Sequence[Path], out: Path, device: 
         paths = [Path(p) for p in images[start:start + batch_size]]
         pixels = np.stack([load_image(p, cfg.data.image_size, calibration, undistorter) for p in paths])
         batch = torch.from_numpy(pixels).permute(0, 3, 1, 2).to(dev).float()
-        geometry = None if calibration is None else calibration.geometry(cfg.data.image_size, len(paths)).to(dev)
+        geometry = None if calibration is None else _geometry(calibration, cfg.data.image_size, len(paths)).to(dev)
         with torch.inference_mode(), autocast_for(dev, cfg.train.amp):
             probs = torch.sigmoid(model(batch, geometry).logits.float()).cpu().numpy()
         for path, prob in zip(paths, probs, strict=True):
             written.append(_write(out / f"{path.stem}_bev", prob, valid, model.grid_spec))
     return written
+
+
+def _geometry(calibration: Calibration, image_size: tuple[int, int], n: int) -> CameraGeometry:
+    """``n`` copies of the calibration's camera at the model's input size (H, W)."""
+    K = calibration.intrinsics_at(image_size)
+    return CameraGeometry.stack(np.tile(K, (n, 1, 1)), np.tile(calibration.T_ref_camera, (n, 1, 1)))
 
 
 def _write(stem: Path, prob: np.ndarray, valid: np.ndarray, grid) -> Path:

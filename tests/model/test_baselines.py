@@ -10,8 +10,9 @@ import numpy as np
 import pytest
 import torch
 
+from aquabev.camera import pinhole_camera
 from aquabev.config import load_config
-from aquabev.geometry import CameraGeometry, pinhole_camera
+from aquabev.geometry import CameraGeometry
 from aquabev.model.aquabev import VARIANTS, build_model
 from aquabev.model.baselines import TRANSFERRED
 from aquabev.model.lifting import DeformableSampler, record_sampling

@@ -7,16 +7,9 @@ import cv2
 import numpy as np
 import torch
 
+from aquabev.camera import flip_geometry, pinhole_camera, rescale_intrinsics
 from aquabev.data import Lens, ShardDataset, Undistorter, bev_flip
-from aquabev.geometry import (
-    CameraGeometry,
-    flip_geometry,
-    normalised_to_pixels,
-    pinhole_camera,
-    project_points,
-    rescale_intrinsics,
-    unproject_pixels,
-)
+from aquabev.geometry import CameraGeometry, normalised_to_pixels, project_points, unproject_pixels
 from aquabev.model.lifting import DeformableSampler, record_sampling
 
 SIZE = (64, 112)  # (H, W)

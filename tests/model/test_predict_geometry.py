@@ -11,12 +11,11 @@ import numpy as np
 import pytest
 from ruamel.yaml import YAML
 
+from aquabev.camera import pinhole_camera, read_calibration
 from aquabev.checkpoint import save_checkpoint
 from aquabev.cli import main
 from aquabev.config import load_config
-from aquabev.geometry import pinhole_camera
 from aquabev.model.aquabev import build_model
-from aquabev.predict import read_calibration
 from uscenes_tools.config import GridConfig, PolarConfig
 
 SMALL = ['model.encoder="resnet10t"', 'model.pretrained="none"', "model.embed_dim=16", "model.num_heads=2", "model.num_cross_layers=1",
@@ -39,8 +38,7 @@ def test_a_ros_calibration_file_reads_with_its_transform(tmp_path: Path) -> None
     cal = read_calibration(tmp_path / "camera.yaml")
     np.testing.assert_allclose(cal.lens.K, K)
     assert cal.lens.model == "plumb_bob" and (cal.width, cal.height) == (80, 48)
-    geometry = cal.geometry((32, 48), 2)
-    np.testing.assert_allclose(geometry.K[0, 0, 0].item(), K[0, 0] * 48 / 80, rtol=1e-6)
+    np.testing.assert_allclose(cal.intrinsics_at((32, 48))[0, 0], K[0, 0] * 48 / 80, rtol=1e-12)
     (tmp_path / "bad.json").write_text(json.dumps({"K": K.ravel().tolist(), "width": 80, "height": 48}))
     with pytest.raises(Exception, match="T_ref_camera"):
         read_calibration(tmp_path / "bad.json")
