@@ -14,8 +14,9 @@ import itertools
 import json
 import math
 import tomllib
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
-from functools import cache
+from functools import cache, partial
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Self
 
@@ -355,7 +356,8 @@ def definition_problems(data: dict[str, Any]) -> list[Problem]:
     problems = _schema_problems(resolved)
     seen = {k for p in problems for k in p.keys}
     problems += [p for p in _non_finite(resolved, "") if p.keys[0] not in seen]
-    return sorted(problems + _invariant_problems(resolved), key=lambda p: p.keys[0])
+    problems += _invariant_problems(partial(_in_definition, resolved))
+    return sorted(problems, key=lambda p: p.keys[0])
 
 
 def _with_defaults(data: dict[str, Any]) -> dict[str, Any]:
@@ -439,59 +441,112 @@ def _non_finite(node: Any, key: str) -> list[Problem]:
     return []
 
 
-def _number(resolved: dict[str, Any], key: str) -> float | None:
-    """The finite number at dotted ``key``, or None (missing, wrong type: reported elsewhere)."""
-    section, name = key.split(".")
-    value = resolved.get(section, {}).get(name) if isinstance(resolved.get(section), dict) else None
-    if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value):
-        return None
-    return float(value)
+# ---------------------------------------------------------------------------------------------
+# Relations between keys: the one list, checked on definitions and on objects built in Python
 
 
-def _less(resolved: dict[str, Any], low: str, high: str, why: str = "",
-          strict: bool = True) -> list[Problem]:
-    a, b = _number(resolved, low), _number(resolved, high)
-    if a is None or b is None or (a < b if strict else a <= b):
-        return []
+@dataclass(frozen=True)
+class Invariant:
+    """A relation between keys of one section that a JSON schema cannot express.
+
+    ``check`` takes the values of ``keys`` in that order (floats, or lists of numbers) and says
+    what is wrong, or returns None. It is not called when a value is missing, of the wrong type
+    or not finite: the per-key rules report that, and once is enough.
+    """
+
+    name: str
+    keys: tuple[str, ...]
+    check: Callable[..., str | None]
+
+    @property
+    def section(self) -> str:
+        return self.keys[0].partition(".")[0]
+
+
+def _ordered(low: str, high: str, strict: bool = True, why: str = "") -> Invariant:
     op = "<" if strict else "<="
-    return [Problem((low, high), f"{low} ({a:g}) must be {op} {high} ({b:g}){why}")]
+
+    def check(a: float, b: float) -> str | None:
+        if (a < b) if strict else (a <= b):
+            return None
+        return f"{low} ({a:g}) must be {op} {high} ({b:g}){why}"
+
+    return Invariant(f"{low} {op} {high}", (low, high), check)
 
 
-def _invariant_problems(resolved: dict[str, Any]) -> list[Problem]:
-    """What the schema cannot say: relations between keys."""
-    out = [*_less(resolved, "polar.range_min", "polar.range_max"),
-           *_less(resolved, "grid.x_min", "grid.x_max"),
-           *_less(resolved, "grid.y_min", "grid.y_max"),
-           *_less(resolved, "accumulate.z_min", "accumulate.z_max"),
-           *_less(resolved, "accumulate.min_points", "accumulate.num_points",
-                  ": a frame keeps at most num_points points, so every frame would be dropped", strict=False),
-           *_less(resolved, "qa.max_drop_fraction_warn", "qa.max_drop_fraction_fail", strict=False)]
-    out += _grid_cells(resolved)
-    before, after = _number(resolved, "time.window_before_ms"), _number(resolved, "time.window_after_ms")
-    if before is not None and after is not None and before + after <= 0:
-        out.append(Problem(("time.window_before_ms", "time.window_after_ms"),
-                           "time.window_before_ms + time.window_after_ms must be > 0: the accumulation "
-                           "window [t - before, t + after) would be empty"))
-    bands = resolved.get("qa", {}).get("bands_m") if isinstance(resolved.get("qa"), dict) else None
-    if isinstance(bands, list) and all(isinstance(b, int | float) for b in bands) and \
-            any(b >= c for b, c in itertools.pairwise(bands)):
-        out.append(Problem(("qa.bands_m",), f"qa.bands_m must increase, got {bands}"))
-    return out
+def _has_cells(axis: str) -> Invariant:
+    """At least one cell along ``axis`` (``GridConfig.shape`` rounds the extent / resolution)."""
+
+    def check(resolution: float, low: float, high: float) -> str | None:
+        # A resolution <= 0 or an empty extent is already another rule's problem.
+        if resolution <= 0 or high <= low or round((high - low) / resolution) >= 1:
+            return None
+        return (f"grid.resolution ({resolution:g}) is larger than the grid's {axis} extent "
+                f"({high - low:g} m): no cell along {axis}")
+
+    return Invariant(f"grid has a cell along {axis}",
+                     ("grid.resolution", f"grid.{axis}_min", f"grid.{axis}_max"), check)
 
 
-def _grid_cells(resolved: dict[str, Any]) -> list[Problem]:
-    """At least one cell along each axis (``GridConfig.shape`` rounds the extent / resolution)."""
-    res = _number(resolved, "grid.resolution")
-    if res is None or res <= 0:
-        return []
+def _window_not_empty(before: float, after: float) -> str | None:
+    if before + after > 0:
+        return None
+    return ("time.window_before_ms + time.window_after_ms must be > 0: the accumulation "
+            "window [t - before, t + after) would be empty")
+
+
+def _increasing(bands: list[float]) -> str | None:
+    if all(b < c for b, c in itertools.pairwise(bands)):
+        return None
+    return f"qa.bands_m must increase, got {bands}"
+
+
+INVARIANTS: tuple[Invariant, ...] = (
+    _ordered("polar.range_min", "polar.range_max"),
+    _ordered("grid.x_min", "grid.x_max"),
+    _ordered("grid.y_min", "grid.y_max"),
+    _ordered("accumulate.z_min", "accumulate.z_max"),
+    _ordered("accumulate.min_points", "accumulate.num_points", strict=False,
+             why=": a frame keeps at most num_points points, so every frame would be dropped"),
+    _ordered("qa.max_drop_fraction_warn", "qa.max_drop_fraction_fail", strict=False),
+    _has_cells("x"),
+    _has_cells("y"),
+    Invariant("the accumulation window is not empty", ("time.window_before_ms", "time.window_after_ms"),
+              _window_not_empty),
+    Invariant("qa.bands_m increase", ("qa.bands_m",), _increasing),
+)
+
+
+def _usable(value: Any) -> Any:
+    """``value`` as an invariant reads it: a finite number as a float, a list of finite numbers
+    as a list; None for anything else (the per-key rules report it)."""
+    if isinstance(value, bool):
+        return None
+    if isinstance(value, int | float):
+        return float(value) if math.isfinite(value) else None
+    if isinstance(value, list | tuple) and all(_usable(v) is not None and not isinstance(v, list | tuple)
+                                               for v in value):
+        return list(value)
+    return None
+
+
+def _invariant_problems(lookup: Callable[[str], Any],
+                        invariants: Iterable[Invariant] = INVARIANTS) -> list[Problem]:
+    """The ``invariants`` that the values ``lookup`` gives for dotted keys break."""
     out = []
-    for axis in ("x", "y"):
-        lo, hi = _number(resolved, f"grid.{axis}_min"), _number(resolved, f"grid.{axis}_max")
-        if lo is not None and hi is not None and hi > lo and round((hi - lo) / res) < 1:
-            out.append(Problem(("grid.resolution", f"grid.{axis}_min", f"grid.{axis}_max"),
-                               f"grid.resolution ({res:g}) is larger than the grid's {axis} extent "
-                               f"({hi - lo:g} m): no cell along {axis}"))
+    for invariant in invariants:
+        values = [_usable(lookup(key)) for key in invariant.keys]
+        text = None if any(v is None for v in values) else invariant.check(*values)
+        if text is not None:
+            out.append(Problem(invariant.keys, text))
     return out
+
+
+def _in_definition(resolved: dict[str, Any], key: str) -> Any:
+    """The value at dotted ``section.name`` of a raw definition, or None."""
+    section, _, name = key.partition(".")
+    node = resolved.get(section)
+    return node.get(name) if isinstance(node, dict) else None
 
 
 def _override_keys(overrides: list[str]) -> dict[str, str]:
