@@ -136,11 +136,7 @@ class TimeConfig:
     expected_latency_ms: int = 50  # latency assumed for a topic whose clock is corrected
 
     def __post_init__(self) -> None:
-        if self.stamp_source not in ("header", "log"):
-            raise ValueError(f"time.stamp_source must be 'header' or 'log', got {self.stamp_source!r}")
-        for name in ("sonar_tolerance_ms", "max_pose_gap_ms", "window_before_ms", "window_after_ms"):
-            if getattr(self, name) < 0:
-                raise ValueError(f"time.{name} must be >= 0")
+        _refuse_broken_invariants(self, "time")
 
 
 @dataclass(frozen=True)
@@ -152,6 +148,9 @@ class AccumulateConfig:
     z_max: float = 1e9
     outlier_radius: float = 0.0  # > 0 enables the radius outlier filter (metres)
     outlier_min_neighbours: int = 2
+
+    def __post_init__(self) -> None:
+        _refuse_broken_invariants(self, "accumulate")
 
 
 @dataclass(frozen=True)
@@ -170,10 +169,7 @@ class GridConfig:
                 round((self.y_max - self.y_min) / self.resolution))
 
     def __post_init__(self) -> None:
-        if self.resolution <= 0:
-            raise ValueError("grid.resolution must be > 0")
-        if self.x_max <= self.x_min or self.y_max <= self.y_min:
-            raise ValueError("grid: x_max > x_min and y_max > y_min required")
+        _refuse_broken_invariants(self, "grid")
 
 
 @dataclass(frozen=True)
@@ -185,6 +181,9 @@ class PolarConfig:
     azimuth_max_deg: float = 48.0
     num_azimuth: int = 96
     num_range: int = 96
+
+    def __post_init__(self) -> None:
+        _refuse_broken_invariants(self, "polar")
 
 
 @dataclass(frozen=True)
@@ -211,6 +210,9 @@ class QAConfig:
     oracle_frames: int = 12  # simulated sessions: frames per scene compared with the oracle
     bands_m: tuple[float, ...] = (0.5, 3.0, 6.0, 10.0)  # near / mid / far edges along x
     gallery_frames: int = 8  # sample frames in the report's gallery
+
+    def __post_init__(self) -> None:
+        _refuse_broken_invariants(self, "qa")
 
 
 @dataclass(frozen=True)
@@ -540,6 +542,20 @@ def _invariant_problems(lookup: Callable[[str], Any],
         if text is not None:
             out.append(Problem(invariant.keys, text))
     return out
+
+
+def _refuse_broken_invariants(obj: Any, section: str) -> None:
+    """Refuse section object ``obj`` built in Python (``GridConfig(x_max=-1.0)``) if it breaks
+    one of the INVARIANTS, the same check a definition read from a file gets.
+
+    Types and ranges are the schema's alone, checked where a definition comes in (a file,
+    ``--set``, stored attributes): an object built in code is typed by its annotations, and
+    this must run where neither jsonschema nor the schema file is installed (the GPU check).
+    """
+    problems = _invariant_problems(lambda key: getattr(obj, key.partition(".")[2]),
+                                   (i for i in INVARIANTS if i.section == section))
+    if problems:
+        raise ConfigError(_message(problems, type(obj).__name__, {}))
 
 
 def _in_definition(resolved: dict[str, Any], key: str) -> Any:
