@@ -31,7 +31,11 @@ PIPELINES_PACKAGE = "uscenes_tools.pipelines"  # pipelines/ of the repository, a
 
 
 def parse_section(cls: type, data: Any, where: str) -> Any:
-    """Build dataclass ``cls`` from a TOML table, checking keys and scalar types."""
+    """Build dataclass ``cls`` from a TOML table, checking keys and scalar types.
+
+    The checking parser of configs that have no schema (aquabev's experiment configs); a
+    pipeline definition is checked by its schema and INVARIANTS instead (``check_definition``).
+    """
     if not isinstance(data, dict):
         raise ConfigError(f"{where}: expected a table, got {type(data).__name__}")
     fields = {f.name: f for f in dataclasses.fields(cls)}
@@ -57,25 +61,49 @@ def parse_section(cls: type, data: Any, where: str) -> Any:
 
 
 def _coerce(value: Any, default: Any, key: str) -> Any:
-    """Check ``value`` against the type of the field's default; lists become tuples."""
+    """Check ``value`` against the type of the field's default, then ``_convert`` it."""
     if default is dataclasses.MISSING or default is None:
-        return tuple(value) if isinstance(value, list) else value
-    if isinstance(default, bool):
+        pass  # no default to compare with
+    elif isinstance(default, bool):
         if not isinstance(value, bool):
             raise ConfigError(f"{key}: expected true/false, got {value!r}")
-        return value
-    if isinstance(default, float) and isinstance(value, int | float) and not isinstance(value, bool):
-        return float(value)
-    if isinstance(default, tuple):
+    elif isinstance(default, float) and _is_number(value):
+        pass  # an int where a float is declared is fine: _convert makes it one
+    elif isinstance(default, tuple):
         if not isinstance(value, list | tuple):
             raise ConfigError(f"{key}: expected a list, got {value!r}")
-        return tuple(float(v) if isinstance(v, int) and not isinstance(v, bool) and
-                     default and isinstance(default[0], float) else v for v in value)
-    if not isinstance(value, type(default)):
+    elif not isinstance(value, type(default)):
         raise ConfigError(
             f"{key}: expected {type(default).__name__}, got {type(value).__name__} {value!r}"
         )
+    return _convert(value, default)
+
+
+def _is_number(value: Any) -> bool:
+    return isinstance(value, int | float) and not isinstance(value, bool)
+
+
+def _convert(value: Any, default: Any) -> Any:
+    """``value`` (checked already) as the field whose default is ``default`` holds it: an int
+    becomes a float where the default is a float (in a tuple too), a list a tuple."""
+    if isinstance(value, list | tuple):
+        floats = isinstance(default, tuple) and bool(default) and isinstance(default[0], float)
+        return tuple(float(v) if floats and isinstance(v, int) and not isinstance(v, bool) else v
+                     for v in value)
+    if isinstance(default, float) and _is_number(value):
+        return float(value)
     return value
+
+
+def _from_checked(cls: type, data: dict[str, Any]) -> Any:
+    """Build dataclass ``cls`` from a table that ``check_definition`` has passed: the values
+    are converted (``_convert``) and not checked again."""
+    kwargs: dict[str, Any] = {}
+    for name, value in data.items():
+        sub = _SECTIONS.get((cls, name))
+        kwargs[name] = (_from_checked(sub, value) if sub is not None
+                        else _convert(value, cls.__dataclass_fields__[name].default))
+    return cls(**kwargs)
 
 
 @dataclass(frozen=True)
@@ -238,16 +266,10 @@ class PipelineConfig:
 
     @classmethod
     def _build(cls, data: dict[str, Any]) -> Self:
+        """The objects of a definition that ``check_definition`` has passed."""
         data = dict(data)
-        statics = data.pop("static_transforms", [])
-        if not isinstance(statics, list):
-            raise ConfigError("static_transforms: expected an array of tables")
-        cfg = parse_section(cls, data, "")
-        parsed = tuple(
-            parse_section(StaticTransformConfig, s, f"static_transforms[{i}]")
-            for i, s in enumerate(statics)
-        )
-        return dataclasses.replace(cfg, static_transforms=parsed)
+        statics = tuple(_from_checked(StaticTransformConfig, s) for s in data.pop("static_transforms", []))
+        return dataclasses.replace(_from_checked(cls, data), static_transforms=statics)
 
     def to_dict(self) -> dict[str, Any]:
         return json.loads(json.dumps(dataclasses.asdict(self)))
