@@ -1,9 +1,19 @@
 """Pipeline definitions: ``pipelines/<name>.toml`` parsed into frozen dataclasses.
 
-Every section has a ``from_dict`` that rejects unknown keys and wrong types with a
-``ConfigError`` naming the dotted key, so a typo never silently falls back to a default.
-``to_dict`` gives the resolved definition that is written into every shard's attributes.
-Command-line overrides use dotted keys: ``time.sonar_tolerance_ms=80``.
+A definition (a file, the ``--set`` overrides on it, one stored in a shard's attributes) is
+checked in one place, ``check_definition``, against two sets of rules, each rule once:
+
+- per key, ``schemas/pipeline.schema.json``: types, ranges, enums, required and unknown keys
+  (and finite numbers, which JSON Schema cannot say);
+- between keys, ``INVARIANTS``: one named relation each, such as ``grid.x_min < grid.x_max``.
+
+Every problem is listed in one ``ConfigError``, each naming the file or the override, the
+dotted key, the value and what was expected; a typo never silently falls back to a default.
+The checked definition is then built without checking again (ints become floats, lists
+tuples). A section built in Python (``GridConfig(x_max=-1.0)``) is refused by the same
+INVARIANTS in its ``__post_init__``. ``parse_section`` is the checking parser of configs that
+have no schema (aquabev's). ``to_dict`` gives the resolved definition that is written into
+every shard's attributes. Command-line overrides use dotted keys: ``time.sonar_tolerance_ms=80``.
 """
 
 from __future__ import annotations
@@ -374,8 +384,8 @@ def check_definition(data: dict[str, Any], source: str, overrides: dict[str, str
 
 
 def definition_problems(data: dict[str, Any]) -> list[Problem]:
-    """Every violation of ``schemas/pipeline.schema.json`` and of the invariants it cannot
-    express, in a raw definition (sections optional: defaults fill the rest)."""
+    """Every violation of the per-key rules (``schemas/pipeline.schema.json``, finite numbers)
+    and of ``INVARIANTS`` in a raw definition (sections optional: defaults fill the rest)."""
     resolved = _with_defaults(data)
     problems = _schema_problems(resolved)
     seen = {k for p in problems for k in p.keys}
