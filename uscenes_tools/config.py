@@ -518,7 +518,7 @@ def _has_cells(axis: str) -> Invariant:
         return (f"grid.resolution ({resolution:g}) is larger than the grid's {axis} extent "
                 f"({high - low:g} m): no cell along {axis}")
 
-    return Invariant(f"grid has a cell along {axis}",
+    return Invariant(f"round((grid.{axis}_max - grid.{axis}_min) / grid.resolution) >= 1",
                      ("grid.resolution", f"grid.{axis}_min", f"grid.{axis}_max"), check)
 
 
@@ -545,9 +545,9 @@ INVARIANTS: tuple[Invariant, ...] = (
     _ordered("qa.max_drop_fraction_warn", "qa.max_drop_fraction_fail", strict=False),
     _has_cells("x"),
     _has_cells("y"),
-    Invariant("the accumulation window is not empty", ("time.window_before_ms", "time.window_after_ms"),
-              _window_not_empty),
-    Invariant("qa.bands_m increase", ("qa.bands_m",), _increasing),
+    Invariant("time.window_before_ms + time.window_after_ms > 0",
+              ("time.window_before_ms", "time.window_after_ms"), _window_not_empty),
+    Invariant("qa.bands_m strictly increasing", ("qa.bands_m",), _increasing),
 )
 
 
