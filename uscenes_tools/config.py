@@ -535,6 +535,7 @@ def _increasing(bands: list[float]) -> str | None:
     return f"qa.bands_m must increase, got {bands}"
 
 
+# Each relates keys of one section, so that a section built alone can check itself.
 INVARIANTS: tuple[Invariant, ...] = (
     _ordered("polar.range_min", "polar.range_max"),
     _ordered("grid.x_min", "grid.x_max"),
@@ -558,8 +559,7 @@ def _usable(value: Any) -> Any:
         return None
     if isinstance(value, int | float):
         return float(value) if math.isfinite(value) else None
-    if isinstance(value, list | tuple) and all(_usable(v) is not None and not isinstance(v, list | tuple)
-                                               for v in value):
+    if isinstance(value, list | tuple) and all(isinstance(_usable(v), float) for v in value):
         return list(value)
     return None
 
@@ -581,8 +581,8 @@ def _refuse_broken_invariants(obj: Any, section: str) -> None:
     one of the INVARIANTS, the same check a definition read from a file gets.
 
     Types and ranges are the schema's alone, checked where a definition comes in (a file,
-    ``--set``, stored attributes): an object built in code is typed by its annotations, and
-    this must run where neither jsonschema nor the schema file is installed (the GPU check).
+    ``--set``, stored attributes), not here: this runs where neither jsonschema nor the schema
+    file is installed (``benchmarks/gpu_check.py`` builds a ``GridConfig`` on a bare checkout).
     """
     problems = _invariant_problems(lambda key: getattr(obj, key.partition(".")[2]),
                                    (i for i in INVARIANTS if i.section == section))
