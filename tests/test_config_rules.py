@@ -11,7 +11,6 @@ from pathlib import Path
 
 import pytest
 
-from uscenes_tools._package_data import data_dir
 from uscenes_tools.config import (
     _SECTIONS,
     INVARIANTS,
@@ -199,6 +198,6 @@ def test_parse_section_still_checks_configs_without_a_schema() -> None:
 
 
 def test_schemas_readme_lists_every_invariant() -> None:
-    readme = (data_dir("uscenes_tools.schemas") / "README.md").read_text()
+    readme = (Path(__file__).resolve().parents[1] / "schemas" / "README.md").read_text()
     listed = [line[3:-1] for line in readme.splitlines() if line.startswith("- `")]
     assert listed == [i.name for i in INVARIANTS]
