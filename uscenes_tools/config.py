@@ -1,9 +1,19 @@
 """Pipeline definitions: ``pipelines/<name>.toml`` parsed into frozen dataclasses.
 
-Every section has a ``from_dict`` that rejects unknown keys and wrong types with a
-``ConfigError`` naming the dotted key, so a typo never silently falls back to a default.
-``to_dict`` gives the resolved definition that is written into every shard's attributes.
-Command-line overrides use dotted keys: ``time.sonar_tolerance_ms=80``.
+A definition (a file, the ``--set`` overrides on it, one stored in a shard's attributes) is
+checked in one place, ``check_definition``, against two sets of rules, each rule once:
+
+- per key, ``schemas/pipeline.schema.json``: types, ranges, enums, required and unknown keys
+  (and finite numbers, which JSON Schema cannot say);
+- between keys, ``INVARIANTS``: one named relation each, such as ``grid.x_min < grid.x_max``.
+
+Every problem is listed in one ``ConfigError``, each naming the file or the override, the
+dotted key, the value and what was expected; a typo never silently falls back to a default.
+The checked definition is then built without checking again (ints become floats, lists
+tuples). A section built in Python (``GridConfig(x_max=-1.0)``) is refused by the same
+INVARIANTS in its ``__post_init__``. ``parse_section`` is the checking parser of configs that
+have no schema (aquabev's). ``to_dict`` gives the resolved definition that is written into
+every shard's attributes. Command-line overrides use dotted keys: ``time.sonar_tolerance_ms=80``.
 """
 
 from __future__ import annotations
@@ -14,8 +24,9 @@ import itertools
 import json
 import math
 import tomllib
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
-from functools import cache
+from functools import cache, partial
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Self
 
@@ -30,7 +41,11 @@ PIPELINES_PACKAGE = "uscenes_tools.pipelines"  # pipelines/ of the repository, a
 
 
 def parse_section(cls: type, data: Any, where: str) -> Any:
-    """Build dataclass ``cls`` from a TOML table, checking keys and scalar types."""
+    """Build dataclass ``cls`` from a TOML table, checking keys and scalar types.
+
+    The checking parser of configs that have no schema (aquabev's experiment configs); a
+    pipeline definition is checked by its schema and INVARIANTS instead (``check_definition``).
+    """
     if not isinstance(data, dict):
         raise ConfigError(f"{where}: expected a table, got {type(data).__name__}")
     fields = {f.name: f for f in dataclasses.fields(cls)}
@@ -56,25 +71,49 @@ def parse_section(cls: type, data: Any, where: str) -> Any:
 
 
 def _coerce(value: Any, default: Any, key: str) -> Any:
-    """Check ``value`` against the type of the field's default; lists become tuples."""
+    """Check ``value`` against the type of the field's default, then ``_convert`` it."""
     if default is dataclasses.MISSING or default is None:
-        return tuple(value) if isinstance(value, list) else value
-    if isinstance(default, bool):
+        pass  # no default to compare with
+    elif isinstance(default, bool):
         if not isinstance(value, bool):
             raise ConfigError(f"{key}: expected true/false, got {value!r}")
-        return value
-    if isinstance(default, float) and isinstance(value, int | float) and not isinstance(value, bool):
-        return float(value)
-    if isinstance(default, tuple):
+    elif isinstance(default, float) and _is_number(value):
+        pass  # an int where a float is declared is fine: _convert makes it one
+    elif isinstance(default, tuple):
         if not isinstance(value, list | tuple):
             raise ConfigError(f"{key}: expected a list, got {value!r}")
-        return tuple(float(v) if isinstance(v, int) and not isinstance(v, bool) and
-                     default and isinstance(default[0], float) else v for v in value)
-    if not isinstance(value, type(default)):
+    elif not isinstance(value, type(default)):
         raise ConfigError(
             f"{key}: expected {type(default).__name__}, got {type(value).__name__} {value!r}"
         )
+    return _convert(value, default)
+
+
+def _is_number(value: Any) -> bool:
+    return isinstance(value, int | float) and not isinstance(value, bool)
+
+
+def _convert(value: Any, default: Any) -> Any:
+    """``value`` (checked already) as the field whose default is ``default`` holds it: an int
+    becomes a float where the default is a float (in a tuple too), a list a tuple."""
+    if isinstance(value, list | tuple):
+        floats = isinstance(default, tuple) and bool(default) and isinstance(default[0], float)
+        return tuple(float(v) if floats and isinstance(v, int) and not isinstance(v, bool) else v
+                     for v in value)
+    if isinstance(default, float) and _is_number(value):
+        return float(value)
     return value
+
+
+def _from_checked(cls: type, data: dict[str, Any]) -> Any:
+    """Build dataclass ``cls`` from a table that ``check_definition`` has passed: the values
+    are converted (``_convert``) and not checked again."""
+    kwargs: dict[str, Any] = {}
+    for name, value in data.items():
+        sub = _SECTIONS.get((cls, name))
+        kwargs[name] = (_from_checked(sub, value) if sub is not None
+                        else _convert(value, cls.__dataclass_fields__[name].default))
+    return cls(**kwargs)
 
 
 @dataclass(frozen=True)
@@ -135,11 +174,7 @@ class TimeConfig:
     expected_latency_ms: int = 50  # latency assumed for a topic whose clock is corrected
 
     def __post_init__(self) -> None:
-        if self.stamp_source not in ("header", "log"):
-            raise ValueError(f"time.stamp_source must be 'header' or 'log', got {self.stamp_source!r}")
-        for name in ("sonar_tolerance_ms", "max_pose_gap_ms", "window_before_ms", "window_after_ms"):
-            if getattr(self, name) < 0:
-                raise ValueError(f"time.{name} must be >= 0")
+        _refuse_broken_invariants(self, "time")
 
 
 @dataclass(frozen=True)
@@ -151,6 +186,9 @@ class AccumulateConfig:
     z_max: float = 1e9
     outlier_radius: float = 0.0  # > 0 enables the radius outlier filter (metres)
     outlier_min_neighbours: int = 2
+
+    def __post_init__(self) -> None:
+        _refuse_broken_invariants(self, "accumulate")
 
 
 @dataclass(frozen=True)
@@ -169,10 +207,7 @@ class GridConfig:
                 round((self.y_max - self.y_min) / self.resolution))
 
     def __post_init__(self) -> None:
-        if self.resolution <= 0:
-            raise ValueError("grid.resolution must be > 0")
-        if self.x_max <= self.x_min or self.y_max <= self.y_min:
-            raise ValueError("grid: x_max > x_min and y_max > y_min required")
+        _refuse_broken_invariants(self, "grid")
 
 
 @dataclass(frozen=True)
@@ -184,6 +219,9 @@ class PolarConfig:
     azimuth_max_deg: float = 48.0
     num_azimuth: int = 96
     num_range: int = 96
+
+    def __post_init__(self) -> None:
+        _refuse_broken_invariants(self, "polar")
 
 
 @dataclass(frozen=True)
@@ -211,6 +249,9 @@ class QAConfig:
     bands_m: tuple[float, ...] = (0.5, 3.0, 6.0, 10.0)  # near / mid / far edges along x
     gallery_frames: int = 8  # sample frames in the report's gallery
 
+    def __post_init__(self) -> None:
+        _refuse_broken_invariants(self, "qa")
+
 
 @dataclass(frozen=True)
 class PipelineConfig:
@@ -235,16 +276,10 @@ class PipelineConfig:
 
     @classmethod
     def _build(cls, data: dict[str, Any]) -> Self:
+        """The objects of a definition that ``check_definition`` has passed."""
         data = dict(data)
-        statics = data.pop("static_transforms", [])
-        if not isinstance(statics, list):
-            raise ConfigError("static_transforms: expected an array of tables")
-        cfg = parse_section(cls, data, "")
-        parsed = tuple(
-            parse_section(StaticTransformConfig, s, f"static_transforms[{i}]")
-            for i, s in enumerate(statics)
-        )
-        return dataclasses.replace(cfg, static_transforms=parsed)
+        statics = tuple(_from_checked(StaticTransformConfig, s) for s in data.pop("static_transforms", []))
+        return dataclasses.replace(_from_checked(cls, data), static_transforms=statics)
 
     def to_dict(self) -> dict[str, Any]:
         return json.loads(json.dumps(dataclasses.asdict(self)))
@@ -349,13 +384,14 @@ def check_definition(data: dict[str, Any], source: str, overrides: dict[str, str
 
 
 def definition_problems(data: dict[str, Any]) -> list[Problem]:
-    """Every violation of ``schemas/pipeline.schema.json`` and of the invariants it cannot
-    express, in a raw definition (sections optional: defaults fill the rest)."""
+    """Every violation of the per-key rules (``schemas/pipeline.schema.json``, finite numbers)
+    and of ``INVARIANTS`` in a raw definition (sections optional: defaults fill the rest)."""
     resolved = _with_defaults(data)
     problems = _schema_problems(resolved)
     seen = {k for p in problems for k in p.keys}
     problems += [p for p in _non_finite(resolved, "") if p.keys[0] not in seen]
-    return sorted(problems + _invariant_problems(resolved), key=lambda p: p.keys[0])
+    problems += _invariant_problems(partial(_in_definition, resolved))
+    return sorted(problems, key=lambda p: p.keys[0])
 
 
 def _with_defaults(data: dict[str, Any]) -> dict[str, Any]:
@@ -439,59 +475,126 @@ def _non_finite(node: Any, key: str) -> list[Problem]:
     return []
 
 
-def _number(resolved: dict[str, Any], key: str) -> float | None:
-    """The finite number at dotted ``key``, or None (missing, wrong type: reported elsewhere)."""
-    section, name = key.split(".")
-    value = resolved.get(section, {}).get(name) if isinstance(resolved.get(section), dict) else None
-    if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value):
-        return None
-    return float(value)
+# ---------------------------------------------------------------------------------------------
+# Relations between keys: the one list, checked on definitions and on objects built in Python
 
 
-def _less(resolved: dict[str, Any], low: str, high: str, why: str = "",
-          strict: bool = True) -> list[Problem]:
-    a, b = _number(resolved, low), _number(resolved, high)
-    if a is None or b is None or (a < b if strict else a <= b):
-        return []
+@dataclass(frozen=True)
+class Invariant:
+    """A relation between keys of one section that a JSON schema cannot express.
+
+    ``check`` takes the values of ``keys`` in that order (floats, or lists of numbers) and says
+    what is wrong, or returns None. It is not called when a value is missing, of the wrong type
+    or not finite: the per-key rules report that, and once is enough.
+    """
+
+    name: str
+    keys: tuple[str, ...]
+    check: Callable[..., str | None]
+
+    @property
+    def section(self) -> str:
+        return self.keys[0].partition(".")[0]
+
+
+def _ordered(low: str, high: str, strict: bool = True, why: str = "") -> Invariant:
     op = "<" if strict else "<="
-    return [Problem((low, high), f"{low} ({a:g}) must be {op} {high} ({b:g}){why}")]
+
+    def check(a: float, b: float) -> str | None:
+        if (a < b) if strict else (a <= b):
+            return None
+        return f"{low} ({a:g}) must be {op} {high} ({b:g}){why}"
+
+    return Invariant(f"{low} {op} {high}", (low, high), check)
 
 
-def _invariant_problems(resolved: dict[str, Any]) -> list[Problem]:
-    """What the schema cannot say: relations between keys."""
-    out = [*_less(resolved, "polar.range_min", "polar.range_max"),
-           *_less(resolved, "grid.x_min", "grid.x_max"),
-           *_less(resolved, "grid.y_min", "grid.y_max"),
-           *_less(resolved, "accumulate.z_min", "accumulate.z_max"),
-           *_less(resolved, "accumulate.min_points", "accumulate.num_points",
-                  ": a frame keeps at most num_points points, so every frame would be dropped", strict=False),
-           *_less(resolved, "qa.max_drop_fraction_warn", "qa.max_drop_fraction_fail", strict=False)]
-    out += _grid_cells(resolved)
-    before, after = _number(resolved, "time.window_before_ms"), _number(resolved, "time.window_after_ms")
-    if before is not None and after is not None and before + after <= 0:
-        out.append(Problem(("time.window_before_ms", "time.window_after_ms"),
-                           "time.window_before_ms + time.window_after_ms must be > 0: the accumulation "
-                           "window [t - before, t + after) would be empty"))
-    bands = resolved.get("qa", {}).get("bands_m") if isinstance(resolved.get("qa"), dict) else None
-    if isinstance(bands, list) and all(isinstance(b, int | float) for b in bands) and \
-            any(b >= c for b, c in itertools.pairwise(bands)):
-        out.append(Problem(("qa.bands_m",), f"qa.bands_m must increase, got {bands}"))
-    return out
+def _has_cells(axis: str) -> Invariant:
+    """At least one cell along ``axis`` (``GridConfig.shape`` rounds the extent / resolution)."""
+
+    def check(resolution: float, low: float, high: float) -> str | None:
+        # A resolution <= 0 or an empty extent is already another rule's problem.
+        if resolution <= 0 or high <= low or round((high - low) / resolution) >= 1:
+            return None
+        return (f"grid.resolution ({resolution:g}) is larger than the grid's {axis} extent "
+                f"({high - low:g} m): no cell along {axis}")
+
+    return Invariant(f"round((grid.{axis}_max - grid.{axis}_min) / grid.resolution) >= 1",
+                     ("grid.resolution", f"grid.{axis}_min", f"grid.{axis}_max"), check)
 
 
-def _grid_cells(resolved: dict[str, Any]) -> list[Problem]:
-    """At least one cell along each axis (``GridConfig.shape`` rounds the extent / resolution)."""
-    res = _number(resolved, "grid.resolution")
-    if res is None or res <= 0:
-        return []
+def _window_not_empty(before: float, after: float) -> str | None:
+    if before + after > 0:
+        return None
+    return ("time.window_before_ms + time.window_after_ms must be > 0: the accumulation "
+            "window [t - before, t + after) would be empty")
+
+
+def _increasing(bands: list[float]) -> str | None:
+    if all(b < c for b, c in itertools.pairwise(bands)):
+        return None
+    return f"qa.bands_m must increase, got {bands}"
+
+
+# Each relates keys of one section, so that a section built alone can check itself.
+INVARIANTS: tuple[Invariant, ...] = (
+    _ordered("polar.range_min", "polar.range_max"),
+    _ordered("grid.x_min", "grid.x_max"),
+    _ordered("grid.y_min", "grid.y_max"),
+    _ordered("accumulate.z_min", "accumulate.z_max"),
+    _ordered("accumulate.min_points", "accumulate.num_points", strict=False,
+             why=": a frame keeps at most num_points points, so every frame would be dropped"),
+    _ordered("qa.max_drop_fraction_warn", "qa.max_drop_fraction_fail", strict=False),
+    _has_cells("x"),
+    _has_cells("y"),
+    Invariant("time.window_before_ms + time.window_after_ms > 0",
+              ("time.window_before_ms", "time.window_after_ms"), _window_not_empty),
+    Invariant("qa.bands_m strictly increasing", ("qa.bands_m",), _increasing),
+)
+
+
+def _usable(value: Any) -> Any:
+    """``value`` as an invariant reads it: a finite number as a float, a list of finite numbers
+    as a list; None for anything else (the per-key rules report it)."""
+    if isinstance(value, bool):
+        return None
+    if isinstance(value, int | float):
+        return float(value) if math.isfinite(value) else None
+    if isinstance(value, list | tuple) and all(isinstance(_usable(v), float) for v in value):
+        return list(value)
+    return None
+
+
+def _invariant_problems(lookup: Callable[[str], Any],
+                        invariants: Iterable[Invariant] = INVARIANTS) -> list[Problem]:
+    """The ``invariants`` that the values ``lookup`` gives for dotted keys break."""
     out = []
-    for axis in ("x", "y"):
-        lo, hi = _number(resolved, f"grid.{axis}_min"), _number(resolved, f"grid.{axis}_max")
-        if lo is not None and hi is not None and hi > lo and round((hi - lo) / res) < 1:
-            out.append(Problem(("grid.resolution", f"grid.{axis}_min", f"grid.{axis}_max"),
-                               f"grid.resolution ({res:g}) is larger than the grid's {axis} extent "
-                               f"({hi - lo:g} m): no cell along {axis}"))
+    for invariant in invariants:
+        values = [_usable(lookup(key)) for key in invariant.keys]
+        text = None if any(v is None for v in values) else invariant.check(*values)
+        if text is not None:
+            out.append(Problem(invariant.keys, text))
     return out
+
+
+def _refuse_broken_invariants(obj: Any, section: str) -> None:
+    """Refuse section object ``obj`` built in Python (``GridConfig(x_max=-1.0)``) if it breaks
+    one of the INVARIANTS, the same check a definition read from a file gets.
+
+    Types and ranges are the schema's alone, checked where a definition comes in (a file,
+    ``--set``, stored attributes), not here: this runs where neither jsonschema nor the schema
+    file is installed (``benchmarks/gpu_check.py`` builds a ``GridConfig`` on a bare checkout).
+    """
+    problems = _invariant_problems(lambda key: getattr(obj, key.partition(".")[2]),
+                                   (i for i in INVARIANTS if i.section == section))
+    if problems:
+        raise ConfigError(_message(problems, type(obj).__name__, {}))
+
+
+def _in_definition(resolved: dict[str, Any], key: str) -> Any:
+    """The value at dotted ``section.name`` of a raw definition, or None."""
+    section, _, name = key.partition(".")
+    node = resolved.get(section)
+    return node.get(name) if isinstance(node, dict) else None
 
 
 def _override_keys(overrides: list[str]) -> dict[str, str]:
