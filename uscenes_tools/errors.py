@@ -7,6 +7,8 @@ missing``. The CLI turns these into a one-line error and a non-zero exit.
 
 from __future__ import annotations
 
+from pathlib import Path
+
 
 class UScenesError(Exception):
     """Base class of every error this package raises on purpose."""
@@ -43,6 +45,31 @@ def format_stamp(stamp_ns: int) -> str:
     sign = "-" if stamp_ns < 0 else ""
     s, ns = divmod(abs(int(stamp_ns)), 1_000_000_000)
     return f"{sign}{s}.{ns:09d}"
+
+
+class DamagedStoreError(FormatError):
+    """A shard file of a targets store is missing or does not decode: the store is not what
+    the build wrote, and zarr would read a missing shard as zeros.
+
+    Built from fields, so that every damaged-store message, whoever finds the damage (the
+    reader, ``validate``), reads the same: ``path`` the ``targets.zarr`` directory, ``array``
+    the array, ``shard`` its shard file's key (``c/2/0/0``), ``rows`` what the shard holds
+    (``frames 32..47``), ``reason`` what is wrong with it (``is missing``, ``does not decode
+    (...)``), ``others`` how many more shard files of the store are damaged too.
+    """
+
+    def __init__(self, path: Path | str, array: str, shard: str, rows: str, reason: str,
+                 others: int = 0) -> None:
+        self.path, self.array, self.shard, self.rows = Path(path), array, shard, rows
+        self.reason, self.others = reason, others
+        also = f", and {others} other shard file(s) of the store likewise" if others else ""
+        super().__init__(
+            f"{self.path}: array {array!r}: shard file {self.path / array / shard} ({rows}) {reason}{also}; "
+            "expected every shard file that the array's shape implies, each decoding with matching "
+            f"checksums; the store is damaged: {rerun_build_targets('to rebuild it')}")
+
+    def __reduce__(self) -> tuple[type, tuple[object, ...]]:  # pickled from its fields, not its message
+        return type(self), (self.path, self.array, self.shard, self.rows, self.reason, self.others)
 
 
 class OutputError(UScenesError):
