@@ -35,12 +35,12 @@ def _block(start: int, n: int, seed: int) -> tuple[store.TargetsBlock, list[byte
     offsets = np.cumsum([0, *[len(b) for b in images]]).astype(np.int64)
     T = np.tile(np.eye(4), (n, 1, 1))
     T[:, 0, 3] = np.arange(start, start + n)
-    block = store.TargetsBlock(
-        start=start, grid=grid, observed=grid > 0, visible=rng.random((n, X, Y)) < 0.3,
+    block = store.TargetsBlock(start=start, arrays=dict(
+        grid=grid, observed=grid > 0, visible=rng.random((n, X, Y)) < 0.3,
         rgb_bytes=np.frombuffer(b"".join(images), np.uint8), rgb_offsets=offsets,
         stamp_ns=np.arange(start, start + n, dtype=np.int64) * 100_000_000,
         T_world_ref=T, scene_index=np.zeros(n, np.int32), frame_index=np.arange(start, start + n, dtype=np.int32),
-        **level_camera(n, 32, 24))
+        **level_camera(n, 32, 24)))
     return block, images
 
 

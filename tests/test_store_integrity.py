@@ -8,7 +8,9 @@
 
 from __future__ import annotations
 
+import dataclasses
 import os
+import pickle
 import shutil
 from pathlib import Path
 
@@ -21,7 +23,7 @@ from uscenes_tools import store
 from uscenes_tools.build import SceneJob, build_scene, build_session, discover_scenes
 from uscenes_tools.cli import main
 from uscenes_tools.config import StoreConfig
-from uscenes_tools.errors import FormatError
+from uscenes_tools.errors import DamagedStoreError, FormatError
 from uscenes_tools.validate import validate_session
 
 # CFG: 2 scenes x 40 frames, 16 frames per shard -> shards c/0 .. c/4 of every grid array.
@@ -52,7 +54,7 @@ def test_every_shard_is_written_even_all_fill_value(tmp_path: Path) -> None:
     """zarr skips a shard equal to the fill value; ours must exist so that a missing one is
     damage. A block whose ``visible`` and ``scene_index`` are all zero still has its files."""
     block, _ = _block(0, 4, seed=1)
-    block = store.TargetsBlock(**{**block.__dict__, "visible": np.zeros_like(block.visible)})
+    block = dataclasses.replace(block, arrays={**block.arrays, "visible": np.zeros_like(block.visible)})
     attrs = store.make_attrs(session=4, scenes=["a"], num_frames=4, cfg=CFG,
                              provenance={"inputs": [], "code_version": "t", "command": "t"})
     writer = store.TargetsWriter(tmp_path / store.ZARR_NAME, grid=CFG.grid,
@@ -66,7 +68,7 @@ def test_every_shard_is_written_even_all_fill_value(tmp_path: Path) -> None:
 def test_complete_build_has_every_shard_and_a_manifest(complete: Path) -> None:
     session_dir = complete / "out" / "session_04"
     reader = store.TargetsReader(session_dir)
-    assert store.missing_shards(session_dir / store.ZARR_NAME, reader._arrays) == []
+    assert reader.store.missing_shards() == []
     manifest = store.read_success(session_dir)["manifest"]
     assert "frames.parquet" in manifest["files"] and "targets.zarr/grid/c/4/0/0" in manifest["files"]
     assert store.manifest_problems(session_dir, manifest, content="all") == []
@@ -82,19 +84,23 @@ def test_complete_build_has_every_shard_and_a_manifest(complete: Path) -> None:
 ])
 def test_deleted_shard_is_an_error_not_zeros(complete: Path, tmp_path: Path, array: str, key: str,
                                              frames: str) -> None:
+    """One message (``DamagedStoreError``) whoever finds the shard missing: the reader on open,
+    the reader on a read after open, validate."""
     session_dir = _copy(complete, tmp_path)
     opened = store.TargetsReader(session_dir)
-    (session_dir / "targets.zarr" / array / key).unlink()
+    shard = session_dir / "targets.zarr" / array / key
+    shard.unlink()
+    message = (rf"{session_dir / 'targets.zarr'}: array '{array}': shard file {shard} \({frames}[^)]*\) is missing "
+               r"\(zarr would read it as zeros\); expected every shard file that the array's shape implies, "
+               r"each decoding with matching checksums; the store is damaged: "
+               r"re-run `uscenes-tools build-targets` to rebuild it$")
     if array != "scene_index":  # read at open: the others are read on demand
-        with pytest.raises(FormatError, match=rf"array '{array}': shard file {key} \({frames}.*\) missing; "
-                                              "zarr would read it as zeros"):
+        with pytest.raises(DamagedStoreError, match=message):
             opened.read_block(0, 80)  # deleted after open: still not zeros
     report = validate_session(session_dir)
-    shard = f"{session_dir / 'targets.zarr' / array / key}"
     assert any(f"{array}: shard file {shard} missing ({frames}" in p for p in report.problems), report.problems
     assert any(p.startswith("manifest: targets.zarr/" + f"{array}/{key} missing") for p in report.problems)
-    with pytest.raises(FormatError, match=rf"1 shard file\(s\) missing: {array}/{key} \({frames}.*read them as "
-                                          r"zeros.*re-run `uscenes-tools build-targets`"):
+    with pytest.raises(DamagedStoreError, match=message):
         store.TargetsReader(session_dir)
 
 
@@ -103,12 +109,13 @@ def test_damaged_shard_names_array_path_and_frames(complete: Path, tmp_path: Pat
     shard = session_dir / "targets.zarr" / "grid" / "c" / "2" / "0" / "0"
     _flip_bytes(shard)
     reader = store.TargetsReader(session_dir)  # same sizes: found when the chunk is read
-    message = rf"array 'grid': shard {shard} \(frames 32\.\.47\) cannot be read .*re-run"
-    with pytest.raises(FormatError, match=message):
+    message = (rf"array 'grid': shard file {shard} \(frames 32\.\.47\) does not decode \(.*checksum.*\); "
+               r"expected every shard file .*re-run `uscenes-tools build-targets` to rebuild it")
+    with pytest.raises(DamagedStoreError, match=message):
         reader.read_block(32, 48)
-    with pytest.raises(FormatError, match=message):
+    with pytest.raises(DamagedStoreError, match=message):
         reader.read_block(0, 80)  # a read over many shards still names the damaged one
-    with pytest.raises(FormatError, match=message):
+    with pytest.raises(DamagedStoreError, match=message):
         reader.targets(40)
     np.testing.assert_array_equal(reader.targets(3)[0], store.TargetsReader(complete / "out" / "session_04").targets(3)[0])
     problems = validate_session(session_dir).problems
@@ -121,9 +128,22 @@ def test_damaged_image_shard_names_its_frames(complete: Path, tmp_path: Path) ->
     shard = session_dir / "targets.zarr" / "rgb_bytes" / "c" / "0"
     _flip_bytes(shard)
     reader = store.TargetsReader(session_dir)
-    with pytest.raises(FormatError, match=rf"array 'rgb_bytes': shard {shard} \(image bytes 0\.\.\d+, "
-                                          r"frames 0\.\.79\) cannot be read"):
+    with pytest.raises(DamagedStoreError, match=rf"array 'rgb_bytes': shard file {shard} \(image bytes 0\.\.\d+, "
+                                                r"frames 0\.\.79\) does not decode"):
         reader.read_block(0, 80)
+
+
+def test_damaged_store_error_is_a_format_error_built_from_its_fields() -> None:
+    """Callers and the CLI catch ``FormatError``; the fields survive pickling (a reader in a
+    data-loader worker raises it in another process)."""
+    error = DamagedStoreError("out/session_04/targets.zarr", "visible", "c/1/0/0", "frames 16..31",
+                              "is missing (zarr would read it as zeros)", others=2)
+    assert isinstance(error, FormatError)
+    assert str(error).startswith("out/session_04/targets.zarr: array 'visible': shard file "
+                                 "out/session_04/targets.zarr/visible/c/1/0/0 (frames 16..31) is missing "
+                                 "(zarr would read it as zeros), and 2 other shard file(s) of the store likewise; ")
+    copy = pickle.loads(pickle.dumps(error))
+    assert str(copy) == str(error) and (copy.array, copy.shard, copy.others) == ("visible", "c/1/0/0", 2)
 
 
 def test_arrays_shorter_than_the_index_are_refused(complete: Path, tmp_path: Path) -> None:
@@ -131,7 +151,8 @@ def test_arrays_shorter_than_the_index_are_refused(complete: Path, tmp_path: Pat
 
     session_dir = _copy(complete, tmp_path)
     zarr.open_group(session_dir / "targets.zarr", mode="r+")["visible"].resize((64, *CFG.grid.shape))
-    with pytest.raises(FormatError, match=r"array shapes disagree with num_frames 80.*visible \(64, 100, 150\)"):
+    with pytest.raises(FormatError, match=r"arrays disagree with the format, num_frames 80 and the grid: "
+                                          r"visible: shape \(64, 100, 150\), expected \(80, 100, 150\)"):
         store.TargetsReader(session_dir)
 
 

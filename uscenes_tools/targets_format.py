@@ -2,7 +2,10 @@
 
 Writer (``store``, ``raycast``), reader, validator, QA, the model's loader and metrics and the
 docs table (``docs/targets_format.md``, checked by a test) all read the format from here, so a
-change of encoding or a new array is made in one place.
+change of encoding or a new array is made in one place. ``ARRAYS`` is read when it is used,
+not copied at import: a new per-frame array is one entry there plus its producer (the value of
+a written frame, ``build.producers.PRODUCERS``), and the build collects, writes and merges it,
+``TargetsReader`` reads it and ``validate`` checks it.
 """
 
 from __future__ import annotations
@@ -86,6 +89,8 @@ ARRAYS: tuple[ArraySpec, ...] = (
     ArraySpec(name="T_ref_camera", dtype="float64", dims=("frame", "pose_row", "pose_col"),
               layout="frame", meaning="camera optical frame in the BEV reference frame at the RGB stamp"),
 )
+# Copies taken at import, for callers that read the format as it ships; the store, the build
+# and validate iterate ARRAYS itself, so that the table stays the one place an array is added.
 ARRAY_NAMES = tuple(spec.name for spec in ARRAYS)
 ARRAY_SPECS = {spec.name: spec for spec in ARRAYS}
 # Arrays xarray should show as coordinates of the per-frame data (CF "coordinates" attribute).

@@ -74,13 +74,13 @@ def write_synthetic_session(root: Path, session: int, num_frames: int, seed: int
                                  store_cfg=StoreConfig(frames_per_shard=frames_per_shard))
     grid = np.stack([f[1] for f in frames])
     stamps = np.arange(num_frames, dtype=np.int64) * 100_000_000
-    writer.append(store.TargetsBlock(
-        start=0, grid=grid, observed=grid > 0, visible=np.stack([f[2] for f in frames]),
+    writer.append(store.TargetsBlock(start=0, arrays=dict(
+        grid=grid, observed=grid > 0, visible=np.stack([f[2] for f in frames]),
         rgb_bytes=np.frombuffer(b"".join(jpegs), np.uint8),
         rgb_offsets=np.cumsum([0, *map(len, jpegs)]).astype(np.int64), stamp_ns=stamps,
         T_world_ref=np.tile(np.eye(4), (num_frames, 1, 1)), scene_index=np.zeros(num_frames, np.int32),
         frame_index=np.arange(num_frames, dtype=np.int32),
-        **level_camera(num_frames, image_hw[1], image_hw[0])))
+        **level_camera(num_frames, image_hw[1], image_hw[0]))))
     writer.close(attrs)
     rows = [store.FrameRow(session=session, scene=scene, scene_index=0, frame_index=i, row=i,
                            stamp_ns=int(stamps[i]), log_time_ns=int(stamps[i]), rgb_encoding="jpeg",

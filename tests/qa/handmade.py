@@ -170,13 +170,13 @@ def write_store(session_dir: Path, raw_log: Path, rows: list[FrameRow], grids: n
     attrs = make_attrs(session=4, scenes=[SCENE], num_frames=n, cfg=cfg, provenance=provenance)
     writer = TargetsWriter(session_dir / ZARR_NAME, num_frames=n, rgb_total_bytes=sum(map(len, images)),
                            grid=cfg.grid, sector=sector, attrs=attrs, store_cfg=cfg.store)
-    writer.append(TargetsBlock(
-        start=0, grid=grids, observed=grids != 0, visible=np.broadcast_to(visible, grids.shape).copy(),
+    writer.append(TargetsBlock(start=0, arrays=dict(
+        grid=grids, observed=grids != 0, visible=np.broadcast_to(visible, grids.shape).copy(),
         rgb_bytes=np.frombuffer(b"".join(images), np.uint8),
         rgb_offsets=np.cumsum([0, *map(len, images)]).astype(np.int64),
         stamp_ns=np.array([r.stamp_ns for r in written], np.int64), T_world_ref=np.tile(np.eye(4), (n, 1, 1)),
         scene_index=np.zeros(n, np.int32), frame_index=np.array([r.frame_index for r in written], np.int32),
-        **level_camera(n, 64, 36)))
+        **level_camera(n, 64, 36))))
     writer.close()
     write_index(session_dir / INDEX_NAME, rows)
     (session_dir / SUCCESS_NAME).write_text(json.dumps({"num_frames": n}))

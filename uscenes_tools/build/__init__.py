@@ -23,9 +23,10 @@ Memory does not grow with the session: a worker holds one scene, the merge one p
 shard of pending rows per array.
 
 One module per job: ``inputs`` (what a session folder holds), ``scene`` (one scene's
-targets), ``parts`` (a finished scene on disk), ``workers`` (the process pool), ``session``
-(lock, resume, merge, ``_SUCCESS``), ``console`` (the command and its output). Everything
-public is importable from ``uscenes_tools.build``.
+targets), ``producers`` (what each per-frame array of ``targets_format.ARRAYS`` holds for a
+written frame, and the buffers that collect them), ``parts`` (a finished scene on disk),
+``workers`` (the process pool), ``session`` (lock, resume, merge, ``_SUCCESS``), ``console``
+(the command and its output). Everything public is importable from ``uscenes_tools.build``.
 """
 
 from __future__ import annotations

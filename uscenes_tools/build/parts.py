@@ -16,6 +16,7 @@ from ..diagnose import Diagnosis
 from ..files import atomic_output, write_json_atomic
 from ..store import (
     FrameRow,
+    block_specs,
 )
 from ..targets_format import FORMAT_VERSION
 from .inputs import SceneInput, input_fingerprint
@@ -32,12 +33,13 @@ def part_key(scene: SceneInput, cfg: PipelineConfig) -> dict[str, Any]:
     """What a finished scene part depends on; a mismatch rebuilds the scene.
 
     The ``store`` section (shard size, compression) only matters to the merge, so changing it
-    reuses every part.
+    reuses every part. The arrays a part holds are the format's: a part of other arrays is
+    rebuilt, not merged short of one.
     """
     without_store = dataclasses.replace(cfg, store=StoreConfig())
     return {"input": scene.path.name, **input_fingerprint(scene.path), "index": scene.index,
             "pipeline_digest": without_store.digest(), "code_version": __version__,
-            "format_version": FORMAT_VERSION}
+            "format_version": FORMAT_VERSION, "arrays": [spec.name for spec in block_specs()]}
 
 
 def part_paths(parts_dir: Path, scene: str) -> tuple[Path, Path]:
@@ -94,9 +96,9 @@ def write_part(parts_dir: Path, scene: SceneInput, cfg: PipelineConfig, targets:
     """Save a finished scene: arrays, then the JSON that marks the part complete."""
     npz, meta_path = part_paths(parts_dir, scene.name)
     with atomic_output(npz) as tmp, tmp.open("wb") as fh:
-        np.savez(fh, **{name: getattr(targets, name) for name in SceneTargets.ARRAYS})
+        np.savez(fh, **targets.frames.arrays)
     meta = PartMeta(key=part_key(scene, cfg), scene=scene.name, sha256=sha256,
-                    num_written=targets.num_written, rgb_bytes=int(targets.rgb_offsets[-1]),
+                    num_written=targets.num_written, rgb_bytes=int(targets.frames.rgb_offsets[-1]),
                     rows=tuple(targets.rows), clocks=tuple(targets.clocks), problems=tuple(targets.problems),
                     diagnoses=tuple(targets.diagnoses))
     write_json_atomic(meta_path, meta.to_dict())

@@ -21,37 +21,26 @@ from ..records import CameraInfo
 from ..rosio.reader import LogStreams
 from ..store import (
     FrameRow,
+    TargetsBlock,
 )
-from ..targets_format import ARRAYS as FORMAT_ARRAYS
-from ..targets_format import FREE, NUM_DISTORTION, OCCUPIED, UNKNOWN
+from ..targets_format import FREE, NUM_DISTORTION, OCCUPIED
+from .producers import FrameArrays, WrittenFrame
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, kw_only=True)
 class SceneTargets:
-    """The targets of one scene's written frames, stacked, and every frame's index row."""
+    """One scene's targets: its written frames (``frames``, every per-frame array of the format
+    from row 0 of the scene) and every RGB frame's index row."""
 
-    grid: np.ndarray  # (n, X, Y) uint8
-    observed: np.ndarray  # (n, X, Y) bool
-    visible: np.ndarray  # (n, X, Y) bool
-    rgb_bytes: np.ndarray  # (total,) uint8
-    rgb_offsets: np.ndarray  # (n + 1,) int64
-    stamp_ns: np.ndarray  # (n,) int64
-    T_world_ref: np.ndarray  # (n, 4, 4) float64
-    frame_index: np.ndarray  # (n,) int32
-    camera_K: np.ndarray  # (n, 3, 3) float64, at the stored image's pixel size
-    camera_D: np.ndarray  # (n, NUM_DISTORTION) float64
-    T_ref_camera: np.ndarray  # (n, 4, 4) float64
+    frames: TargetsBlock
     rows: list[FrameRow] = field(default_factory=list)  # every RGB frame; row = local index
     clocks: list[dict[str, Any]] = field(default_factory=list)
     problems: list[str] = field(default_factory=list)
     diagnoses: list[Diagnosis] = field(default_factory=list)  # why most frames dropped, if so
 
-    # The per-frame arrays of the format, but scene_index: the merge knows a scene's index.
-    ARRAYS = tuple(a.name for a in FORMAT_ARRAYS if a.layout != "static" and a.name != "scene_index")
-
     @property
     def num_written(self) -> int:
-        return int(self.grid.shape[0])
+        return len(self.frames)
 
 
 class _FrameMaker:
@@ -135,64 +124,24 @@ def targets_from_streams(streams: LogStreams, cfg: PipelineConfig, session: int,
     alignment = align_scene(streams.images, streams.scans, streams.poses, streams.static_transforms,
                             camera_info, cfg)
     maker = _FrameMaker(cfg, alignment, camera_info, session, scene, scene_index)
-    collected = _Collector(cfg.grid.shape, len(alignment.frames))
+    arrays = FrameArrays(cfg.grid.shape, len(alignment.frames))
+    rows: list[FrameRow] = []
     for frame in alignment.frames:
         if frame.drop_reason is not None:
-            collected.add_row(maker.row(frame))
+            rows.append(maker.row(frame))
             continue
         grid, row = maker.targets(frame)
         if grid is None:
-            collected.add_row(row)
+            rows.append(row)
             continue
         K, D, T_ref_camera, model = maker.camera(frame)
-        collected.add(frame, grid, maker.visible, (K, D, T_ref_camera),
-                      dataclasses.replace(row, camera_distortion_model=model))
-    targets = collected.finish([c.to_dict() for c in alignment.clocks],
-                               [*streams.problems, *alignment.problems])
-    diagnoses = diagnose_scene(scene, streams, alignment, targets.rows, cfg)
-    return dataclasses.replace(targets, diagnoses=diagnoses)
-
-
-class _Collector:
-    """Preallocated per-scene buffers (at most one per RGB frame), trimmed at the end."""
-
-    def __init__(self, shape: tuple[int, int], capacity: int) -> None:
-        self.grid = np.zeros((capacity, *shape), np.uint8)
-        self.visible = np.zeros((capacity, *shape), bool)
-        self.stamps = np.zeros(capacity, np.int64)
-        self.T = np.zeros((capacity, 4, 4))
-        self.frame_index = np.zeros(capacity, np.int32)
-        self.K = np.zeros((capacity, 3, 3))
-        self.D = np.zeros((capacity, NUM_DISTORTION))
-        self.T_ref_camera = np.zeros((capacity, 4, 4))
-        self.images: list[bytes] = []
-        self.rows: list[FrameRow] = []
-        self.n = 0
-
-    def add_row(self, row: FrameRow) -> None:
-        self.rows.append(row)
-
-    def add(self, frame: AlignedFrame, grid: np.ndarray, visible: np.ndarray,
-            camera: tuple[np.ndarray, np.ndarray, np.ndarray], row: FrameRow) -> None:
-        k = self.n
-        self.grid[k], self.visible[k] = grid, visible
-        self.K[k], self.D[k], self.T_ref_camera[k] = camera
-        self.stamps[k], self.T[k], self.frame_index[k] = frame.stamp_ns, frame.T_world_ref, frame.frame_index
-        self.images.append(frame.image.data)
-        self.rows.append(with_row(row, k))
-        self.n += 1
-
-    def finish(self, clocks: list[dict[str, Any]], problems: list[str]) -> SceneTargets:
-        n = self.n
-        offsets = np.cumsum([0, *map(len, self.images)], dtype=np.int64)
-        return SceneTargets(
-            grid=self.grid[:n], observed=self.grid[:n] != UNKNOWN, visible=self.visible[:n],
-            rgb_bytes=np.frombuffer(b"".join(self.images), np.uint8), rgb_offsets=offsets,
-            stamp_ns=self.stamps[:n], T_world_ref=self.T[:n], frame_index=self.frame_index[:n],
-            camera_K=self.K[:n], camera_D=self.D[:n], T_ref_camera=self.T_ref_camera[:n], rows=self.rows, clocks=clocks, problems=problems)
+        k = arrays.add(WrittenFrame(aligned=frame, grid=grid, visible=maker.visible, camera_K=K, camera_D=D,
+                                    T_ref_camera=T_ref_camera, scene_index=scene_index))
+        rows.append(with_row(dataclasses.replace(row, camera_distortion_model=model), k))
+    return SceneTargets(frames=arrays.block(), rows=rows, clocks=[c.to_dict() for c in alignment.clocks],
+                        problems=[*streams.problems, *alignment.problems],
+                        diagnoses=diagnose_scene(scene, streams, alignment, rows, cfg))
 
 
 def with_row(row: FrameRow, k: int) -> FrameRow:
     return dataclasses.replace(row, row=k)
-
-

@@ -40,6 +40,7 @@ from ..store import (
     FrameRow,
     TargetsBlock,
     TargetsWriter,
+    block_specs,
     make_attrs,
     make_manifest,
     manifest_problems,
@@ -48,7 +49,7 @@ from ..store import (
 from ..targets_format import FORMAT_VERSION
 from .inputs import SceneInput, discover_scenes, input_fingerprint, skipped_inputs
 from .parts import PARTS_DIR, PartMeta, part_paths
-from .scene import SceneTargets, with_row
+from .scene import with_row
 from .workers import SceneJob, SceneOutcome, scene_results
 
 log = logging.getLogger(__name__)
@@ -313,11 +314,11 @@ class _Merger:
 
 
 def _part_block(parts_dir: Path, scene: SceneInput, base: int) -> TargetsBlock:
+    """A finished scene's frames as the block of rows from ``base`` of the session."""
     npz, _ = part_paths(parts_dir, scene.name)
     with np.load(npz) as part:
-        arrays = {name: part[name] for name in SceneTargets.ARRAYS}
-    n = arrays["grid"].shape[0]
-    return TargetsBlock(start=base, scene_index=np.full(n, scene.index, np.int32), **arrays)
+        arrays = {spec.name: part[spec.name] for spec in block_specs()}
+    return TargetsBlock(start=base, arrays=arrays)
 
 
 def _global_rows(metas: Sequence[PartMeta]) -> list[FrameRow]:

@@ -138,3 +138,8 @@ def polar_attrs(polar: PolarConfig) -> dict[str, Any]:
     return {"range_min": polar.range_min, "range_max": polar.range_max,
             "azimuth_max_deg": polar.azimuth_max_deg, "num_azimuth": polar.num_azimuth,
             "num_range": polar.num_range}
+
+
+def polar_from_attrs(attrs: dict[str, Any]) -> PolarConfig:
+    """The ``PolarConfig`` of a store's ``polar`` attribute (``polar_attrs`` the other way)."""
+    return PolarConfig(**attrs)

@@ -1,55 +1,18 @@
-"""Integrity of a store: the shard files its shapes imply, and the manifest of ``_SUCCESS``."""
+"""Integrity of a store: the manifest of ``_SUCCESS`` (every file the build wrote, with its
+size and sha256) and how a store differs from it. The shard files that the arrays' shapes
+imply are ``arrays``' (``missing_shards``)."""
 
 from __future__ import annotations
 
 import hashlib
 import json
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-import zarr
-
+from ..errors import FormatError
 from ..files import sha256_of
+from .arrays import open_group
 from .layout import INDEX_NAME, SUCCESS_NAME, ZARR_NAME
-
-
-@dataclass(frozen=True)
-class ShardFile:
-    """One shard (or unsharded chunk) file of an array: its key and the rows it holds."""
-
-    array: str
-    key: str  # relative to the array's directory, e.g. "c/1/0/0"
-    start: int  # rows [start, stop) along axis 0
-    stop: int
-
-
-def shard_files(name: str, array: zarr.Array, start: int = 0, stop: int | None = None) -> list[ShardFile]:
-    """The shard files that ``array``'s shape implies holding rows ``[start, stop)`` (default
-    all), in row order (none for 0 rows)."""
-    step = array.shards or array.chunks
-    counts = [-(-size // s) for size, s in zip(array.shape, step, strict=True)]
-    stop = array.shape[0] if stop is None else stop
-    first, last = start // step[0], -(-stop // step[0])
-    files = []
-    for row in range(first, min(last, counts[0])):
-        for rest in np.ndindex(*counts[1:]):
-            lo = row * step[0]
-            key = array.metadata.encode_chunk_key((row, *rest))
-            files.append(ShardFile(name, key, lo, min(lo + step[0], array.shape[0])))
-    return files
-
-
-def missing_shards(zarr_path: Path, arrays: dict[str, zarr.Array]) -> list[ShardFile]:
-    """Shard files of ``arrays`` (stored under ``zarr_path/<name>/``) that do not exist.
-
-    Zarr reads a missing shard as the fill value, silently: a deleted file would read as
-    all-unknown grids and all-False masks. The writer stores every shard, so a missing one is
-    damage, never an empty shard.
-    """
-    return [f for name, array in arrays.items() for f in shard_files(name, array)
-            if not (Path(zarr_path) / name / f.key).is_file()]
 
 
 def attrs_digest(attrs: dict[str, Any]) -> str:
@@ -108,11 +71,9 @@ def _hash_it(content: str, mtime_ns: int, expected: dict[str, Any]) -> bool:
 
 def _attrs_problem(session_dir: Path, manifest: dict[str, Any]) -> list[str]:
     try:
-        attrs = dict(zarr.open_group(session_dir / ZARR_NAME, mode="r", zarr_format=3).attrs)
-    except Exception as exc:  # zarr raises several unrelated types for a bad store
-        return [f"{ZARR_NAME} cannot be opened ({exc})"]
+        attrs = dict(open_group(session_dir / ZARR_NAME).attrs)
+    except FormatError as exc:
+        return [str(exc)]
     if attrs_digest(attrs) != manifest.get("attrs_digest"):
         return [f"{ZARR_NAME} attributes differ from those the build wrote"]
     return []
-
-

@@ -11,20 +11,22 @@ from typing import Any
 import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
-import zarr
 
-from ..config import PipelineConfig, PolarConfig, definition_from_dict
+from .. import targets_format
+from ..config import PipelineConfig, definition_from_dict
 from ..errors import FormatError, rerun_build_targets
 from ..targets_format import (
-    ARRAY_NAMES,
-    ARRAYS,
     FORMAT_NAME,
     FORMAT_VERSION,
 )
-from .index import attrs_problems, grid_from_attrs, index_problems, index_schema
-from .integrity import ShardFile, manifest_problems, missing_shards, shard_files
-from .layout import GRID_ARRAYS, INDEX_NAME, SUCCESS_NAME, ZARR_IO, ZARR_NAME
+from .arrays import StoreArrays, frame_rows
+from .index import attrs_problems, grid_from_attrs, index_problems, index_schema, polar_from_attrs
+from .integrity import manifest_problems
+from .layout import INDEX_NAME, SUCCESS_NAME, ZARR_NAME, block_specs
 from .records import FrameCamera, TargetsBlock
+
+# What ``targets(i)`` returns, in this order.
+TARGET_ARRAYS = ("grid", "observed", "visible")
 
 
 def read_success(session_dir: Path) -> dict[str, Any] | None:
@@ -76,19 +78,21 @@ class TargetsReader:
     """Read a complete ``session_NN`` directory written by ``build-targets``.
 
     ``index`` holds the written rows of ``frames.parquet`` in row order (``index_all`` every
-    RGB frame, dropped ones included). Per-frame metadata (stamps, poses, offsets) is loaded at
-    open; grids and images are read on demand. ``targets(i)`` / ``rgb(i)`` read one frame, or
-    a whole shard into a small LRU when access is sequential; loaders should prefer
-    ``read_block`` over whole shards (``shard_ranges()``): ~0.4 ms/frame instead of ~2 ms.
+    RGB frame, dropped ones included). The small per-frame arrays (stamps, poses, cameras,
+    offsets: layout ``frame`` in ``targets_format.ARRAYS``) and the static ones (``sector``)
+    are loaded at open and read as attributes (``reader.stamp_ns`` (N,) int64,
+    ``reader.T_world_ref`` (N, 4, 4), ...); grids and images are read on demand.
+    ``targets(i)`` / ``rgb(i)`` read one frame, or a whole shard into a small LRU when access
+    is sequential; loaders should prefer ``read_block`` over whole shards (``shard_ranges()``):
+    ~0.4 ms/frame instead of ~2 ms.
     """
 
     def __init__(self, session_dir: Path, cache_shards: int = 2) -> None:
         self.path = Path(session_dir)
-        self.rgb_offsets: np.ndarray | None = None  # (N + 1,) int64 once open; None names no frames
+        self._loaded: dict[str, np.ndarray] = {}  # arrays read at open, by name
         self._marker = self._check_complete()
-        self._root = self._open_group()
-        self.attrs: dict[str, Any] = dict(self._root.attrs)
-        self._arrays: dict[str, zarr.Array] = {}
+        self.store = StoreArrays(self.path / ZARR_NAME)
+        self.attrs: dict[str, Any] = self.store.attrs
         check_format(self.attrs, self.path / ZARR_NAME)
         problems = attrs_problems(self.attrs)
         if problems:
@@ -97,15 +101,23 @@ class TargetsReader:
         self.session: int = int(self.attrs["session"])
         self.scenes: tuple[str, ...] = tuple(self.attrs["scenes"])
         self.grid = grid_from_attrs(self.attrs["grid"])
-        self.polar = PolarConfig(**self.attrs["polar"])
-        self._arrays = self._open_arrays()
+        self.polar = polar_from_attrs(self.attrs["polar"])
         self._check_files()
-        self.frames_per_shard = int(self._arrays["grid"].shards[0])
+        self.frames_per_shard = self.store.frames_per_block()
         self.index_all = self._read_index()
         self.index = self._written_rows(self.index_all)
-        self._load_metadata()
+        self._load_arrays()
+        self._load_index_columns()
         self._cache = _ShardCache(cache_shards)
         self._last_index = -2
+
+    def __getattr__(self, name: str) -> np.ndarray:
+        # The arrays loaded at open, by their names in targets_format.ARRAYS. ``__dict__``, not
+        # ``self._loaded``: this is only called when normal lookup fails, also before __init__ ran.
+        loaded = self.__dict__.get("_loaded", {})
+        if name in loaded:
+            return loaded[name]
+        raise AttributeError(f"{type(self).__name__!r} object has no attribute {name!r}")
 
     def _check_complete(self) -> dict[str, Any]:
         if not self.path.exists():
@@ -120,92 +132,29 @@ class TargetsReader:
                               f"{rerun_build_targets('to resume it')}")
         return marker
 
-    def _open_group(self) -> zarr.Group:
-        try:
-            return zarr.open_group(self.path / ZARR_NAME, mode="r", zarr_format=3)
-        except Exception as exc:  # zarr raises several unrelated types for a bad store
-            raise FormatError(f"{self.path / ZARR_NAME}: not a Zarr v3 group ({exc})") from exc
-
-    def _open_arrays(self) -> dict[str, zarr.Array]:
-        missing = [n for n in ARRAY_NAMES if n not in self._root]
-        if missing:
-            raise FormatError(f"{self.path / ZARR_NAME}: array(s) {', '.join(missing)} missing")
-        return {name: self._root[name] for name in ARRAY_NAMES}
-
     def _check_files(self) -> None:
-        """Refuse a store whose files are not what the build wrote: arrays whose length
-        disagrees with ``num_frames``, a shard file missing (zarr would return zeros for it),
-        a file missing or resized since the build (the manifest in ``_SUCCESS``, when present;
-        contents are verified by the crc32c of every chunk as it is read)."""
+        """Refuse a store whose files are not what the build wrote: an array missing, or one
+        whose dtype, shape or dimensions disagree with the format, ``num_frames`` and the grid
+        (``StoreArrays.layout_problems``), a shard file missing (zarr would return zeros for
+        it), a file missing or resized since the build (the manifest in ``_SUCCESS``, when
+        present; contents are verified by the crc32c of every chunk as it is read)."""
         zarr_path = self.path / ZARR_NAME
+        absent = self.store.missing_arrays()
+        if absent:
+            raise FormatError(f"{zarr_path}: array(s) {', '.join(absent)} missing")
         n = int(self.attrs["num_frames"])
-        shapes = {spec.name: spec.shape(frames=n, grid_shape=self.grid.shape) for spec in ARRAYS
-                  if spec.name != "rgb_bytes"}
-        wrong = [f"{name} {self._arrays[name].shape}, expected {shape}" for name, shape in shapes.items()
-                 if self._arrays[name].shape != shape]
+        wrong = self.store.layout_problems(n, self.grid.shape)
         if wrong:
-            raise FormatError(f"{zarr_path}: array shapes disagree with num_frames {n} and the grid: "
+            raise FormatError(f"{zarr_path}: arrays disagree with the format, num_frames {n} and the grid: "
                               + "; ".join(wrong) + "; the session is inconsistent, rebuild it")
-        missing = missing_shards(zarr_path, self._arrays)
+        missing = self.store.missing_shards()
         if missing:
-            listed = ", ".join(f"{f.array}/{f.key} ({self._rows(f.array, f.start, f.stop)})" for f in missing[:5])
-            more = f" and {len(missing) - 5} more" if len(missing) > 5 else ""
-            raise FormatError(f"{zarr_path}: {len(missing)} shard file(s) missing: {listed}{more}; zarr would "
-                              f"read them as zeros; the store is damaged: {rerun_build_targets('to rebuild it')}")
+            raise self.store.missing(missing[0], others=len(missing) - 1)
         if "manifest" in self._marker:
             problems = manifest_problems(self.path, self._marker["manifest"], content="none")
             if problems:
                 raise FormatError(f"{self.path}: the store differs from what the build wrote: "
                                   + "; ".join(problems[:5]) + f"; {rerun_build_targets('to repair it')}")
-
-    def _rows(self, name: str, start: int, stop: int) -> str:
-        """What rows ``[start, stop)`` of array ``name`` are, in frames."""
-        if name == "sector":
-            return "the sector mask"
-        if name == "rgb_bytes":
-            where = f"image bytes {start}..{stop - 1}"
-            if self.rgb_offsets is None:
-                return where
-            first = int(np.searchsorted(self.rgb_offsets, start, side="right")) - 1
-            last = int(np.searchsorted(self.rgb_offsets, stop, side="left")) - 1
-            return f"{where}, frames {max(first, 0)}..{min(last, len(self.rgb_offsets) - 2)}"
-        if name == "rgb_offsets":
-            return f"image offsets of frames {start}..{stop - 1}"
-        return f"frames {start}..{stop - 1}"
-
-    def _read(self, name: str, start: int, stop: int) -> np.ndarray:
-        """Rows ``[start, stop)`` of array ``name``; a chunk that fails its checksum (or does
-        not decode) raises a ``FormatError`` naming the array, the shard file and its frames."""
-        array = self._arrays[name]
-        for shard in shard_files(name, array, start, stop):  # also deleted after open: not zeros
-            if not (self.path / ZARR_NAME / name / shard.key).is_file():
-                raise FormatError(f"{self.path / ZARR_NAME}: array {name!r}: shard file {shard.key} "
-                                  f"({self._rows(name, shard.start, shard.stop)}) missing; zarr would read it "
-                                  f"as zeros; the store is damaged: {rerun_build_targets('to rebuild it')}")
-        try:
-            with zarr.config.set(ZARR_IO):
-                return array[start:stop]
-        except Exception as exc:  # the codec pipeline raises ValueError, RuntimeError, ...
-            raise self._damaged(name, start, stop, exc) from exc
-
-    def _damaged(self, name: str, start: int, stop: int, exc: Exception) -> FormatError:
-        array = self._arrays[name]
-        shards = shard_files(name, array, start, stop)
-        bad = [f for f in shards if not self._readable(array, f)] or shards
-        path = self.path / ZARR_NAME / name / bad[0].key if bad else self.path / ZARR_NAME / name
-        rows = self._rows(name, bad[0].start, bad[0].stop) if bad else f"rows {start}..{stop - 1}"
-        return FormatError(f"{self.path / ZARR_NAME}: array {name!r}: shard {path} ({rows}) cannot be read "
-                           f"({type(exc).__name__}: {exc}); the store is damaged: "
-                           f"{rerun_build_targets('to rebuild it')}")
-
-    @staticmethod
-    def _readable(array: zarr.Array, shard: ShardFile) -> bool:
-        try:
-            with zarr.config.set(ZARR_IO):
-                array[shard.start:shard.stop]
-        except Exception:  # the same failure as the caller's, located
-            return False
-        return True
 
     def _read_index(self) -> pa.Table:
         path = self.path / INDEX_NAME
@@ -228,22 +177,18 @@ class TargetsReader:
                               f"(found {written.num_rows}); the session is inconsistent, rebuild it")
         return written
 
-    def _load_metadata(self) -> None:
-        n = int(self.attrs["num_frames"])
-        self.stamp_ns: np.ndarray = self._read("stamp_ns", 0, n)  # (N,) int64
-        self.T_world_ref: np.ndarray = self._read("T_world_ref", 0, n)  # (N, 4, 4) float64
-        self.scene_index: np.ndarray = self._read("scene_index", 0, n)  # (N,) int32
-        self.frame_index: np.ndarray = self._read("frame_index", 0, n)  # (N,) int32
-        self.camera_K: np.ndarray = self._read("camera_K", 0, n)  # (N, 3, 3) float64
-        self.camera_D: np.ndarray = self._read("camera_D", 0, n)  # (N, NUM_DISTORTION) float64
-        self.T_ref_camera: np.ndarray = self._read("T_ref_camera", 0, n)  # (N, 4, 4) float64
-        self.rgb_offsets = self._read("rgb_offsets", 0, n + 1)  # (N + 1,) int64
-        self.sector: np.ndarray = self._read("sector", 0, self.grid.shape[0])  # (X, Y) bool
-        total = self._arrays["rgb_bytes"].shape[0]
-        if self.rgb_offsets[0] != 0 or self.rgb_offsets[-1] != total:
-            raise FormatError(f"{self.path / ZARR_NAME}: rgb_offsets run {self.rgb_offsets[0]}.."
-                              f"{self.rgb_offsets[-1]}, rgb_bytes holds {total} bytes; the session is "
-                              "inconsistent, rebuild it")
+    def _load_arrays(self) -> None:
+        """Every small per-frame array (layout ``frame``) and every static one, whole."""
+        for spec in targets_format.ARRAYS:
+            if spec.layout in ("frame", "static"):
+                self._loaded[spec.name] = self.store.read_all(spec.name)
+        offsets, total = self._loaded["rgb_offsets"], self.store.shape("rgb_bytes")[0]
+        if offsets[0] != 0 or offsets[-1] != total:
+            raise FormatError(f"{self.path / ZARR_NAME}: rgb_offsets run {offsets[0]}..{offsets[-1]}, "
+                              f"rgb_bytes holds {total} bytes; the session is inconsistent, rebuild it")
+        self.store.rgb_offsets = offsets  # damaged image bytes then name their frames
+
+    def _load_index_columns(self) -> None:
         self.rgb_encoding: tuple[str, ...] = tuple(self.index.column("rgb_encoding").to_pylist())
         self.rgb_width = self.index.column("rgb_width").to_numpy()
         self.rgb_height = self.index.column("rgb_height").to_numpy()
@@ -251,7 +196,7 @@ class TargetsReader:
             self.index.column("camera_distortion_model").to_pylist())
 
     def __len__(self) -> int:
-        return int(self.stamp_ns.shape[0])
+        return int(self.attrs["num_frames"])
 
     def _check_row(self, i: int) -> int:
         i = int(i)
@@ -261,8 +206,7 @@ class TargetsReader:
 
     def shard_ranges(self) -> Iterator[tuple[int, int]]:
         """``(start, stop)`` of every whole shard of the per-frame arrays, in order."""
-        for start in range(0, len(self), self.frames_per_shard):
-            yield start, min(start + self.frames_per_shard, len(self))
+        return self.store.block_ranges(len(self))
 
     def _cached_block(self, i: int) -> TargetsBlock | None:
         """The cached shard holding frame ``i``; loads it when access looks sequential."""
@@ -282,7 +226,7 @@ class TargetsReader:
         if block is not None:
             return block.rgb(i - block.start), self.rgb_encoding[i]
         lo, hi = int(self.rgb_offsets[i]), int(self.rgb_offsets[i + 1])
-        return self._read("rgb_bytes", lo, hi).tobytes(), self.rgb_encoding[i]
+        return self.store.read("rgb_bytes", lo, hi).tobytes(), self.rgb_encoding[i]
 
     def camera(self, i: int) -> FrameCamera:
         """The camera geometry of frame ``i``: intrinsics at the stored image's size, distortion,
@@ -305,23 +249,20 @@ class TargetsReader:
         if block is not None:
             k = i - block.start
             return block.grid[k], block.observed[k], block.visible[k]
-        return tuple(self._read(name, i, i + 1)[0] for name in GRID_ARRAYS)  # type: ignore[return-value]
+        return tuple(self.store.read(name, i, i + 1)[0] for name in TARGET_ARRAYS)  # type: ignore[return-value]
 
     def read_block(self, start: int, stop: int) -> TargetsBlock:
         """Frames ``[start, stop)`` in one read per array (fastest when shard-aligned)."""
         if not 0 <= start <= stop <= len(self):
             raise IndexError(f"{self.path}: block [{start}, {stop}) out of range [0, {len(self)}]")
-        lo, hi = int(self.rgb_offsets[start]), int(self.rgb_offsets[stop])
-        arrays = {name: self._read(name, start, stop) for name in GRID_ARRAYS}
-        rgb_bytes = self._read("rgb_bytes", lo, hi)
-        return TargetsBlock(
-            start=start, **arrays, rgb_bytes=rgb_bytes,
-            rgb_offsets=self.rgb_offsets[start:stop + 1] - lo, stamp_ns=self.stamp_ns[start:stop],
-            T_world_ref=self.T_world_ref[start:stop], scene_index=self.scene_index[start:stop],
-            frame_index=self.frame_index[start:stop], camera_K=self.camera_K[start:stop],
-            camera_D=self.camera_D[start:stop], T_ref_camera=self.T_ref_camera[start:stop],
-            rgb_encoding=self.rgb_encoding[start:stop],
-            rgb_width=self.rgb_width[start:stop], rgb_height=self.rgb_height[start:stop])
+        arrays = {}
+        for spec in block_specs():
+            lo, hi = frame_rows(spec, start, stop, self.rgb_offsets)
+            loaded = self._loaded.get(spec.name)
+            arrays[spec.name] = loaded[lo:hi] if loaded is not None else self.store.read(spec.name, lo, hi)
+        arrays["rgb_offsets"] = arrays["rgb_offsets"] - self.rgb_offsets[start]  # relative to the block's bytes
+        return TargetsBlock(start=start, arrays=arrays, rgb_encoding=self.rgb_encoding[start:stop],
+                            rgb_width=self.rgb_width[start:stop], rgb_height=self.rgb_height[start:stop])
 
 
 def session_pipeline(reader: TargetsReader, overrides: Sequence[str] = ()) -> PipelineConfig:

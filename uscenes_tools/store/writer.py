@@ -10,11 +10,11 @@ import numpy as np
 import zarr
 from zarr.codecs import Crc32cCodec, ZstdCodec
 
+from .. import targets_format
 from ..config import GridConfig, PipelineConfig, StoreConfig
 from ..errors import FormatError
 from ..masks import cell_centres
 from ..targets_format import (
-    ARRAYS,
     CODES,
     FORMAT_NAME,
     FORMAT_VERSION,
@@ -22,12 +22,12 @@ from ..targets_format import (
 )
 from .index import grid_attrs, polar_attrs
 from .layout import (
-    BLOCK_ARRAYS,
     RGB_CHUNK_BYTES,
     RGB_CHUNKS_PER_SHARD,
     SMALL_SHARDS_PER_BIG,
     WRITE_EVERY_CHUNK,
     ZARR_IO,
+    block_specs,
 )
 from .records import TargetsBlock
 
@@ -131,7 +131,7 @@ class TargetsWriter:
         static ones (sector mask, cell-centre coordinates) are written at once."""
         codecs = (ZstdCodec(level=cfg.compression_level), Crc32cCodec())
         appenders = {}
-        for spec in ARRAYS:
+        for spec in targets_format.ARRAYS:
             shape = spec.shape(frames=0, grid_shape=grid.shape)
             if spec.layout == "static":
                 array = self._root.create_array(spec.name, shape=shape, chunks=shape, dtype=spec.dtype,
@@ -162,9 +162,11 @@ class TargetsWriter:
         """Append the next frames (``block.start`` must equal the frames appended so far)."""
         if block.start != self.num_frames:
             raise FormatError(f"{self.path}: block starts at row {block.start}, expected {self.num_frames}")
-        for name in BLOCK_ARRAYS:
-            self._appenders[name].append(np.asarray(getattr(block, name)))
-        self._appenders["rgb_offsets"].append(block.rgb_offsets[1:] + self._rgb_written)
+        for spec in block_specs():
+            values = np.asarray(block.arrays[spec.name])
+            if spec.dims[0] == "frame_edge":  # the block's offsets into its bytes, made the store's
+                values = values[1:] + self._rgb_written
+            self._appenders[spec.name].append(values)
         self._rgb_written += int(block.rgb_offsets[-1])
 
     def close(self, attrs: dict[str, Any] | None = None) -> None:
