@@ -11,6 +11,7 @@ from __future__ import annotations
 import dataclasses
 import os
 import pickle
+import re
 import shutil
 from pathlib import Path
 
@@ -98,7 +99,7 @@ def test_deleted_shard_is_an_error_not_zeros(complete: Path, tmp_path: Path, arr
         with pytest.raises(DamagedStoreError, match=message):
             opened.read_block(0, 80)  # deleted after open: still not zeros
     report = validate_session(session_dir)
-    assert any(f"{array}: shard file {shard} missing ({frames}" in p for p in report.problems), report.problems
+    assert sum(bool(re.fullmatch("arrays: " + message, p)) for p in report.problems) == 1, report.problems
     assert any(p.startswith("manifest: targets.zarr/" + f"{array}/{key} missing") for p in report.problems)
     with pytest.raises(DamagedStoreError, match=message):
         store.TargetsReader(session_dir)
@@ -119,7 +120,7 @@ def test_damaged_shard_names_array_path_and_frames(complete: Path, tmp_path: Pat
         reader.targets(40)
     np.testing.assert_array_equal(reader.targets(3)[0], store.TargetsReader(complete / "out" / "session_04").targets(3)[0])
     problems = validate_session(session_dir).problems
-    assert any(f"grid[32:48] cannot be read (corrupted shard?): shard {shard} (frames 32..47)" in p for p in problems)
+    assert any(re.match("arrays: .*" + message, p) for p in problems), problems
     assert any(p == "manifest: targets.zarr/grid/c/2/0/0 changed since the build (sha256 differs)" for p in problems)
 
 

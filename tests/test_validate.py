@@ -55,7 +55,8 @@ def test_corrupted_shard_is_found(session: Path, capsys: pytest.CaptureFixture[s
     data[len(data) // 3] ^= 0xFF
     shard.write_bytes(bytes(data))
     problems = _problems(session)
-    assert any("grid[0:16] cannot be read (corrupted shard?)" in p and "checksum" in p for p in problems)
+    assert any(p.startswith(f"arrays: {session / 'targets.zarr'}: array 'grid': shard file {shard} (frames 0..15) "
+                            "does not decode (") and "checksum" in p for p in problems), problems
     with pytest.raises(SystemExit) as exit_info:
         main(["validate", str(session)])
     assert exit_info.value.code == 1

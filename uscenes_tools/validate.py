@@ -1,15 +1,20 @@
 """``validate``: check a built session against its schemas and invariants, listing every violation.
 
+The store is read the way ``TargetsReader`` reads it (``store.StoreArrays``): the same arrays,
+the same blocks, the same ``DamagedStoreError`` for a damaged shard, listed here instead of
+raised.
+
 Checks (each failing check reports up to ``MAX_EXAMPLES`` examples and a count):
 
-- completeness: the directory, ``_SUCCESS``, ``targets.zarr``, ``frames.parquet`` present and
+- completeness: the directory, ``_SUCCESS``, the store, ``frames.parquet`` present and
   readable;
 - manifest (when ``_SUCCESS`` holds one, as every build writes): every file the build wrote is
   there with its size and sha256, and the group attributes are the ones written;
 - attributes: format name and version, ``schemas/targets.schema.json``;
-- arrays: present, dtypes and shapes consistent with ``num_frames`` and the grid, every shard
-  file the shape implies present (zarr would read a missing one as zeros), every shard
-  readable (chunks carry crc32c, so a corrupted shard is caught here, with its path);
+- arrays (every one of ``targets_format.ARRAYS``): present, dtypes, shapes and dimension names
+  consistent with ``num_frames`` and the grid, every shard file the shape implies present (a
+  missing one would read as zeros), every shard readable (chunks carry crc32c, so a corrupted
+  shard is caught here, with its path);
 - index: ``schemas/frames.schema.json``, written rows == ``num_frames`` == ``_SUCCESS``, rows
   0..N-1 once each, drop reasons known and present exactly for dropped frames, scene names and
   stamps equal to the arrays;
@@ -26,10 +31,8 @@ Checks (each failing check reports up to ``MAX_EXAMPLES`` examples and a count):
 
 from __future__ import annotations
 
-import json
 import logging
 from collections import Counter
-from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -38,27 +41,29 @@ import click
 import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
-import zarr
 
 from .align import DropReason, check_image
 from .camera_checks import intrinsics_problem, rigid_transforms
 from .config import GridConfig, PolarConfig
-from .errors import FormatError, rerun_build_targets
+from .errors import DamagedStoreError, FormatError, rerun_build_targets
 from .masks import camera_visible_mask, cell_centres, sector_mask
 from .records import CameraInfo, ImageFrame
 from .store import (
     INDEX_NAME,
     SUCCESS_NAME,
     ZARR_NAME,
+    StoreArrays,
     attrs_problems,
+    block_specs,
     check_format,
+    frame_rows,
     grid_from_attrs,
     index_problems,
     manifest_problems,
-    missing_shards,
-    shard_files,
+    polar_from_attrs,
+    read_success,
 )
-from .targets_format import ARRAYS, CODES, FREE, OCCUPIED, UNKNOWN
+from .targets_format import CODES, FREE, OCCUPIED, UNKNOWN
 
 log = logging.getLogger(__name__)
 
@@ -110,13 +115,17 @@ def validate_session(session_dir: Path) -> ValidationReport:
 
 
 class _Checker:
+    store: StoreArrays  # set by run() once the store opens; every check after that reads it
+
     def __init__(self, session_dir: Path, problems: _Problems) -> None:
         self.dir = session_dir
         self.p = problems
         self.num_frames = 0
         self.attrs: dict[str, Any] = {}
-        self.arrays: dict[str, zarr.Array] = {}
+        self.grid = GridConfig()  # the store's, once its attributes are read
+        self.polar = PolarConfig()
         self.index: pa.Table | None = None
+        self._damaged_shards: set[tuple[str, str]] = set()  # (array, shard key) listed
         self._visible_cache: dict[tuple[bytes, bytes, int, int], np.ndarray] = {}
 
     def run(self) -> list[str]:
@@ -126,14 +135,15 @@ class _Checker:
                                        "build-targets wrote (OUT/session_NN)")
             return ran
         marker = self._completeness()
-        root = self._open_root()
-        if root is None:
+        store = self._open_store()
+        if store is None:
             return ran
+        self.store = store
         ran.append("attributes")
-        if not self._attributes(root):
+        if not self._attributes():
             return ran
         ran += ["arrays", "index"]
-        arrays_ok = self._arrays(root)
+        arrays_ok = self._arrays()
         self._shard_files()
         index_ok = self._index(marker)
         if marker is not None and "manifest" in marker:
@@ -147,71 +157,62 @@ class _Checker:
 
     # -- structure ------------------------------------------------------------------------
     def _completeness(self) -> dict[str, Any] | None:
-        path = self.dir / SUCCESS_NAME
-        if not path.is_file():
-            self.p.add("completeness", f"{path} missing: the build did not finish; "
-                                              f"{rerun_build_targets()}")
-            return None
         try:
-            return json.loads(path.read_text())
-        except (OSError, json.JSONDecodeError) as exc:
-            self.p.add("completeness", f"{path} unreadable: {exc}")
+            marker = read_success(self.dir)
+        except FormatError as exc:
+            self.p.add("completeness", str(exc))
+            return None
+        if marker is None:
+            self.p.add("completeness", f"{self.dir / SUCCESS_NAME} missing: the build did not finish; "
+                                       f"{rerun_build_targets()}")
+        return marker
+
+    def _open_store(self) -> StoreArrays | None:
+        try:
+            return StoreArrays(self.dir / ZARR_NAME)
+        except FormatError as exc:
+            self.p.add("completeness", str(exc))
             return None
 
-    def _open_root(self) -> zarr.Group | None:
-        path = self.dir / ZARR_NAME
+    def _attributes(self) -> bool:
+        """Format, schema, and the grid and polar sector the checks need (False: none to check)."""
+        self.attrs = self.store.attrs
         try:
-            return zarr.open_group(path, mode="r", zarr_format=3)
-        except Exception as exc:  # zarr raises several unrelated types for a bad store
-            self.p.add("completeness", f"{path} is not a readable Zarr v3 group: {exc}")
-            return None
-
-    def _attributes(self, root: zarr.Group) -> bool:
-        self.attrs = dict(root.attrs)
-        try:
-            check_format(self.attrs, self.dir / ZARR_NAME)
+            check_format(self.attrs, self.store.path)
         except FormatError as exc:
             self.p.add("attributes", str(exc))
             return False
         for message in attrs_problems(self.attrs):
             self.p.add("attributes", message)
         self.num_frames = int(self.attrs.get("num_frames", 0))
-        return "grid" in self.attrs and "polar" in self.attrs
+        if "grid" not in self.attrs or "polar" not in self.attrs:
+            return False  # the schema's problems say so
+        try:
+            self.grid, self.polar = grid_from_attrs(self.attrs["grid"]), polar_from_attrs(self.attrs["polar"])
+        except (TypeError, ValueError) as exc:  # keys or values off the schema, listed above
+            self.p.add("attributes", f"attrs.grid / attrs.polar define no grid and sector: {exc}")
+            return False
+        return True
 
-    def _arrays(self, root: zarr.Group) -> bool:
-        grid_shape = tuple(self.attrs["grid"]["shape"])
-        ok = True
-        for spec in ARRAYS:
-            if spec.name not in root:
-                self.p.add("arrays", f"array {spec.name!r} missing")
-                ok = False
-                continue
-            array = self.arrays[spec.name] = root[spec.name]
-            if str(array.dtype) != spec.dtype:
-                self.p.add("arrays", f"{spec.name}: dtype {array.dtype}, expected {spec.dtype}")
-                ok = False
-            expected = spec.shape(frames=self.num_frames, grid_shape=grid_shape)
-            if spec.name != "rgb_bytes" and array.shape != expected:
-                self.p.add("arrays", f"{spec.name}: shape {array.shape}, expected {expected}")
-                ok = False
-            if tuple(array.metadata.dimension_names or ()) != spec.dims:
-                self.p.add("arrays", f"{spec.name}: dimension_names {array.metadata.dimension_names}, "
-                                     f"expected {spec.dims}")
-        return ok
+    def _arrays(self) -> bool:
+        missing = self.store.missing_arrays()
+        for name in missing:
+            self.p.add("arrays", f"array {name!r} missing")
+        layout = self.store.layout_problems(self.num_frames, self.grid.shape)
+        for message in layout:
+            self.p.add("arrays", message)
+        return not missing and not layout
 
     def _shard_files(self) -> None:
-        """Every shard the shapes imply must exist: zarr reads a missing one as zeros."""
-        for shard in missing_shards(self.dir / ZARR_NAME, self.arrays):
-            self.p.add("arrays", f"{shard.array}: shard file {self.dir / ZARR_NAME / shard.array / shard.key} "
-                                 f"missing ({self._rows(shard.array, shard.start, shard.stop)}); zarr would "
-                                 "read it as zeros")
+        """Every shard the shapes imply must exist: a missing one would read as zeros."""
+        for shard in self.store.missing_shards():
+            self._damage(self.store.missing(shard))
 
-    def _rows(self, name: str, start: int, stop: int) -> str:
-        if name == "sector":
-            return "the sector mask"
-        if name == "rgb_bytes":
-            return f"image bytes {start}..{stop - 1}"
-        return f"frames {start}..{stop - 1}"
+    def _damage(self, error: DamagedStoreError) -> None:
+        """List a damaged shard once, however many checks run into it."""
+        if (error.array, error.shard) not in self._damaged_shards:
+            self._damaged_shards.add((error.array, error.shard))
+            self.p.add("arrays", str(error))
 
     # -- index ----------------------------------------------------------------------------
     def _index(self, marker: dict[str, Any] | None) -> bool:
@@ -265,12 +266,13 @@ class _Checker:
         offsets = self._offsets()
         sector = self._sector()
         self._coordinates()
-        for start, stop in self._blocks():
-            self._block_targets(start, stop, sector, written)
-            self._block_metadata(start, stop, written)
-            self._block_cameras(start, stop, written)
+        for start, stop in self.store.block_ranges(self.num_frames):
+            block = self._block(start, stop, offsets)
+            self._block_targets(start, block, sector, written)
+            self._block_metadata(start, stop, block, written)
+            self._block_cameras(start, stop, block, written)
             if offsets is not None:
-                self._block_images(start, stop, offsets, written)
+                self._block_images(start, stop, block["rgb_bytes"], offsets, written)
 
     def _written_index(self) -> dict[str, np.ndarray]:
         """Index columns laid out by array row (N,); ``present`` marks rows the index has."""
@@ -289,33 +291,42 @@ class _Checker:
         out["rgb_encoding"][at] = table.column("rgb_encoding").to_pylist()
         return out
 
-    def _blocks(self) -> Iterator[tuple[int, int]]:
-        step = int(self.arrays["grid"].shards[0]) if self.arrays["grid"].shards else 64
-        for start in range(0, self.num_frames, step):
-            yield start, min(start + step, self.num_frames)
+    def _block(self, start: int, stop: int, offsets: np.ndarray | None) -> dict[str, np.ndarray | None]:
+        """Frames ``[start, stop)`` of every array a block holds (the offsets, checked whole,
+        excepted), read as the reader reads them; None where they cannot be read (listed) or,
+        for the image bytes, when the offsets are unusable."""
+        block: dict[str, np.ndarray | None] = {}
+        for spec in block_specs():
+            if spec.dims[0] == "frame_edge":
+                continue
+            if spec.dims[0] == "byte" and offsets is None:
+                block[spec.name] = None
+                continue
+            lo, hi = frame_rows(spec, start, stop, offsets)
+            block[spec.name] = self._read(spec.name, lo, hi)
+        return block
 
     def _read(self, name: str, start: int, stop: int) -> np.ndarray | None:
-        array = self.arrays[name]
         try:
-            return array[start:stop]
-        except Exception as exc:  # the codec pipeline raises ValueError, RuntimeError, ...
-            shards = shard_files(name, array, start, stop)
-            where = "; ".join(f"shard {self.dir / ZARR_NAME / name / f.key} ({self._rows(name, f.start, f.stop)})"
-                              for f in shards[:3])
-            self.p.add("arrays", f"{name}[{start}:{stop}] cannot be read (corrupted shard?): {where}: {exc}")
+            return self.store.read(name, start, stop)
+        except DamagedStoreError as exc:
+            self._damage(exc)
             return None
 
+    def _read_all(self, name: str) -> np.ndarray | None:
+        return self._read(name, 0, self.store.shape(name)[0])
+
     def _sector(self) -> np.ndarray | None:
-        sector = self._read("sector", 0, self.arrays["sector"].shape[0])
-        expected = sector_mask(self._grid_config(), PolarConfig(**self.attrs["polar"]))
+        sector = self._read_all("sector")
+        expected = sector_mask(self.grid, self.polar)
         if sector is not None and not np.array_equal(sector, expected):
             self.p.add("targets", f"sector differs from the polar definition in "
                                   f"{np.count_nonzero(sector != expected)} cells")
         return sector
 
-    def _block_targets(self, start: int, stop: int, sector: np.ndarray | None,
+    def _block_targets(self, start: int, block: dict[str, np.ndarray | None], sector: np.ndarray | None,
                        written: dict[str, np.ndarray] | None) -> None:
-        grid, observed, visible = (self._read(n, start, stop) for n in ("grid", "observed", "visible"))
+        grid, observed, visible = block["grid"], block["observed"], block["visible"]
         if grid is None:
             return
         bad = ~np.isin(grid, tuple(CODES.values()))
@@ -345,15 +356,16 @@ class _Checker:
             for k in np.flatnonzero(present & ~(np.abs(stored - values) <= FRACTION_TOLERANCE)):
                 self.p.add("index", f"frame {start + k}: index {name} {stored[k]:.6f}, arrays {values[k]:.6f}")
 
-    def _block_metadata(self, start: int, stop: int, written: dict[str, np.ndarray] | None) -> None:
-        T = self._read("T_world_ref", start, stop)
+    def _block_metadata(self, start: int, stop: int, block: dict[str, np.ndarray | None],
+                        written: dict[str, np.ndarray] | None) -> None:
+        T = block["T_world_ref"]
         if T is not None:
             for k in np.flatnonzero(~rigid_transforms(T)):
                 self.p.add("poses", f"frame {start + k}: T_world_ref is not a rigid transform")
         if written is None:
             return
         for name in ("stamp_ns", "scene_index", "frame_index"):
-            values = self._read(name, start, stop)
+            values = block[name]
             if values is None:
                 continue
             mismatch = (values != written[name][start:stop]) & written["present"][start:stop]
@@ -362,18 +374,18 @@ class _Checker:
                                     f"{written[name][start + k]} in the index")
 
     def _coordinates(self) -> None:
-        x, y = cell_centres(self._grid_config())
+        x, y = cell_centres(self.grid)
         for name, expected in (("x", x[:, 0]), ("y", y[0, :])):
-            values = self._read(name, 0, expected.shape[0])
+            values = self._read_all(name)
             if values is not None and not np.allclose(values, expected, rtol=0, atol=1e-9):
                 self.p.add("targets", f"coordinate {name} is not the cell centres of the grid")
 
-    def _block_cameras(self, start: int, stop: int, written: dict[str, np.ndarray] | None) -> None:
+    def _block_cameras(self, start: int, stop: int, block: dict[str, np.ndarray | None],
+                       written: dict[str, np.ndarray] | None) -> None:
         """Stored geometry: finite intrinsics with positive focal lengths and the principal point
         inside the image, a rigid T_ref_camera, and each frame's visible mask equal to the mask
         its K and T give (the undistorted pinhole, ``masks.camera_visible_mask``)."""
-        K, D, T = (self._read(n, start, stop) for n in ("camera_K", "camera_D", "T_ref_camera"))
-        visible = self._read("visible", start, stop)
+        K, D, T, visible = block["camera_K"], block["camera_D"], block["T_ref_camera"], block["visible"]
         if K is None or D is None or T is None or written is None:
             return
         width, height = written["rgb_width"][start:stop], written["rgb_height"][start:stop]
@@ -395,32 +407,30 @@ class _Checker:
         if key not in self._visible_cache:
             info = CameraInfo(stamp_ns=0, frame_id="camera", width=width, height=height, K=K,
                               D=np.zeros(5))
-            self._visible_cache[key] = camera_visible_mask(self._grid_config(),
-                                                           PolarConfig(**self.attrs["polar"]), info, T)
+            self._visible_cache[key] = camera_visible_mask(self.grid, self.polar, info, T)
         return self._visible_cache[key]
 
-    def _grid_config(self) -> GridConfig:
-        return grid_from_attrs(self.attrs["grid"])
-
     def _offsets(self) -> np.ndarray | None:
-        offsets = self._read("rgb_offsets", 0, self.num_frames + 1)
+        offsets = self._read_all("rgb_offsets")
         if offsets is None:
             return None
-        total = self.arrays["rgb_bytes"].shape[0]
+        total = self.store.shape("rgb_bytes")[0]
         if offsets[0] != 0 or offsets[-1] != total:
             self.p.add("images", f"rgb_offsets run {offsets[0]}..{offsets[-1]}, expected 0..{total}")
             return None
         empty = np.flatnonzero(np.diff(offsets) <= 0)
         for k in empty:
             self.p.add("images", f"frame {k}: rgb_offsets not increasing ({offsets[k]} -> {offsets[k + 1]})")
-        return None if empty.size else offsets
+        if empty.size:
+            return None
+        self.store.rgb_offsets = offsets  # damaged image bytes then name their frames
+        return offsets
 
-    def _block_images(self, start: int, stop: int, offsets: np.ndarray,
+    def _block_images(self, start: int, stop: int, data: np.ndarray | None, offsets: np.ndarray,
                       written: dict[str, np.ndarray] | None) -> None:
-        lo, hi = int(offsets[start]), int(offsets[stop])
-        data = self._read("rgb_bytes", lo, hi)
         if data is None or written is None:
             return
+        lo = int(offsets[start])
         for i in range(start, stop):
             if not written["present"][i]:
                 continue
