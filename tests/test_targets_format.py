@@ -17,7 +17,7 @@ from helpers import wall_scene
 from helpers.wall_scene import CFG, write_session
 
 from uscenes_tools import targets_format as fmt
-from uscenes_tools.build import build_session
+from uscenes_tools.build import build_session, producers
 from uscenes_tools.masks import cell_centres
 from uscenes_tools.store import ZARR_NAME, TargetsReader
 from uscenes_tools.validate import validate_session
@@ -121,3 +121,31 @@ def test_validate_checks_the_stored_geometry(built: Path, tmp_path: Path) -> Non
     assert any(p.startswith("cameras: frame 2: focal lengths") for p in problems)
     assert any(p.startswith("cameras: frame 3: T_ref_camera is not a rigid transform") for p in problems)
     assert any(p.startswith("cameras: frame 4: visible differs in") for p in problems)
+
+
+def test_a_new_array_is_an_entry_in_the_table_and_its_producer(tmp_path: Path,
+                                                               monkeypatch: pytest.MonkeyPatch) -> None:
+    """Nothing but ``ARRAYS`` and the build's ``PRODUCERS`` changes: the build collects and
+    writes the new arrays, ``TargetsReader`` reads them back (a grid one on demand, a small one
+    at open), ``validate`` checks them (a deleted shard of one is damage)."""
+    hits = fmt.ArraySpec(name="dummy_hits", dtype="int16", dims=("frame", "x", "y"), layout="grid",
+                         meaning="occupied cells, weighted by the frame index")
+    index = fmt.ArraySpec(name="dummy_index", dtype="int32", dims=("frame",), layout="frame",
+                          meaning="frame index, doubled")
+    monkeypatch.setattr(fmt, "ARRAYS", (*fmt.ARRAYS, hits, index))
+    monkeypatch.setitem(producers.PRODUCERS, "dummy_hits",
+                        lambda frame: (frame.grid == fmt.OCCUPIED) * frame.aligned.frame_index)
+    monkeypatch.setitem(producers.PRODUCERS, "dummy_index", lambda frame: 2 * frame.aligned.frame_index)
+    write_session(tmp_path / "raw", scenes=1, seconds=2.0)
+    out = build_session(4, tmp_path / "raw", tmp_path / "targets", CFG, workers=1).out_dir
+
+    reader = TargetsReader(out)
+    block = reader.read_block(0, len(reader))
+    assert len(reader) > 5 and block.dummy_hits.dtype == np.int16 and block.dummy_hits.any()
+    np.testing.assert_array_equal(block.dummy_hits, (block.grid == fmt.OCCUPIED) * block.frame_index[:, None, None])
+    np.testing.assert_array_equal(reader.dummy_index, 2 * reader.frame_index)
+    assert validate_session(out).ok
+
+    (out / ZARR_NAME / "dummy_hits" / "c" / "0" / "0" / "0").unlink()
+    assert any(p.startswith("arrays: ") and "array 'dummy_hits': shard file" in p
+               for p in validate_session(out).problems)
