@@ -1,4 +1,4 @@
-"""``aquabev`` command line: train, eval, predict, score, benchmark.
+"""``aquabev`` command line: train, eval, predict, export, score, benchmark.
 
 A thin shell: each command parses options, calls one function and reports. torch and timm are
 imported inside the commands, so ``--help`` is instant.
@@ -116,7 +116,10 @@ def eval_command(checkpoint: Path, shards: Path, session_spec: str | None, out: 
 
 
 @cli.command("predict")
-@click.option("--checkpoint", type=click.Path(path_type=Path, dir_okay=False), required=True)
+@click.option("--checkpoint", type=click.Path(path_type=Path, dir_okay=False), default=None,
+              help="A trained model (best.pt). Or --onnx.")
+@click.option("--onnx", "onnx_model", type=click.Path(path_type=Path, dir_okay=False), default=None,
+              help="An exported model (aquabev export), run by onnxruntime without torch (IMAGE... only).")
 @click.argument("images", nargs=-1, type=click.Path(path_type=Path, dir_okay=False))
 @click.option("--shards", type=click.Path(path_type=Path, file_okay=False), default=None,
               help="Predict every frame of a built session instead of IMAGE...: writes a predictions "
@@ -137,7 +140,8 @@ def eval_command(checkpoint: Path, shards: Path, session_spec: str | None, out: 
 @click.option("--shard-frame", default=None, metavar="SESSION_DIR:ROW",
               help="Take the camera from a frame of a built session instead of --calibration.")
 @click.option("--no-progress", is_flag=True)
-def predict_command(checkpoint: Path, images: tuple[Path, ...], shards: Path | None, session: int | None,
+def predict_command(checkpoint: Path | None, onnx_model: Path | None, images: tuple[Path, ...],
+                    shards: Path | None, session: int | None,
                     encoding: str, out: Path | None, device: str | None, batch_size: int | None, workers: int,
                     calibration: Path | None, shard_frame: str | None, no_progress: bool) -> None:
     """BEV occupancy of IMAGE... (<stem>_bev.png and <stem>_bev.npz), or of every frame of a
@@ -145,9 +149,14 @@ def predict_command(checkpoint: Path, images: tuple[Path, ...], shards: Path | N
     from uscenes_tools.errors import ConfigError
 
     from .camera import read_calibration, shard_calibration
-    from .predict import predict_images, predict_session
 
+    if (checkpoint is None) == (onnx_model is None):
+        raise ConfigError("predict: pass --checkpoint CKPT or --onnx MODEL.onnx (one of them)")
     if shards is not None:
+        if onnx_model is not None:
+            raise ConfigError("predict --shards runs a checkpoint (--checkpoint); --onnx predicts IMAGE... files")
+        from .predict import predict_session
+
         if images or session is None or out is None:
             raise ConfigError("predict --shards: pass --session N and --out PREDICTIONS.zarr, and no IMAGE")
         written = predict_session(checkpoint, shards, session, out, device, batch_size, workers, encoding,
@@ -164,8 +173,30 @@ def predict_command(checkpoint: Path, images: tuple[Path, ...], shards: Path | N
         if not where or not row.isdigit():
             raise ConfigError(f"--shard-frame {shard_frame!r}: expected SESSION_DIR:ROW, e.g. data/targets/session_04:12")
         camera = shard_calibration(Path(where), int(row))
-    for path in predict_images(checkpoint, list(images), out or Path("predictions"), device, calibration=camera):
+    if onnx_model is not None:
+        from .deploy import predict_images_onnx  # no torch on this path
+
+        written = predict_images_onnx(onnx_model, list(images), out or Path("predictions"), calibration=camera)
+    else:
+        from .predict import predict_images
+
+        written = predict_images(checkpoint, list(images), out or Path("predictions"), device, calibration=camera)
+    for path in written:
         click.echo(str(path))
+
+
+@cli.command("export")
+@click.option("--checkpoint", type=click.Path(path_type=Path, dir_okay=False), required=True)
+@click.option("--format", "fmt", type=click.Choice(["onnx"]), default="onnx", show_default=True)
+@click.option("--out", type=click.Path(path_type=Path, dir_okay=False), required=True, help="e.g. model.onnx")
+@click.option("--no-check", is_flag=True, help="Skip the onnxruntime-against-torch check.")
+def export_command(checkpoint: Path, fmt: str, out: Path, no_check: bool) -> None:
+    """Export a checkpoint for deployment (ONNX: images and camera in, logits out, dynamic batch),
+    checked against torch with onnxruntime."""
+    from .export import export_checkpoint
+
+    path, check = export_checkpoint(checkpoint, out, check=not no_check)
+    click.echo(f"{fmt}: {path}" + ("" if check is None else f"\nchecked against torch: {check.describe()}"))
 
 
 @cli.command("score")

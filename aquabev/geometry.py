@@ -63,7 +63,7 @@ def project_points(points_ref: torch.Tensor, geometry: CameraGeometry, image_siz
     replaced by 1 so that no inf / NaN (nor a mirrored, in-image looking point) reaches a
     sampler, and their ``uv`` is pushed far outside the image (grid_sample then reads zeros).
     """
-    b = len(geometry)
+    b = geometry.K.shape[0]  # not len(): int() would fix the batch size of an exported graph
     pts = points_ref.to(geometry.K.dtype)
     if pts.dim() == 2:
         pts = pts.unsqueeze(0).expand(b, -1, -1)
@@ -88,12 +88,24 @@ def normalised_to_pixels(uv: torch.Tensor, image_size: tuple[int, int]) -> torch
     return torch.stack([(uv[..., 0] + 1) * w / 2 - 0.5, (uv[..., 1] + 1) * h / 2 - 0.5], dim=-1)
 
 
+def pinhole_inverse(K: torch.Tensor) -> torch.Tensor:
+    """``(B, 3, 3)`` inverse of pinhole intrinsics ``[[fx, s, cx], [0, fy, cy], [0, 0, 1]]`` in
+    closed form: exact for that form, and an exported ONNX graph has no general matrix inverse."""
+    fx, s, cx = K[:, 0, 0], K[:, 0, 1], K[:, 0, 2]
+    fy, cy = K[:, 1, 1], K[:, 1, 2]
+    zero, one = torch.zeros_like(fx), torch.ones_like(fx)
+    rows = [torch.stack([1 / fx, -s / (fx * fy), (s * cy - cx * fy) / (fx * fy)], -1),
+            torch.stack([zero, 1 / fy, -cy / fy], -1),
+            torch.stack([zero, zero, one], -1)]
+    return torch.stack(rows, 1)
+
+
 def unproject_pixels(uv_pixels: torch.Tensor, depth: torch.Tensor, geometry: CameraGeometry) -> torch.Tensor:
     """Pixels ``(P, 2)`` at camera depths ``(D,)`` -> reference-frame points ``(B, D, P, 3)``
     (the frustum of lift-splat methods; the inverse of ``project_points``)."""
     ones = torch.ones_like(uv_pixels[:, :1])
     rays = torch.cat([uv_pixels, ones], dim=1).to(geometry.K.dtype)  # (P, 3) homogeneous pixels
-    cam_dirs = rays @ torch.linalg.inv(geometry.K).transpose(1, 2)  # (B, P, 3), z = 1
+    cam_dirs = rays @ pinhole_inverse(geometry.K).transpose(1, 2)  # (B, P, 3), z = 1
     cam = depth.view(1, -1, 1, 1).to(cam_dirs.dtype) * cam_dirs[:, None]  # (B, D, P, 3)
     R, t = geometry.T_ref_camera[:, :3, :3], geometry.T_ref_camera[:, :3, 3]
     return cam @ R[:, None].transpose(2, 3) + t[:, None, None]

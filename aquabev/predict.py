@@ -25,8 +25,8 @@ from uscenes_tools.errors import ConfigError
 
 from .camera import Calibration, Undistorter, load_image
 from .checkpoint import load_model
-from .evaluate import THRESHOLD, autocast_for, pick_device
-from .figures import save_probability_png
+from .deploy import write_prediction_files
+from .evaluate import autocast_for, pick_device
 from .geometry import CameraGeometry
 
 
@@ -51,7 +51,7 @@ def predict_images(checkpoint: Path, images: Sequence[Path], out: Path, device: 
         with torch.inference_mode(), autocast_for(dev, cfg.train.amp):
             probs = torch.sigmoid(model(batch, geometry).logits.float()).cpu().numpy()
         for path, prob in zip(paths, probs, strict=True):
-            written.append(_write(out / f"{path.stem}_bev", prob, valid, model.grid_spec))
+            written.append(write_prediction_files(out / f"{path.stem}_bev", prob, valid, model.grid_spec))
     return written
 
 
@@ -59,16 +59,6 @@ def _geometry(calibration: Calibration, image_size: tuple[int, int], n: int) -> 
     """``n`` copies of the calibration's camera at the model's input size (H, W)."""
     K = calibration.intrinsics_at(image_size)
     return CameraGeometry.stack(np.tile(K, (n, 1, 1)), np.tile(calibration.T_ref_camera, (n, 1, 1)))
-
-
-def _write(stem: Path, prob: np.ndarray, valid: np.ndarray, grid) -> Path:
-    prob = np.where(valid, prob, 0.0).astype(np.float32)
-    npz = stem.with_suffix(".npz")
-    np.savez_compressed(npz, probability=prob, occupied=(prob > THRESHOLD) & valid, valid=valid,
-                        resolution=grid.resolution, x_min=grid.x_min, x_max=grid.x_max,
-                        y_min=grid.y_min, y_max=grid.y_max)
-    save_probability_png(stem.with_suffix(".png"), prob, valid)
-    return npz
 
 
 def predict_session(checkpoint: Path, shards: Path, session: int, out: Path, device: str | None = None,

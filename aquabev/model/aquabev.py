@@ -81,8 +81,9 @@ class BevModel(nn.Module):
         if geometry is None:
             raise ConfigError(f"{type(self).__name__} projects BEV cells into the image and needs the camera "
                               "geometry (K and T_ref_camera) of every frame")
-        if len(geometry) != images.shape[0]:
-            raise ValueError(f"geometry of {len(geometry)} frames for a batch of {images.shape[0]}")
+        # Shapes, not len(): int() would fix the batch size in an exported graph.
+        if geometry.K.shape[0] != images.shape[0]:
+            raise ValueError(f"geometry of {geometry.K.shape[0]} frames for a batch of {images.shape[0]}")
         return geometry
 
 

@@ -9,6 +9,7 @@ import cv2
 import numpy as np
 import pytest
 import torch
+from helpers.models import randomised
 
 from aquabev.camera import pinhole_camera
 from aquabev.config import load_config
@@ -105,21 +106,9 @@ def test_lift_splat_frustum_points_project_back_onto_their_pixels(name: str) -> 
         np.testing.assert_allclose((normalised + 1) / 2 * np.array([w, h]) - 0.5, pixels, atol=1e-3)
 
 
-def _randomised(model: torch.nn.Module) -> torch.nn.Module:
-    """Every zero-initialised parameter drawn at random (the others keep their random init):
-    a zero layer (GaussianFormer's refine head, sampling offsets) makes a fresh model ignore
-    its inputs, and a test of what the output depends on would pass by construction."""
-    generator = torch.Generator().manual_seed(1)
-    with torch.no_grad():
-        for parameter in model.parameters():
-            if not parameter.any():
-                parameter.copy_(torch.randn(parameter.shape, generator=generator) * 0.1)
-    return model.eval()
-
-
 def test_the_calibration_free_method_does_not_depend_on_the_camera() -> None:
     model, size = _model("gaussianformer")
-    model = _randomised(model)
+    model = randomised(model)
     images = torch.rand(2, 3, *size) * 255
     with torch.no_grad():
         a = model(images, _geometry(size)).logits
@@ -143,7 +132,7 @@ def test_projection_methods_refuse_a_batch_without_geometry(name: str) -> None:
 def test_projection_methods_see_the_camera(name: str) -> None:
     """The same image through another camera gives another BEV (the geometry is used)."""
     model, size = _model(name)
-    model = _randomised(model)
+    model = randomised(model)
     images = torch.rand(1, 3, *size) * 255
     with torch.no_grad():
         a = model(images, _geometry(size, batch=1)).logits

@@ -194,3 +194,12 @@ def test_after_the_loaders_resize_the_point_still_lands_on_its_blob() -> None:
         K = rescale_intrinsics(camera.K, (camera.width, camera.height), (size[1], size[0]))
         uv, _, _ = project_points(torch.tensor(point), CameraGeometry.stack(K[None], T[None]), size)
         np.testing.assert_allclose(normalised_to_pixels(uv, size)[0, 0].numpy(), centre, atol=0.08)
+
+
+def test_the_closed_form_pinhole_inverse_is_the_inverse() -> None:
+    from aquabev.geometry import pinhole_inverse
+
+    K, _ = pinhole_camera(SIZE)
+    K[0, 1] = 0.7  # a skew too
+    batch = torch.tensor(np.stack([K, K * np.array([[1.5], [0.8], [1.0]])]))
+    torch.testing.assert_close(pinhole_inverse(batch), torch.linalg.inv(batch), rtol=1e-12, atol=1e-12)

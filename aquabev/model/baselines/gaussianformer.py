@@ -134,7 +134,7 @@ class GaussianFormer(BevModel):
         nx, ny = grid.shape
         cov = gs["rotation"] @ torch.diag_embed(gs["scale"] ** 2) @ gs["rotation"].transpose(-1, -2)
         cov = cov[..., :2, :2] + torch.eye(2, device=cov.device) * (0.5 * grid.resolution) ** 2
-        inv = torch.linalg.inv(cov)  # (B, N, 2, 2)
+        inv = _inverse_2x2(cov)  # (B, N, 2, 2)
         centre = torch.floor((gs["mean"][..., :2] - self.low[:2]) / grid.resolution).long()  # (B, N, 2)
         offsets = torch.arange(-r, r + 1, device=centre.device)
         di, dj = torch.meshgrid(offsets, offsets, indexing="ij")
@@ -157,3 +157,11 @@ class GaussianFormer(BevModel):
 @register_variant("gaussianformer", "GaussianFormer†")
 def _build(cfg, grid, polar, image_size):
     return GaussianFormer(cfg, grid, polar, image_size)
+
+
+def _inverse_2x2(m: torch.Tensor) -> torch.Tensor:
+    """``(..., 2, 2)`` inverse in closed form (the covariances are positive definite): an
+    exported ONNX graph has no general matrix inverse."""
+    a, b, c, d = m[..., 0, 0], m[..., 0, 1], m[..., 1, 0], m[..., 1, 1]
+    det = a * d - b * c
+    return torch.stack([torch.stack([d, -b], -1), torch.stack([-c, a], -1)], -2) / det[..., None, None]
