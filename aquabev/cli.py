@@ -121,6 +121,16 @@ def eval_command(checkpoint: Path, shards: Path, session_spec: str | None, out: 
 @click.option("--onnx", "onnx_model", type=click.Path(path_type=Path, dir_okay=False), default=None,
               help="An exported model (aquabev export), run by onnxruntime without torch (IMAGE... only).")
 @click.argument("images", nargs=-1, type=click.Path(path_type=Path, dir_okay=False))
+@click.option("--log", "log_path", type=click.Path(path_type=Path, exists=True), default=None,
+              help="Predict every frame of a recorded log (any log build-targets reads) instead of "
+                   "IMAGE...: writes an MCAP (--out) for Foxglove.")
+@click.option("--pipeline", default="uscenes", show_default=True,
+              help="With --log: the pipeline definition that reads the log (bundled name or TOML path).")
+@click.option("--set", "pipeline_overrides", multiple=True, metavar="KEY=VALUE",
+              help="With --log: override a definition value, as build-targets --set.")
+@click.option("--targets", "targets_dir", type=click.Path(path_type=Path, file_okay=False), default=None,
+              help="With --log: the log's built session (SESSION_DIR): adds target, comparison image "
+                   "and Visible IoU per frame.")
 @click.option("--shards", type=click.Path(path_type=Path, file_okay=False), default=None,
               help="Predict every frame of a built session instead of IMAGE...: writes a predictions "
                    "store (Zarr v3, docs/predictions_format.md) that `aquabev score` reads.")
@@ -141,17 +151,32 @@ def eval_command(checkpoint: Path, shards: Path, session_spec: str | None, out: 
               help="Take the camera from a frame of a built session instead of --calibration.")
 @click.option("--no-progress", is_flag=True)
 def predict_command(checkpoint: Path | None, onnx_model: Path | None, images: tuple[Path, ...],
-                    shards: Path | None, session: int | None,
+                    log_path: Path | None, pipeline: str, pipeline_overrides: tuple[str, ...],
+                    targets_dir: Path | None, shards: Path | None, session: int | None,
                     encoding: str, out: Path | None, device: str | None, batch_size: int | None, workers: int,
                     calibration: Path | None, shard_frame: str | None, no_progress: bool) -> None:
-    """BEV occupancy of IMAGE... (<stem>_bev.png and <stem>_bev.npz), or of every frame of a
-    built session (--shards DIR --session N --out preds.zarr)."""
+    """BEV occupancy of IMAGE... (<stem>_bev.png and <stem>_bev.npz), of every frame of a
+    recorded log (--log LOG --out OUT.mcap, for Foxglove), or of a built session (--shards DIR
+    --session N --out preds.zarr, for `aquabev score`)."""
     from uscenes_tools.errors import ConfigError
 
     from .camera import read_calibration, shard_calibration
 
     if (checkpoint is None) == (onnx_model is None):
         raise ConfigError("predict: pass --checkpoint CKPT or --onnx MODEL.onnx (one of them)")
+    if log_path is not None:
+        if onnx_model is not None or images or shards is not None or out is None:
+            raise ConfigError("predict --log: pass --checkpoint CKPT and --out OUT.mcap, and no IMAGE or --shards")
+        from .predict_log import predict_log
+
+        result = predict_log(checkpoint, log_path, out, pipeline, pipeline_overrides, targets_dir, device,
+                             batch_size, progress=not no_progress)
+        click.echo(f"{result.path}: {result.predicted} of {result.frames} frames predicted (with a camera)"
+                   + (f", {result.scored} against targets, mean Visible IoU {100 * result.mean_visible_iou:.1f}"
+                      if result.mean_visible_iou is not None else ""))
+        click.echo(f"{result.frames_per_s:.1f} frames/s against the camera's {result.camera_hz:.1f} Hz: "
+                   f"real-time factor {result.real_time_factor:.2f}")
+        return
     if shards is not None:
         if onnx_model is not None:
             raise ConfigError("predict --shards runs a checkpoint (--checkpoint); --onnx predicts IMAGE... files")

@@ -46,7 +46,7 @@ def predict_images(checkpoint: Path, images: Sequence[Path], out: Path, device: 
     for start in range(0, len(images), batch_size):
         paths = [Path(p) for p in images[start:start + batch_size]]
         pixels = np.stack([load_image(p, cfg.data.image_size, calibration, undistorter) for p in paths])
-        batch = torch.from_numpy(pixels).permute(0, 3, 1, 2).to(dev).float()
+        batch = torch.from_numpy(np.ascontiguousarray(pixels.transpose(0, 3, 1, 2))).to(dev).float()
         geometry = None if calibration is None else _geometry(calibration, cfg.data.image_size, len(paths)).to(dev)
         with torch.inference_mode(), autocast_for(dev, cfg.train.amp):
             probs = torch.sigmoid(model(batch, geometry).logits.float()).cpu().numpy()

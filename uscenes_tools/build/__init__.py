@@ -53,6 +53,8 @@ from .parts import (
 )
 from .scene import (
     SceneTargets,
+    frame_has_camera,
+    scene_camera,
     targets_from_streams,
     with_row,
 )
@@ -86,11 +88,13 @@ __all__ = [
     "build_targets_command",
     "check_out_dir",
     "discover_scenes",
+    "frame_has_camera",
     "input_fingerprint",
     "part_key",
     "part_paths",
     "print_summary",
     "read_part_meta",
+    "scene_camera",
     "scene_results",
     "session_raw_dir",
     "skipped_inputs",

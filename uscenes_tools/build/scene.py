@@ -8,21 +8,16 @@ from typing import Any
 
 import numpy as np
 
-from ..align import AlignedFrame, DropReason, SceneAlignment, align_scene
+from ..align import AlignedFrame, DropReason, Extrinsics, SceneAlignment, align_scene
 from ..clocks import MS
 from ..config import PipelineConfig
 from ..diagnose import Diagnosis, diagnose_scene
-from ..errors import (
-    StageError,
-)
+from ..errors import StageError
 from ..frame_recipe import frame_targets
 from ..masks import camera_visible_mask, sector_mask
 from ..records import CameraInfo
 from ..rosio.reader import LogStreams
-from ..store import (
-    FrameRow,
-    TargetsBlock,
-)
+from ..store import FrameCamera, FrameRow, TargetsBlock
 from ..targets_format import FREE, NUM_DISTORTION, OCCUPIED
 from .producers import FrameArrays, WrittenFrame
 
@@ -63,16 +58,12 @@ class _FrameMaker:
             return np.zeros_like(self.sector)  # every frame is dropped in this case
         return camera_visible_mask(self.cfg.grid, self.cfg.polar, camera_info, ex.T_ref_camera())
 
-    def camera(self, frame: AlignedFrame) -> tuple[np.ndarray, np.ndarray, np.ndarray, str]:
-        """(K, D, T_ref_camera, distortion model) of a written frame: the camera_info's (a frame
-        of another size than camera_info's is dropped as image_size_mismatch)."""
-        info = self.camera_info
-        assert info is not None  # a frame without camera_info is dropped before it gets here
-        D = np.zeros(NUM_DISTORTION)
-        coefficients = np.asarray(info.D, dtype=np.float64)[:NUM_DISTORTION]
-        D[:coefficients.size] = coefficients
-        model = info.distortion_model if np.any(coefficients) else ""
-        return np.asarray(info.K, dtype=np.float64), D, self.alignment.extrinsics.T_ref_camera(), model
+    def camera(self, frame: AlignedFrame) -> FrameCamera:
+        """The camera of a written frame (``scene_camera``; a frame without one is dropped
+        before it gets here)."""
+        camera = scene_camera(self.camera_info, self.alignment.extrinsics)
+        assert camera is not None and frame_has_camera(frame)
+        return camera
 
     def row(self, frame: AlignedFrame, **changes: Any) -> FrameRow:
         """The index row of ``frame`` from what alignment found (``changes`` override)."""
@@ -134,13 +125,38 @@ def targets_from_streams(streams: LogStreams, cfg: PipelineConfig, session: int,
         if grid is None:
             rows.append(row)
             continue
-        K, D, T_ref_camera, model = maker.camera(frame)
-        k = arrays.add(WrittenFrame(aligned=frame, grid=grid, visible=maker.visible, camera_K=K, camera_D=D,
-                                    T_ref_camera=T_ref_camera, scene_index=scene_index))
-        rows.append(with_row(dataclasses.replace(row, camera_distortion_model=model), k))
+        camera = maker.camera(frame)
+        k = arrays.add(WrittenFrame(aligned=frame, grid=grid, visible=maker.visible, camera_K=camera.K,
+                                    camera_D=camera.D, T_ref_camera=camera.T_ref_camera, scene_index=scene_index))
+        rows.append(with_row(dataclasses.replace(row, camera_distortion_model=camera.distortion_model), k))
     return SceneTargets(frames=arrays.block(), rows=rows, clocks=[c.to_dict() for c in alignment.clocks],
                         problems=[*streams.problems, *alignment.problems],
                         diagnoses=diagnose_scene(scene, streams, alignment, rows, cfg))
+
+
+# Frames dropped for these reasons have no camera to project with: no image of the calibrated
+# size, or no calibration, or no TF path to the camera. Every other frame has one.
+NO_CAMERA = frozenset({DropReason.UNDECODABLE_IMAGE, DropReason.IMAGE_SIZE_MISMATCH,
+                       DropReason.MISSING_CAMERA_INFO, DropReason.MISSING_EXTRINSICS})
+
+
+def scene_camera(camera_info: CameraInfo | None, extrinsics: Extrinsics) -> FrameCamera | None:
+    """The camera of a scene's frames, as the build stores it: K, D (zero-padded) and distortion
+    model of the camera_info, ``T_ref_camera`` from the TF tree (the rig is fixed: one camera
+    per scene). None without camera_info or without a TF path to the camera or the sonar."""
+    if camera_info is None or extrinsics.T_base_sonar is None or extrinsics.T_base_camera is None:
+        return None
+    D = np.zeros(NUM_DISTORTION)
+    coefficients = np.asarray(camera_info.D, dtype=np.float64)[:NUM_DISTORTION]
+    D[:coefficients.size] = coefficients
+    model = camera_info.distortion_model if np.any(coefficients) else ""
+    return FrameCamera(K=np.asarray(camera_info.K, dtype=np.float64), D=D, distortion_model=model,
+                       width=camera_info.width, height=camera_info.height, T_ref_camera=extrinsics.T_ref_camera())
+
+
+def frame_has_camera(frame: AlignedFrame) -> bool:
+    """Whether the scene's camera (``scene_camera``) projects into this frame's image."""
+    return frame.drop_reason not in NO_CAMERA
 
 
 def with_row(row: FrameRow, k: int) -> FrameRow:
