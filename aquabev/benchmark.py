@@ -35,8 +35,8 @@ from .checkpoint import load_model
 from .config import load_config
 from .data import ShardDataset, batch_geometry
 from .evaluate import EvalReport, evaluate, json_safe, pick_device
-from .model.aquabev import VARIANTS
 from .model.pretrained import published_params_m
+from .model.registry import VARIANTS
 from .tables import (
     CHECK_COLUMNS,
     ENCODER_COLUMNS,

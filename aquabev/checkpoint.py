@@ -17,7 +17,8 @@ from uscenes_tools.config import GridConfig, PolarConfig
 from uscenes_tools.errors import FormatError
 
 from .config import ExperimentConfig, ModelConfig
-from .model.aquabev import BevModel, build_model
+from .model.interface import BevModel
+from .model.registry import build_model
 
 FORMAT = "aquabev-checkpoint"
 VERSION = 2  # 2: GroupNorm in the encoder's token projection

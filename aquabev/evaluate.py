@@ -35,7 +35,8 @@ from . import metrics as metrics_mod
 from .checkpoint import load_model
 from .data import ShardDataset, batch_geometry, sequential_batches
 from .metrics import MetricAccumulator
-from .model.aquabev import VARIANTS, BevModel
+from .model.interface import BevModel
+from .model.registry import VARIANTS
 from .tables import results_table
 
 log = logging.getLogger(__name__)

@@ -50,7 +50,9 @@ from .data import (
     to_train_batch,
 )
 from .evaluate import autocast_for, evaluate_model, json_safe, pick_device
-from .model.aquabev import BevModel, PriorCounts, PriorModel, build_model
+from .model.interface import BevModel
+from .model.prior import PriorCounts, PriorModel
+from .model.registry import build_model
 
 log = logging.getLogger(__name__)
 

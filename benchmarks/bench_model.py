@@ -19,7 +19,7 @@ import torch
 
 from aquabev.config import load_config
 from aquabev.geometry import synthetic_geometry
-from aquabev.model.aquabev import build_model
+from aquabev.model.registry import build_model
 from aquabev.train import make_optimizer
 from uscenes_tools.config import GridConfig, PolarConfig
 

@@ -27,7 +27,8 @@ import torch
 
 from aquabev.config import ExperimentConfig, load_config
 from aquabev.geometry import synthetic_geometry
-from aquabev.model.aquabev import BevModel, build_model
+from aquabev.model.interface import BevModel
+from aquabev.model.registry import build_model
 from uscenes_tools.config import GridConfig, PolarConfig
 
 SMOKE_BATCH = 2

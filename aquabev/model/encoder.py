@@ -19,6 +19,7 @@ from torch import nn
 
 from uscenes_tools.errors import ConfigError
 
+from ..config import ModelConfig
 from .posenc import sincos_2d
 from .pretrained import INPUT_SCALING, packaged_backbone, parse_package_source
 
@@ -153,6 +154,11 @@ class ImageEncoder(nn.Module):
         self.register_buffer("range_mean", ((imagenet_mean - mean) / std).view(1, 3, 1, 1), persistent=False)
         self.register_buffer("range_std", (imagenet_std / std).view(1, 3, 1, 1), persistent=False)
         self.register_buffer("luma", torch.tensor([0.299, 0.587, 0.114]).view(1, 3, 1, 1), persistent=False)  # Rec. 601
+
+    @classmethod
+    def from_config(cls, cfg: ModelConfig, image_size: tuple[int, int]) -> ImageEncoder:
+        """The encoder of a variant: the same one, from the shared ``[model]`` keys, for all."""
+        return cls(cfg.timm_name, cfg.embed_dim, cfg.feature_levels, image_size, cfg.pretrained, cfg.input_norm)
 
     def forward(self, images: torch.Tensor) -> torch.Tensor:
         return self.tokens_and_columns(images)[0]

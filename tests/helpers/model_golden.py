@@ -39,7 +39,7 @@ import torch
 
 from aquabev.config import bundled_configs, load_config
 from aquabev.geometry import synthetic_geometry
-from aquabev.model.aquabev import build_model
+from aquabev.model.registry import build_model
 from uscenes_tools.config import GridConfig, PolarConfig
 
 GOLDEN = Path(__file__).resolve().parents[1] / "model" / "data" / "golden_configs.json"

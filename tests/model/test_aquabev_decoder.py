@@ -11,8 +11,8 @@ import pytest
 import torch
 
 from aquabev.config import ModelConfig
-from aquabev.model.aquabev import build_model
 from aquabev.model.decoders import RangeDecoder, SpatialDecoder
+from aquabev.model.registry import build_model
 from uscenes_tools.config import GridConfig, PolarConfig
 
 C, A, R = 4, 3, 40

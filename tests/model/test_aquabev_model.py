@@ -15,8 +15,9 @@ import torch
 from aquabev.checkpoint import load_model, save_checkpoint
 from aquabev.config import ModelConfig, load_config
 from aquabev.geometry import synthetic_geometry
-from aquabev.model.aquabev import VARIANTS, PriorCounts, PriorModel, build_model
 from aquabev.model.encoder import ImageEncoder
+from aquabev.model.prior import PriorCounts, PriorModel
+from aquabev.model.registry import VARIANTS, build_model
 from aquabev.train import make_optimizer
 from uscenes_tools.config import GridConfig, PolarConfig
 from uscenes_tools.errors import ConfigError

@@ -16,7 +16,7 @@ from aquabev.cli import main
 from aquabev.config import ModelConfig
 from aquabev.data import ShardDataset, to_train_batch
 from aquabev.evaluate import evaluate_model
-from aquabev.model.aquabev import build_model
+from aquabev.model.registry import build_model
 
 TINY = ["--set", 'model.encoder="resnet10t"', "--set", "model.embed_dim=16", "--set", "model.num_heads=2",
         "--set", "model.num_cross_layers=1", "--set", "model.num_azimuth=24", "--set", "model.num_range=24",

@@ -12,9 +12,9 @@ import torch
 
 from aquabev.config import load_config
 from aquabev.geometry import CameraGeometry, pinhole_camera
-from aquabev.model.aquabev import VARIANTS, build_model
 from aquabev.model.baselines import TRANSFERRED
 from aquabev.model.lifting import DeformableSampler, record_sampling
+from aquabev.model.registry import VARIANTS, build_model
 from uscenes_tools.config import GridConfig, PolarConfig
 from uscenes_tools.errors import ConfigError
 

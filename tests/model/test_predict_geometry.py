@@ -15,7 +15,7 @@ from aquabev.checkpoint import save_checkpoint
 from aquabev.cli import main
 from aquabev.config import load_config
 from aquabev.geometry import pinhole_camera
-from aquabev.model.aquabev import build_model
+from aquabev.model.registry import build_model
 from aquabev.predict import read_calibration
 from uscenes_tools.config import GridConfig, PolarConfig
 

@@ -170,7 +170,7 @@ def test_published_parameter_count_of_lite0() -> None:
 
 @needs("efficientnet_lite0")
 def test_tiny_pretrained_builds_with_the_packaged_weights() -> None:
-    from aquabev.model.aquabev import build_model
+    from aquabev.model.registry import build_model
     from uscenes_tools.config import GridConfig, PolarConfig
 
     cfg = load_config("tiny_pretrained")

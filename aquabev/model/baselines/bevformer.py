@@ -18,8 +18,8 @@ import torch
 from torch import nn
 
 from ...geometry import CameraGeometry
-from ..aquabev import register_variant
 from ..lifting import DeformableSampler
+from ..registry import register_variant
 from .common import BevHead, ProjectionBaseline, image_feature_maps, sincos_features, volume_centres
 
 

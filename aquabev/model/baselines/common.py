@@ -20,9 +20,9 @@ from uscenes_tools.config import GridConfig, PolarConfig
 
 from ...config import ModelConfig
 from ...geometry import CameraGeometry, project_points
-from ..aquabev import BevModel, BevOutput
 from ..decoders import prior_logits
 from ..encoder import ImageEncoder
+from ..interface import BevModel, BevOutput
 
 
 def image_feature_maps(encoder: ImageEncoder, images: torch.Tensor) -> list[torch.Tensor]:
@@ -165,13 +165,11 @@ class ProjectionBaseline(BevModel, ABC):
 
     uses_geometry = True
 
-    def __init__(self, cfg: ModelConfig, grid: GridConfig, polar: PolarConfig, image_size: tuple[int, int],
-                 stride: int | None = None) -> None:
+    def __init__(self, cfg: ModelConfig, grid: GridConfig, polar: PolarConfig, image_size: tuple[int, int]) -> None:
         super().__init__(grid, polar)
         self.cfg, self.image_size = cfg, tuple(image_size)
-        self.encoder = ImageEncoder(cfg.timm_name, cfg.embed_dim, cfg.feature_levels, image_size, cfg.pretrained,
-                                    cfg.input_norm)
-        self.stride = stride or cfg.bev_stride
+        self.encoder = ImageEncoder.from_config(cfg, image_size)
+        self.stride = cfg.bev_stride
         self.bev_shape = bev_shape(grid, self.stride)
         self.cartesian_bias = nn.Parameter(torch.zeros(grid.shape))
         self.z_range = (cfg.z_min_m, cfg.z_max_m)

@@ -31,9 +31,10 @@ from uscenes_tools.config import GridConfig, PolarConfig
 
 from ...config import ModelConfig
 from ...geometry import CameraGeometry
-from ..aquabev import BevModel, BevOutput, register_variant
 from ..decoders import prior_logits
 from ..encoder import ImageEncoder
+from ..interface import BevModel, BevOutput
+from ..registry import register_variant
 from .common import sincos_features
 
 INITIAL_SCALE_M = 0.25  # a Gaussian starts covering a few 0.1 m cells
@@ -78,8 +79,7 @@ class GaussianFormer(BevModel):
     def __init__(self, cfg: ModelConfig, grid: GridConfig, polar: PolarConfig, image_size: tuple[int, int]) -> None:
         super().__init__(grid, polar)
         c, n = cfg.embed_dim, cfg.num_gaussians
-        self.encoder = ImageEncoder(cfg.timm_name, cfg.embed_dim, cfg.feature_levels, image_size, cfg.pretrained,
-                                    cfg.input_norm)
+        self.encoder = ImageEncoder.from_config(cfg, image_size)
         self.register_buffer("low", torch.tensor([grid.x_min, grid.y_min, cfg.z_min_m]), persistent=False)
         self.register_buffer("high", torch.tensor([grid.x_max, grid.y_max, cfg.z_max_m]), persistent=False)
         g = torch.Generator().manual_seed(0)

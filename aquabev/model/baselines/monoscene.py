@@ -20,8 +20,9 @@ import torch.nn.functional as F
 from torch import nn
 
 from ...geometry import CameraGeometry
-from ..aquabev import BevOutput, register_variant
+from ..interface import BevOutput
 from ..lifting import sample_bilinear
+from ..registry import register_variant
 from .common import (
     ConvBlock3d,
     ProjectionBaseline,
@@ -120,17 +121,14 @@ class MonoScene(ProjectionBaseline):
         up = self.up(x2)[..., : x1.shape[-2], : x1.shape[-1]]
         return self.head(self.dec1(up + x1)), {"relations": relations}
 
-    def loss(self, output: BevOutput, target: torch.Tensor, weight: torch.Tensor) -> dict[str, torch.Tensor]:
-        parts = super().loss(output, target, weight)
-        w = weight * self.valid
-        scal = scene_class_affinity(output.logits, target, w)
-        t, m = pooled_targets(target, w, 2 * self.stride)
+    def auxiliary_losses(self, output: BevOutput, target: torch.Tensor, weight: torch.Tensor
+                         ) -> dict[str, tuple[float, torch.Tensor]]:
+        scal = scene_class_affinity(output.logits, target, weight)
+        t, m = pooled_targets(target, weight, 2 * self.stride)
         relations, mask = relation_targets(t, m, self.bottleneck_heights)
         bce = F.binary_cross_entropy_with_logits(output.aux["relations"].float(), relations, reduction="none")
         relation = (bce * mask).sum() / (mask.sum() * len(RELATIONS)).clamp(min=1.0)
-        parts["loss"] = parts["loss"] + self.aux_weight * (scal + relation)
-        parts["scene_class"], parts["relation"] = scal.detach(), relation.detach()
-        return parts
+        return {"scene_class": (self.aux_weight, scal), "relation": (self.aux_weight, relation)}
 
 
 @register_variant("monoscene", "MonoScene")

@@ -18,8 +18,9 @@ from torch import nn
 
 from ...geometry import CameraGeometry
 from ...losses import masked_bce
-from ..aquabev import BevOutput, register_variant
+from ..interface import BevOutput
 from ..lifting import DeformableSampler
+from ..registry import register_variant
 from .common import (
     ConvBlock3d,
     ProjectionBaseline,
@@ -92,16 +93,15 @@ class SurroundOcc(ProjectionBaseline):
             outputs[k] = self.heads_[k](x)
         return outputs[0], {f"scale_{k}": outputs[k] for k in range(1, len(outputs))}
 
-    def loss(self, output: BevOutput, target: torch.Tensor, weight: torch.Tensor) -> dict[str, torch.Tensor]:
-        parts = super().loss(output, target, weight)
+    def auxiliary_losses(self, output: BevOutput, target: torch.Tensor, weight: torch.Tensor
+                         ) -> dict[str, tuple[float, torch.Tensor]]:
+        terms = {}
         for k in range(1, len(self.strides)):
             logits = output.aux[f"scale_{k}"]
-            t, w = pooled_targets(target, weight * self.valid, self.strides[k])
+            t, w = pooled_targets(target, weight, self.strides[k])
             assert t.shape[-2:] == logits.shape[-2:] == bev_shape(self.grid_spec, self.strides[k])
-            term = masked_bce(logits, t, w)
-            parts["loss"] = parts["loss"] + self.aux_weight * 0.5 ** k * term
-            parts[f"scale_{k}"] = term.detach()
-        return parts
+            terms[f"scale_{k}"] = (self.aux_weight * 0.5 ** k, masked_bce(logits, t, w))
+        return terms
 
 
 @register_variant("surroundocc", "SurroundOcc")

@@ -7,7 +7,7 @@ cross-attention around their projected centres (K and T); every other voxel hold
 mask token; MAE-like self-attention over the 3-D volume then completes the scene
 (``num_cross_layers`` layers of 3 x 3 x 3 neighbourhood attention, VoxFormer's deformable
 self-attention reduced to the voxel's real neighbourhood); a per-voxel head.
-Changed: stage 1's depth comes from a small depth-bin head (lift-splat, ``occformer.LiftSplat``)
+Changed: stage 1's depth comes from a small depth-bin head (lift-splat, ``lift_splat.LiftSplat``, as OccFormer's)
 trained end to end through stage 1's own occupancy loss (masked BCE of its max-over-z BEV on
 max-pooled targets; there is no depth ground truth and no pretrained depth network), and the
 proposals are the top ``num_proposals`` voxels by stage-1 score (a fixed count, so batches
@@ -22,8 +22,9 @@ from torch import nn
 
 from ...geometry import CameraGeometry
 from ...losses import masked_bce
-from ..aquabev import BevOutput, register_variant
+from ..interface import BevOutput
 from ..lifting import DeformableSampler
+from ..registry import register_variant
 from .common import (
     ChannelNorm3d,
     ConvBlock3d,
@@ -34,7 +35,7 @@ from .common import (
     pooled_targets,
     sincos_features,
 )
-from .occformer import lift_splat_for
+from .lift_splat import lift_splat_for
 
 
 class NeighbourhoodAttention3d(nn.Module):
@@ -115,13 +116,10 @@ class VoxFormer(ProjectionBaseline):
         volume = volume.transpose(1, 2).reshape(b, c, *self.volume_shape)
         return self.head(self.self_attn(volume)), {"stage1": occupancy.amax(dim=1)}
 
-    def loss(self, output: BevOutput, target: torch.Tensor, weight: torch.Tensor) -> dict[str, torch.Tensor]:
-        parts = super().loss(output, target, weight)
-        t, w = pooled_targets(target, weight * self.valid, self.stride)
-        stage1 = masked_bce(output.aux["stage1"], t, w)
-        parts["loss"] = parts["loss"] + self.aux_weight * stage1
-        parts["stage1"] = stage1.detach()
-        return parts
+    def auxiliary_losses(self, output: BevOutput, target: torch.Tensor, weight: torch.Tensor
+                         ) -> dict[str, tuple[float, torch.Tensor]]:
+        t, w = pooled_targets(target, weight, self.stride)
+        return {"stage1": (self.aux_weight, masked_bce(output.aux["stage1"], t, w))}
 
 
 @register_variant("voxformer", "VoxFormer")
