@@ -16,17 +16,39 @@ import torch
 from uscenes_tools.config import GridConfig, PolarConfig
 from uscenes_tools.errors import FormatError
 
-from .config import ExperimentConfig, ModelConfig
+from . import hparams
+from .config import SHARED_KEYS, ExperimentConfig, ModelConfig
 from .model.interface import BevModel
 from .model.registry import build_model
 
 FORMAT = "aquabev-checkpoint"
-VERSION = 2  # 2: GroupNorm in the encoder's token projection
+# 3: the hyper-parameters a variant owns in its own table ([model.voxformer], aquabev.hparams);
+# 2: GroupNorm in the encoder's token projection (the weights of version 1 do not fit).
+VERSION = 3
+READS = (2, 3)
 
 
 def model_args(cfg: ExperimentConfig, grid: GridConfig, polar: PolarConfig) -> dict[str, Any]:
-    return {"model": dataclasses.asdict(cfg.model), "grid": dataclasses.asdict(grid),
+    return {"model": cfg.model.to_dict(), "grid": dataclasses.asdict(grid),
             "polar": dataclasses.asdict(polar), "image_size": list(cfg.data.image_size)}
+
+
+def upgrade_model_table(model: dict[str, Any], version: int) -> dict[str, Any]:
+    """A checkpoint's ``[model]`` table (``model_args["model"]``, ``config["model"]``) in the
+    layout of this code.
+
+    Reads version 3 (this code's: the shared keys and the variant's own table) as it is, and
+    version 2, whose flat table of 34 keys held every variant's hyper-parameters: the shared keys
+    stay, the variant's own move into its table (renamed where ``hparams.FLAT_NAMES`` says:
+    ``prior_threshold`` -> ``prior.threshold``), the other variants' are dropped (the network
+    never read them). ``read_checkpoint`` refuses every other version.
+    """
+    if version != 2:
+        return model
+    section = hparams.section_of(model.get("variant", ModelConfig.variant))
+    own = {f.name: model[hparams.flat_name(section, f.name)] for f in dataclasses.fields(hparams.SECTIONS[section])
+           if hparams.flat_name(section, f.name) in model}
+    return {**{k: v for k, v in model.items() if k in SHARED_KEYS}, section: own}
 
 
 def save_checkpoint(path: Path, model: BevModel, cfg: ExperimentConfig, **extra: Any) -> None:
@@ -49,16 +71,17 @@ def read_checkpoint(path: Path, device: str | torch.device = "cpu") -> dict[str,
         raise FormatError(f"{path}: not a readable torch checkpoint ({exc})") from exc
     if not isinstance(payload, dict) or payload.get("format") != FORMAT:
         raise FormatError(f"{path}: not an {FORMAT} file")
-    if payload.get("version") != VERSION:
-        raise FormatError(f"{path}: checkpoint version {payload.get('version')!r}, this code reads {VERSION}")
+    if payload.get("version") not in READS:
+        raise FormatError(f"{path}: checkpoint version {payload.get('version')!r}, this code reads "
+                          f"{', '.join(map(str, READS))}")
     return payload
 
 
 def load_model(path: Path, device: str | torch.device = "cpu") -> tuple[BevModel, ExperimentConfig, dict[str, Any]]:
     """Rebuild the network of a checkpoint and load its weights (eval mode, on ``device``)."""
     payload = read_checkpoint(path, device)
-    args = payload["model_args"]
-    model_cfg = ModelConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in args["model"].items()})
+    args, version = payload["model_args"], payload["version"]
+    model_cfg = ModelConfig.from_dict(upgrade_model_table(args["model"], version))
     # The encoder's weights come from the checkpoint: never fetch pretrained ones again.
     model_cfg = dataclasses.replace(model_cfg, pretrained="none")
     model = build_model(model_cfg, GridConfig(**args["grid"]), PolarConfig(**args["polar"]),
@@ -68,5 +91,6 @@ def load_model(path: Path, device: str | torch.device = "cpu") -> tuple[BevModel
     except RuntimeError as exc:  # the weights do not fit the network this code builds
         raise FormatError(f"{path}: weights do not match the {model_cfg.variant!r} network of this "
                           f"code ({str(exc).splitlines()[0]})") from exc
-    cfg = ExperimentConfig.from_dict(payload["config"])
+    config = payload["config"]
+    cfg = ExperimentConfig.from_dict({**config, "model": upgrade_model_table(config["model"], version)})
     return model.to(device).eval(), cfg, payload

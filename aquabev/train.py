@@ -191,7 +191,7 @@ def prior_counts(dataset: ShardDataset) -> PriorCounts:
 
 def _fit_prior(model: PriorModel, cfg: ExperimentConfig, train_set: ShardDataset, val_set: ShardDataset,
                run: Path, dev: torch.device, info: DistInfo) -> Path:
-    model.fit(prior_counts(train_set), cfg.model.prior_threshold, cfg.model.prior_fit_threshold)
+    model.fit(prior_counts(train_set), cfg.model.params.threshold, cfg.model.params.fit_threshold)
     best = run / "best.pt"
     if info.is_main:
         val = _validate(model, cfg, val_set, dev)

@@ -19,6 +19,7 @@ import torch
 
 from aquabev.config import load_config
 from aquabev.geometry import synthetic_geometry
+from aquabev.hparams import AquaBEVParams
 from aquabev.model.registry import build_model
 from aquabev.train import make_optimizer
 from uscenes_tools.config import GridConfig, PolarConfig
@@ -57,8 +58,10 @@ def bench(name: str, train_batch: int, steps: int) -> str:
     one, one_geometry = images[:1], geometry.index(slice(0, 1))
     with torch.inference_mode():
         infer_wall, infer_cpu = timed(lambda: model(one, one_geometry), max(steps, 10))
-    return (f"{name}: {cfg.model.encoder}, C={cfg.model.embed_dim}, polar {cfg.model.num_azimuth}x"
-            f"{cfg.model.num_range}, input {cfg.data.image_height}x{cfg.data.image_width}, {params:.1f}M params | "
+    queries = cfg.model.params
+    polar = f", polar {queries.num_azimuth}x{queries.num_range}" if isinstance(queries, AquaBEVParams) else ""
+    return (f"{name}: {cfg.model.variant}, {cfg.model.encoder}, C={cfg.model.embed_dim}{polar}, "
+            f"input {cfg.data.image_height}x{cfg.data.image_width}, {params:.1f}M params | "
             f"train batch {batch}: {batch / train_wall:.1f} samples/s ({train_wall:.2f} s/step wall, "
             f"{train_cpu:.2f} s CPU) | inference batch 1: {1e3 * infer_wall:.0f} ms/frame wall "
             f"({1e3 * infer_cpu:.0f} ms CPU)")

@@ -1,5 +1,6 @@
 """AquaBEV and its Table 2 ablations: encoder -> polar (or Cartesian) query field -> decoder ->
-BEV logits.
+BEV logits. They share one network family and one table of hyper-parameters,
+``[model.aquabev]`` (``aquabev.hparams.AquaBEVParams``, ``cfg.params`` here).
 
 Registered: ``aquabev`` (polar queries + causal range decoder), ``polar`` (polar queries +
 conventional 2-D decoder), ``cartesian`` (Cartesian queries + 2-D decoder, no warp),
@@ -20,6 +21,7 @@ from uscenes_tools.config import GridConfig, PolarConfig
 
 from ..config import ModelConfig
 from ..geometry import CameraGeometry
+from ..hparams import AquaBEVParams
 from ..losses import survival_loss
 from .decoders import OccupancyHead, RangeDecoder, SpatialDecoder, prior_logits
 from .encoder import ImageEncoder
@@ -42,16 +44,17 @@ class PolarBEVModel(BevModel):
     def __init__(self, cfg: ModelConfig, grid: GridConfig, polar: PolarConfig,
                  image_size: tuple[int, int], decoder: nn.Module, survival_weight: float = 0.0) -> None:
         super().__init__(grid, polar)
+        hp: AquaBEVParams = cfg.params
         self.encoder = ImageEncoder.from_config(cfg, image_size)
         self.field = QueryField(polar.num_azimuth, polar.num_range, polar_positions(polar, cfg.embed_dim),
                                 cfg.num_heads, cfg.num_cross_layers, cfg.mlp_ratio,
                                 query_init=polar_query_init(polar, cfg.embed_dim))
-        self.attention_prior = AzimuthAttentionPrior(polar, cfg.num_heads) if cfg.azimuth_attention_prior else None
+        self.attention_prior = AzimuthAttentionPrior(polar, cfg.num_heads) if hp.azimuth_attention_prior else None
         self.decoder = decoder
         self.head = OccupancyHead(cfg.embed_dim, (polar.num_azimuth, polar.num_range))
         self.warp = PolarToCartesian(grid, polar)
         self.survival_weight = survival_weight
-        self.cartesian_bias = nn.Parameter(torch.zeros(grid.shape)) if cfg.cartesian_cell_bias else None
+        self.cartesian_bias = nn.Parameter(torch.zeros(grid.shape)) if hp.cartesian_cell_bias else None
 
     def init_from_prior(self, frequency: torch.Tensor) -> None:
         if self.cartesian_bias is None:
@@ -84,12 +87,13 @@ class CartesianBEVModel(BevModel):
 
     def __init__(self, cfg: ModelConfig, grid: GridConfig, polar: PolarConfig, image_size: tuple[int, int]) -> None:
         super().__init__(grid, polar)
-        rows, cols, position = cartesian_positions(grid, cfg.cartesian_stride, cfg.embed_dim)
+        hp: AquaBEVParams = cfg.params
+        rows, cols, position = cartesian_positions(grid, hp.cartesian_stride, cfg.embed_dim)
         self.encoder = ImageEncoder.from_config(cfg, image_size)
         self.field = QueryField(rows, cols, position, cfg.num_heads, cfg.num_cross_layers, cfg.mlp_ratio)
-        self.decoder = SpatialDecoder(cfg.embed_dim, cfg.dilations, cfg.decoder_kernel)
+        self.decoder = SpatialDecoder(cfg.embed_dim, hp.dilations, hp.decoder_kernel)
         self.head = OccupancyHead(cfg.embed_dim, (rows, cols))
-        self.stride = cfg.cartesian_stride
+        self.stride = hp.cartesian_stride
 
     def init_from_prior(self, frequency: torch.Tensor) -> None:
         s = self.stride
@@ -105,17 +109,18 @@ class CartesianBEVModel(BevModel):
         return BevOutput(logits=fine[:, 0, :nx, :ny])
 
 
-def model_polar(cfg: ModelConfig, polar: PolarConfig) -> PolarConfig:
+def model_polar(params: AquaBEVParams, polar: PolarConfig) -> PolarConfig:
     """The shard's polar sector with the model's number of bins."""
-    return dataclasses.replace(polar, num_azimuth=cfg.num_azimuth, num_range=cfg.num_range)
+    return dataclasses.replace(polar, num_azimuth=params.num_azimuth, num_range=params.num_range)
 
 
 def _range_decoder(cfg: ModelConfig, polar: PolarConfig, range_mode: str = "causal",
                    angular: str = "local") -> RangeDecoder:
+    hp: AquaBEVParams = cfg.params
     _, ranges = polar_bin_centres(polar)
     step = 2 * math.radians(polar.azimuth_max_deg) / polar.num_azimuth
-    return RangeDecoder(cfg.embed_dim, cfg.dilations, cfg.decoder_kernel, range_mode, angular,
-                        ranges, step, cfg.metric_length_scale_m)
+    return RangeDecoder(cfg.embed_dim, hp.dilations, hp.decoder_kernel, range_mode, angular,
+                        ranges, step, hp.metric_length_scale_m)
 
 
 # The builders make the decoder before the model (an argument is evaluated first), so a seeded
@@ -125,36 +130,36 @@ def _range_decoder(cfg: ModelConfig, polar: PolarConfig, range_mode: str = "caus
 
 @register_variant("aquabev", "AquaBEV")
 def _build_aquabev(cfg, grid, polar, image_size):
-    polar = model_polar(cfg, polar)
+    polar = model_polar(cfg.params, polar)
     return PolarBEVModel(cfg, grid, polar, image_size, _range_decoder(cfg, polar))
 
 
 @register_variant("polar", "Polar decoder")
 def _build_polar(cfg, grid, polar, image_size):
-    decoder = SpatialDecoder(cfg.embed_dim, cfg.dilations, cfg.decoder_kernel)
-    return PolarBEVModel(cfg, grid, model_polar(cfg, polar), image_size, decoder)
+    decoder = SpatialDecoder(cfg.embed_dim, cfg.params.dilations, cfg.params.decoder_kernel)
+    return PolarBEVModel(cfg, grid, model_polar(cfg.params, polar), image_size, decoder)
 
 
 @register_variant("cartesian", "Cartesian decoder")
 def _build_cartesian(cfg, grid, polar, image_size):
-    return CartesianBEVModel(cfg, grid, model_polar(cfg, polar), image_size)
+    return CartesianBEVModel(cfg, grid, model_polar(cfg.params, polar), image_size)
 
 
 @register_variant("polar_survival", "Polar + Survival supervision")
 def _build_survival(cfg, grid, polar, image_size):
-    polar = model_polar(cfg, polar)
-    return PolarBEVModel(cfg, grid, polar, image_size, _range_decoder(cfg, polar), cfg.survival_weight)
+    polar = model_polar(cfg.params, polar)
+    return PolarBEVModel(cfg, grid, polar, image_size, _range_decoder(cfg, polar), cfg.params.survival_weight)
 
 
 @register_variant("polar_metric_angular", "Polar + Metric angular coupling")
 def _build_metric(cfg, grid, polar, image_size):
-    polar = model_polar(cfg, polar)
+    polar = model_polar(cfg.params, polar)
     return PolarBEVModel(cfg, grid, polar, image_size, _range_decoder(cfg, polar, angular="metric"))
 
 
 @register_variant("polar_full_context", "Polar + Full range context")
 def _build_full_context(cfg, grid, polar, image_size):
-    polar = model_polar(cfg, polar)
+    polar = model_polar(cfg.params, polar)
     return PolarBEVModel(cfg, grid, polar, image_size, _range_decoder(cfg, polar, range_mode="full_context"))
 
 

@@ -20,12 +20,12 @@ from torch import nn
 from uscenes_tools.errors import ConfigError
 
 from ..config import ModelConfig
+from ..config_checks import INPUT_NORMS
 from .posenc import sincos_2d
 from .pretrained import INPUT_SCALING, packaged_backbone, parse_package_source
 
 log = logging.getLogger(__name__)
 
-INPUT_NORMS = ("dataset", "per_image", "retinex", "luminance")
 IMAGENET_MEAN, IMAGENET_STD = (0.485, 0.456, 0.406), (0.229, 0.224, 0.225)
 
 

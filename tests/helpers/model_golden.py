@@ -4,7 +4,9 @@ nothing (``tests/model/test_golden_configs.py`` compares).
 
 Per config (``aquabev/configs/<name>.toml``) the file holds:
 
-- ``config``: the resolved values, ``ExperimentConfig.to_dict()``;
+- ``config``: the resolved values, ``ExperimentConfig.to_dict()``, in the layout of checkpoint
+  version ``config_version`` (2 where the file does not say: the flat ``[model]`` table); the
+  test reads them with ``aquabev.checkpoint.upgrade_model_table``, as old checkpoints are read;
 - ``state_dict``: the number of tensors, elements and parameters, the sha256 of the sorted
   ``"key shape"`` lines, and the same hash per module group (the key up to its third
   component), so that a mismatch names the groups that changed;
@@ -37,6 +39,7 @@ from typing import Any
 import timm
 import torch
 
+from aquabev.checkpoint import VERSION, upgrade_model_table
 from aquabev.config import bundled_configs, load_config
 from aquabev.geometry import synthetic_geometry
 from aquabev.model.registry import build_model
@@ -111,6 +114,12 @@ def read_golden() -> dict[str, Any]:
     return json.loads(GOLDEN.read_text())
 
 
+def golden_config(golden: dict[str, Any], name: str) -> dict[str, Any]:
+    """The resolved values of config ``name`` that ``golden`` recorded, in today's layout."""
+    config = golden["configs"][name]["config"]
+    return {**config, "model": upgrade_model_table(config["model"], golden.get("config_version", 2))}
+
+
 def _close(a: float, b: float) -> bool:
     return math.isclose(a, b, rel_tol=TOLERANCE, abs_tol=TOLERANCE)
 
@@ -148,7 +157,7 @@ def compare_state_dicts(expected: dict[str, Any], actual: dict[str, Any]) -> lis
 
 def write(names: list[str]) -> None:
     golden = {"torch": torch.__version__, "timm": timm.__version__, "grid": dataclasses.asdict(GRID),
-              "input": list(INPUT), "configs": {}}
+              "input": list(INPUT), "config_version": VERSION, "configs": {}}
     for name in names:
         cfg = load_config(name)
         with torch.device("meta"):  # keys and shapes at the config's own input size, no init cost

@@ -11,6 +11,7 @@ import pytest
 import torch
 
 from aquabev.config import ModelConfig
+from aquabev.hparams import AquaBEVParams
 from aquabev.model.decoders import RangeDecoder, SpatialDecoder
 from aquabev.model.registry import build_model
 from uscenes_tools.config import GridConfig, PolarConfig
@@ -70,7 +71,7 @@ def test_non_causal_polar_decoder_fails_the_same_check() -> None:
 def test_perturbing_farther_bins_leaves_nearer_outputs_unchanged(variant: str) -> None:
     """The assembled decoder + head of the model: polar logits at r <= r0 ignore F[r > r0]."""
     cfg = ModelConfig(variant=variant, encoder="resnet10t", embed_dim=16, num_heads=2,
-                      num_cross_layers=1, num_azimuth=8, num_range=48)
+                      num_cross_layers=1, params=AquaBEVParams(num_azimuth=8, num_range=48))
     model = build_model(cfg, GridConfig(), PolarConfig(), (32, 32)).eval()
     torch.manual_seed(1)
     field = torch.randn(2, 16, 8, 48)

@@ -3,7 +3,6 @@ CPU; checkpoints round-trip; encoder weights load from a local file; the prior f
 
 from __future__ import annotations
 
-import dataclasses
 import time
 from pathlib import Path
 
@@ -15,6 +14,7 @@ import torch
 from aquabev.checkpoint import load_model, save_checkpoint
 from aquabev.config import ModelConfig, load_config
 from aquabev.geometry import synthetic_geometry
+from aquabev.hparams import VARIANT_SECTIONS, AquaBEVParams
 from aquabev.model.encoder import ImageEncoder
 from aquabev.model.prior import PriorCounts, PriorModel
 from aquabev.model.registry import VARIANTS, build_model
@@ -26,9 +26,11 @@ GRID, POLAR = GridConfig(), PolarConfig()
 IMAGE = (32, 48)
 
 
-def _tiny(variant: str) -> ModelConfig:
-    return ModelConfig(variant=variant, encoder="resnet10t", embed_dim=16, num_heads=2,
-                       num_cross_layers=1, num_azimuth=16, num_range=24)
+def _tiny(variant: str, **params) -> ModelConfig:
+    """A small network of ``variant``; ``params`` set AquaBEV's table (its family only)."""
+    table = AquaBEVParams(num_azimuth=16, num_range=24, **params) if VARIANT_SECTIONS[variant] == "aquabev" else None
+    return ModelConfig(variant=variant, encoder="resnet10t", embed_dim=16, num_heads=2, num_cross_layers=1,
+                       params=table)
 
 
 @pytest.mark.parametrize("variant", sorted(VARIANTS))
@@ -70,7 +72,7 @@ def test_loss_ignores_unknown_and_out_of_sector_cells() -> None:
 def test_paper_config_builds_and_trains_one_step_on_cpu() -> None:
     """ConvNeXt-B, C = 192, 96 x 96 polar queries; batch 2 at a small input to stay fast."""
     cfg = load_config("paper", ["data.image_height=64", "data.image_width=96"])
-    assert (cfg.model.encoder, cfg.model.embed_dim, cfg.model.num_azimuth, cfg.model.num_range) == \
+    assert (cfg.model.encoder, cfg.model.embed_dim, cfg.model.params.num_azimuth, cfg.model.params.num_range) == \
         ("convnext_base", 192, 96, 96)
     torch.manual_seed(0)
     t0 = time.perf_counter()
@@ -91,8 +93,8 @@ def test_paper_config_builds_and_trains_one_step_on_cpu() -> None:
 
 def test_checkpoint_round_trip(tmp_path: Path) -> None:
     cfg = load_config("tiny", ['model.variant="polar_metric_angular"', 'model.encoder="resnet10t"',
-                               "model.embed_dim=16", "model.num_heads=2", "model.num_azimuth=16",
-                               "model.num_range=24", "data.image_height=32", "data.image_width=48"])
+                               "model.embed_dim=16", "model.num_heads=2", "model.aquabev.num_azimuth=16",
+                               "model.aquabev.num_range=24", "data.image_height=32", "data.image_width=48"])
     model = build_model(cfg.model, GRID, POLAR, cfg.data.image_size).eval()
     save_checkpoint(tmp_path / "best.pt", model, cfg, epoch=3)
     loaded, loaded_cfg, payload = load_model(tmp_path / "best.pt")
@@ -107,7 +109,7 @@ def test_checkpoint_whose_weights_do_not_fit_is_refused_naming_the_file(tmp_path
     from uscenes_tools.errors import FormatError
 
     cfg = load_config("tiny", ['model.encoder="resnet10t"', "model.embed_dim=16", "model.num_heads=2",
-                               "model.num_azimuth=16", "model.num_range=24"])
+                               "model.aquabev.num_azimuth=16", "model.aquabev.num_range=24"])
     model = build_model(cfg.model, GRID, POLAR, cfg.data.image_size)
     save_checkpoint(tmp_path / "best.pt", model, cfg, epoch=1)
     payload = torch.load(tmp_path / "best.pt", weights_only=True)
@@ -172,7 +174,7 @@ def test_cartesian_cell_bias_starts_at_the_prior_at_full_resolution() -> None:
     """With ``cartesian_cell_bias`` the prior sits on the Cartesian grid exactly (its logits,
     so the 0.5-threshold decision is ``frequency > 0.5``) and the polar head adds only the
     image-dependent part."""
-    cfg = dataclasses.replace(_tiny("aquabev"), cartesian_cell_bias=True)
+    cfg = _tiny("aquabev", cartesian_cell_bias=True)
     model = build_model(cfg, GRID, POLAR, IMAGE).eval()
     frequency = torch.rand(GRID.shape, generator=torch.Generator().manual_seed(0))
     model.init_from_prior(frequency)
@@ -234,7 +236,7 @@ def test_attention_prior_channels_equal_an_additive_bias() -> None:
 def test_azimuth_attention_prior_is_learned_with_one_column_per_token() -> None:
     """The prior's gain and sharpness get a gradient, and the encoder reports one column in
     (0, 1) for every token it returns."""
-    cfg = dataclasses.replace(_tiny("aquabev"), azimuth_attention_prior=True)
+    cfg = _tiny("aquabev", azimuth_attention_prior=True)
     model = build_model(cfg, GRID, POLAR, IMAGE)
     images = torch.rand(2, 3, *IMAGE) * 255
     out = model(images)
@@ -301,5 +303,5 @@ def test_unknown_variant_and_bad_config_are_refused(tmp_path: Path) -> None:
     bad.write_text('base = "tiny"\n[train]\nepochs = "many"\n')
     with pytest.raises(ConfigError, match="train.epochs"):
         load_config(bad)
-    assert load_config("polar_survival").model.survival_weight == 0.1
+    assert load_config("polar_survival").model.params.survival_weight == 0.1
     assert load_config("polar", ["train.epochs=2"]).train.epochs == 2

@@ -16,10 +16,11 @@ from aquabev.cli import main
 from aquabev.config import ModelConfig
 from aquabev.data import ShardDataset, to_train_batch
 from aquabev.evaluate import evaluate_model
+from aquabev.hparams import AquaBEVParams
 from aquabev.model.registry import build_model
 
 TINY = ["--set", 'model.encoder="resnet10t"', "--set", "model.embed_dim=16", "--set", "model.num_heads=2",
-        "--set", "model.num_cross_layers=1", "--set", "model.num_azimuth=24", "--set", "model.num_range=24",
+        "--set", "model.num_cross_layers=1", "--set", "model.aquabev.num_azimuth=24", "--set", "model.aquabev.num_range=24",
         "--set", "data.image_height=32", "--set", "data.image_width=48", "--set", "data.num_workers=0",
         "--set", "train.batch_size=4", "--set", "train.eval_batch_size=8", "--set", "data.train_sessions=[2, 3]",
         "--no-progress"]
@@ -31,7 +32,7 @@ def test_overfitting_two_frames_reaches_near_perfect_observed_iou(shard_root: Pa
     torch.manual_seed(0)
     ds = ShardDataset(shard_root, [2], (48, 80))
     cfg = ModelConfig(encoder="resnet10t", embed_dim=32, num_heads=2, num_cross_layers=1,
-                      num_azimuth=48, num_range=48, feature_levels=(-1,))
+                      params=AquaBEVParams(num_azimuth=48, num_range=48), feature_levels=(-1,))
     model = build_model(cfg, ds.grid, ds.polar, (48, 80))
     batch = to_train_batch(torch.utils.data.default_collate(ds.__getitems__([0, 1])), torch.device("cpu"))
     optimizer = torch.optim.AdamW(model.parameters(), lr=5e-3)
@@ -85,7 +86,7 @@ def test_cli_prior_is_evaluated_like_a_model(shard_root: Path, tmp_path: Path) -
     # The synthetic obstacles are occupied in fewer than half of the frames that observe them,
     # so the 0.5 threshold would predict nothing: use the fitted threshold here.
     main(["train", "--shards", str(shard_root), "--config", "prior", "--out", str(run), *TINY,
-          "--set", "model.prior_fit_threshold=true"])
+          "--set", "model.prior.fit_threshold=true"])
     main(["eval", "--checkpoint", str(run / "best.pt"), "--shards", str(shard_root), "--out",
           str(tmp_path / "eval"), "--workers", "0", "--figure-frames", "1"])
     report = json.loads((tmp_path / "eval" / "metrics.json").read_text())

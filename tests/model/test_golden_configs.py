@@ -8,6 +8,7 @@ import pytest
 from helpers.model_golden import (
     compare_numbers,
     compare_state_dicts,
+    golden_config,
     output_summary,
     random_network,
     read_golden,
@@ -26,8 +27,9 @@ def test_the_golden_file_covers_every_bundled_config() -> None:
 
 @pytest.mark.parametrize("name", bundled_configs())
 def test_config_resolves_to_its_golden_values(name: str) -> None:
-    expected = GOLDEN["configs"][name]["config"]
-    assert load_config(name).to_dict() == expected, f"{name}: resolved values changed; {REGENERATE}"
+    """Recorded in the flat layout of checkpoint version 2, read as old checkpoints are: the
+    shared keys and the variant's own table must match, the other variants' keys are gone."""
+    assert load_config(name).to_dict() == golden_config(GOLDEN, name), f"{name}: resolved values changed; {REGENERATE}"
 
 
 @pytest.mark.parametrize("name", bundled_configs())

@@ -57,7 +57,7 @@ def test_swapped_samples_keep_their_targets_and_take_the_partners_image(shard_ro
 def test_eval_shuffle_images_writes_the_drop_and_the_prior_loses_nothing(shard_root: Path, tmp_path: Path) -> None:
     run = tmp_path / "prior"
     main(["train", "--shards", str(shard_root), "--config", "prior", "--out", str(run), *TINY,
-          "--set", "model.prior_fit_threshold=true"])
+          "--set", "model.prior.fit_threshold=true"])
     main(["eval", "--checkpoint", str(run / "best.pt"), "--shards", str(shard_root), "--out",
           str(tmp_path / "eval"), "--workers", "0", "--figure-frames", "1", "--shuffle-images"])
     report = json.loads((tmp_path / "eval" / "metrics.json").read_text())

@@ -18,6 +18,7 @@ import torch
 from torch import nn
 
 from ...geometry import CameraGeometry
+from ...hparams import BEVFormerParams
 from ..lifting import DeformableSampler
 from ..registry import register_variant
 from .common import BevHead, ProjectionBaseline, image_feature_maps, sincos_features, volume_centres
@@ -45,11 +46,12 @@ class BEVFormerLayer(nn.Module):
 class BEVFormer(ProjectionBaseline):
     def __init__(self, cfg, grid, polar, image_size) -> None:
         super().__init__(cfg, grid, polar, image_size)
+        hp: BEVFormerParams = cfg.params
         nx, ny = self.bev_shape
         c = cfg.embed_dim
         self.queries = nn.Parameter(torch.randn(nx * ny, c) * 0.02)
-        centres = volume_centres(grid, self.stride, cfg.height_bins, self.z_range)  # (Z, X', Y', 3)
-        self.register_buffer("anchors", centres.permute(1, 2, 0, 3).reshape(nx * ny, cfg.height_bins, 3),
+        centres = volume_centres(grid, self.stride, hp.height_bins, self.z_range)  # (Z, X', Y', 3)
+        self.register_buffer("anchors", centres.permute(1, 2, 0, 3).reshape(nx * ny, hp.height_bins, 3),
                              persistent=False)
         xy = centres[0, ..., :2].reshape(-1, 2)
         self.register_buffer("position", sincos_features(xy, c, scale=1.0), persistent=False)
@@ -59,7 +61,7 @@ class BEVFormer(ProjectionBaseline):
         rr, cc = torch.meshgrid(rows, cols, indexing="ij")
         self.register_buffer("bev_ref", torch.stack([cc, rr], -1).view(1, nx * ny, 1, 2), persistent=False)
         levels = len(cfg.feature_levels)
-        self.layers = nn.ModuleList(BEVFormerLayer(c, cfg.num_heads, levels, cfg.height_bins, cfg.num_points,
+        self.layers = nn.ModuleList(BEVFormerLayer(c, cfg.num_heads, levels, hp.height_bins, hp.num_points,
                                                    cfg.mlp_ratio) for _ in range(cfg.num_cross_layers))
         self.head = BevHead(c)
 

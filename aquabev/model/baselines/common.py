@@ -20,6 +20,7 @@ from uscenes_tools.config import GridConfig, PolarConfig
 
 from ...config import ModelConfig
 from ...geometry import CameraGeometry, project_points
+from ...hparams import Volume
 from ..decoders import prior_logits
 from ..encoder import ImageEncoder
 from ..interface import BevModel, BevOutput
@@ -161,18 +162,20 @@ def upsample_to_grid(coarse: torch.Tensor, shape: tuple[int, int]) -> torch.Tens
 
 class ProjectionBaseline(BevModel, ABC):
     """A transferred method: encoder, a lifting and decoder of its own (``bev_logits``), and
-    the shared output stage (upsampling, full-resolution cell bias)."""
+    the shared output stage (upsampling, full-resolution cell bias). ``params`` is the
+    method's table (``cfg.params``, an ``aquabev.hparams.Volume`` and more)."""
 
     uses_geometry = True
 
     def __init__(self, cfg: ModelConfig, grid: GridConfig, polar: PolarConfig, image_size: tuple[int, int]) -> None:
         super().__init__(grid, polar)
-        self.cfg, self.image_size = cfg, tuple(image_size)
+        self.params: Volume = cfg.params
+        self.image_size = tuple(image_size)
         self.encoder = ImageEncoder.from_config(cfg, image_size)
-        self.stride = cfg.bev_stride
+        self.stride = self.params.bev_stride
         self.bev_shape = bev_shape(grid, self.stride)
         self.cartesian_bias = nn.Parameter(torch.zeros(grid.shape))
-        self.z_range = (cfg.z_min_m, cfg.z_max_m)
+        self.z_range = (self.params.z_min_m, self.params.z_max_m)
 
     def heads(self) -> list[nn.Module]:
         """The modules whose output bias ``init_from_prior`` clears (the prior moves to the

@@ -31,6 +31,7 @@ from uscenes_tools.config import GridConfig, PolarConfig
 
 from ...config import ModelConfig
 from ...geometry import CameraGeometry
+from ...hparams import GaussianFormerParams
 from ..decoders import prior_logits
 from ..encoder import ImageEncoder
 from ..interface import BevModel, BevOutput
@@ -78,13 +79,14 @@ class GaussianFormer(BevModel):
 
     def __init__(self, cfg: ModelConfig, grid: GridConfig, polar: PolarConfig, image_size: tuple[int, int]) -> None:
         super().__init__(grid, polar)
-        c, n = cfg.embed_dim, cfg.num_gaussians
+        hp: GaussianFormerParams = cfg.params
+        c, n = cfg.embed_dim, hp.num_gaussians
         self.encoder = ImageEncoder.from_config(cfg, image_size)
-        self.register_buffer("low", torch.tensor([grid.x_min, grid.y_min, cfg.z_min_m]), persistent=False)
-        self.register_buffer("high", torch.tensor([grid.x_max, grid.y_max, cfg.z_max_m]), persistent=False)
+        self.register_buffer("low", torch.tensor([grid.x_min, grid.y_min, hp.z_min_m]), persistent=False)
+        self.register_buffer("high", torch.tensor([grid.x_max, grid.y_max, hp.z_max_m]), persistent=False)
         g = torch.Generator().manual_seed(0)
         self.mean_logit = nn.Parameter(torch.logit(torch.rand(n, 3, generator=g) * 0.96 + 0.02))
-        self.max_scale = max(cfg.splat_radius * grid.resolution / WINDOW_SIGMAS, 2 * MIN_SCALE_M)
+        self.max_scale = max(hp.splat_radius * grid.resolution / WINDOW_SIGMAS, 2 * MIN_SCALE_M)
         # Scales live in (MIN_SCALE_M, max_scale) through a sigmoid: a hard clamp would stop the
         # gradient of every Gaussian that reached a bound, and at the upper one it kept them there.
         start = min(INITIAL_SCALE_M, (MIN_SCALE_M + self.max_scale) / 2)
@@ -99,7 +101,7 @@ class GaussianFormer(BevModel):
         self.blocks = nn.ModuleList(RefinementBlock(c, cfg.num_heads, cfg.mlp_ratio) for _ in range(cfg.num_cross_layers))
         self.background = nn.Parameter(torch.tensor(-2.0))
         self.cartesian_bias = nn.Parameter(torch.zeros(grid.shape))
-        self.radius = cfg.splat_radius
+        self.radius = hp.splat_radius
         self.dim = c
 
     def init_from_prior(self, frequency: torch.Tensor) -> None:

@@ -81,7 +81,8 @@ class LiftSplat(nn.Module):
 
 def lift_splat_for(model: ProjectionBaseline, feature_dim: int) -> LiftSplat:
     """The ``LiftSplat`` of ``model``'s BEV volume."""
-    cfg, g = model.cfg, model.grid_spec
-    voxel = (g.resolution * model.stride, g.resolution * model.stride, (cfg.z_max_m - cfg.z_min_m) / cfg.height_bins)
-    return LiftSplat(feature_dim, cfg.depth_bins, (cfg.depth_min_m, cfg.depth_max_m), model.image_size,
-                     (cfg.height_bins, *model.bev_shape), (g.x_min, g.y_min, cfg.z_min_m), voxel)
+    p = model.params  # an hparams.Volume and an hparams.LiftSplatDepth: OccFormer's, VoxFormer's table
+    g = model.grid_spec
+    voxel = (g.resolution * model.stride, g.resolution * model.stride, (p.z_max_m - p.z_min_m) / p.height_bins)
+    return LiftSplat(feature_dim, p.depth_bins, (p.depth_min_m, p.depth_max_m), model.image_size,
+                     (p.height_bins, *model.bev_shape), (g.x_min, g.y_min, p.z_min_m), voxel)

@@ -20,6 +20,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from ...geometry import CameraGeometry
+from ...hparams import MonoSceneParams
 from ..interface import BevOutput
 from ..lifting import sample_bilinear
 from ..registry import register_variant
@@ -89,10 +90,11 @@ def scene_class_affinity(logits: torch.Tensor, target: torch.Tensor, weight: tor
 class MonoScene(ProjectionBaseline):
     def __init__(self, cfg, grid, polar, image_size) -> None:
         super().__init__(cfg, grid, polar, image_size)
+        hp: MonoSceneParams = cfg.params
         c = cfg.embed_dim
-        self.register_voxel_centres(cfg.height_bins)
-        zf = 2 if cfg.height_bins >= 2 else 1
-        self.bottleneck_heights = cfg.height_bins // zf
+        self.register_voxel_centres(hp.height_bins)
+        zf = 2 if hp.height_bins >= 2 else 1
+        self.bottleneck_heights = hp.height_bins // zf
         self.enc1 = nn.Sequential(ConvBlock3d(c), ConvBlock3d(c))
         self.down = nn.Conv3d(c, c, (zf, 2, 2), stride=(zf, 2, 2))
         self.enc2 = ConvBlock3d(c)
@@ -100,7 +102,7 @@ class MonoScene(ProjectionBaseline):
         self.up = nn.ConvTranspose3d(c, c, (zf, 2, 2), stride=(zf, 2, 2))
         self.dec1 = ConvBlock3d(c)
         self.head = VoxelHead(c)
-        self.aux_weight = cfg.aux_weight
+        self.aux_weight = hp.aux_weight
 
     def reference_points(self) -> torch.Tensor:
         """``(N, 1, 3)``: the voxel centres FLoSP reads the image at."""

@@ -20,6 +20,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from ...geometry import CameraGeometry
+from ...hparams import OccFormerParams
 from ..registry import register_variant
 from .common import (
     ChannelNorm3d,
@@ -78,9 +79,10 @@ class DualPathBlock(nn.Module):
 class OccFormer(ProjectionBaseline):
     def __init__(self, cfg, grid, polar, image_size) -> None:
         super().__init__(cfg, grid, polar, image_size)
+        hp: OccFormerParams = cfg.params
         c = cfg.embed_dim
         self.lift = lift_splat_for(self, c)
-        self.blocks = nn.Sequential(*(DualPathBlock(c, cfg.num_heads, cfg.window) for _ in range(cfg.num_cross_layers)))
+        self.blocks = nn.Sequential(*(DualPathBlock(c, cfg.num_heads, hp.window) for _ in range(cfg.num_cross_layers)))
         self.head = VoxelHead(c)
 
     def bev_logits(self, images: torch.Tensor, geometry: CameraGeometry):

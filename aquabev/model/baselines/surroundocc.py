@@ -17,6 +17,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from ...geometry import CameraGeometry
+from ...hparams import SurroundOccParams
 from ...losses import masked_bce
 from ..interface import BevOutput
 from ..lifting import DeformableSampler
@@ -59,19 +60,20 @@ class VolumeScale(nn.Module):
 class SurroundOcc(ProjectionBaseline):
     def __init__(self, cfg, grid, polar, image_size) -> None:
         super().__init__(cfg, grid, polar, image_size)
+        hp: SurroundOccParams = cfg.params
         c, levels = cfg.embed_dim, len(cfg.feature_levels)
-        self.strides = [self.stride * 2 ** k for k in range(cfg.num_scales)]
-        heights = [max(cfg.height_bins // 2 ** k, 1) for k in range(cfg.num_scales)]
-        self.level_of = [min(k, levels - 1) for k in range(cfg.num_scales)]  # fine volume, shallow level
+        self.strides = [self.stride * 2 ** k for k in range(hp.num_scales)]
+        heights = [max(hp.height_bins // 2 ** k, 1) for k in range(hp.num_scales)]
+        self.level_of = [min(k, levels - 1) for k in range(hp.num_scales)]  # fine volume, shallow level
         self.scales = nn.ModuleList(
-            VolumeScale(c, cfg.num_heads, cfg.num_points, volume_centres(grid, s, h, self.z_range))
+            VolumeScale(c, cfg.num_heads, hp.num_points, volume_centres(grid, s, h, self.z_range))
             for s, h in zip(self.strides, heights, strict=True))
         self.up = nn.ModuleList(
             nn.ConvTranspose3d(c, c, (heights[k] // heights[k + 1], 2, 2), stride=(heights[k] // heights[k + 1], 2, 2))
-            for k in range(cfg.num_scales - 1))
-        self.fuse = nn.ModuleList(ConvBlock3d(c) for _ in range(cfg.num_scales - 1))
-        self.heads_ = nn.ModuleList(VoxelHead(c) for _ in range(cfg.num_scales))
-        self.aux_weight = cfg.aux_weight
+            for k in range(hp.num_scales - 1))
+        self.fuse = nn.ModuleList(ConvBlock3d(c) for _ in range(hp.num_scales - 1))
+        self.heads_ = nn.ModuleList(VoxelHead(c) for _ in range(hp.num_scales))
+        self.aux_weight = hp.aux_weight
 
     def reference_points(self) -> torch.Tensor:
         """``(N, 1, 3)``: every scale's voxel centres (the cross-attention's reference points)."""

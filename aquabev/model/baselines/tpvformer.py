@@ -21,6 +21,7 @@ import torch
 from torch import nn
 
 from ...geometry import CameraGeometry
+from ...hparams import TPVFormerParams
 from ..lifting import DeformableSampler
 from ..registry import register_variant
 from .common import (
@@ -119,7 +120,8 @@ class TPVLayer(nn.Module):
 class TPVFormer(ProjectionBaseline):
     def __init__(self, cfg, grid, polar, image_size) -> None:
         super().__init__(cfg, grid, polar, image_size)
-        c, (nx, ny), nz = cfg.embed_dim, self.bev_shape, cfg.height_bins
+        hp: TPVFormerParams = cfg.params
+        c, (nx, ny), nz = cfg.embed_dim, self.bev_shape, hp.height_bins
         centres = volume_centres(grid, self.stride, nz, self.z_range)
         self.shapes = {"top": (nx, ny), "side": (nz, nx), "front": (nz, ny)}
         self.dims = (nz, nx, ny)
@@ -134,7 +136,7 @@ class TPVFormer(ProjectionBaseline):
         levels = len(cfg.feature_levels)
         hybrid_only = max(1, math.ceil(2 * cfg.num_cross_layers / 3))
         self.layers = nn.ModuleList(
-            TPVLayer(c, cfg.num_heads, levels, anchors, cfg.num_points, cfg.mlp_ratio, cross=k < cfg.num_cross_layers)
+            TPVLayer(c, cfg.num_heads, levels, anchors, hp.num_points, cfg.mlp_ratio, cross=k < cfg.num_cross_layers)
             for k in range(cfg.num_cross_layers + hybrid_only))
         self.head = VoxelHead(c)
 

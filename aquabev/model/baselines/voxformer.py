@@ -21,6 +21,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from ...geometry import CameraGeometry
+from ...hparams import VoxFormerParams
 from ...losses import masked_bce
 from ..interface import BevOutput
 from ..lifting import DeformableSampler
@@ -73,10 +74,11 @@ class NeighbourhoodAttention3d(nn.Module):
 class VoxFormer(ProjectionBaseline):
     def __init__(self, cfg, grid, polar, image_size) -> None:
         super().__init__(cfg, grid, polar, image_size)
+        hp: VoxFormerParams = cfg.params
         c = cfg.embed_dim
-        self.register_voxel_centres(cfg.height_bins)
+        self.register_voxel_centres(hp.height_bins)
         self.register_buffer("position", sincos_features(self.centres, c, scale=1.0), persistent=False)
-        self.num_proposals = min(cfg.num_proposals, self.centres.shape[0])
+        self.num_proposals = min(hp.num_proposals, self.centres.shape[0])
         # Stage 1: depth -> lifted volume -> class-agnostic occupancy.
         self.lift = lift_splat_for(self, c)
         self.stage1 = nn.Sequential(ConvBlock3d(c), VoxelHead(c))
@@ -84,12 +86,12 @@ class VoxFormer(ProjectionBaseline):
         self.voxel_queries = nn.Parameter(torch.randn(self.centres.shape[0], c) * 0.02)
         self.mask_token = nn.Parameter(torch.zeros(c))
         levels = len(cfg.feature_levels)
-        self.cross_attn = nn.ModuleList(DeformableSampler(c, cfg.num_heads, levels, 1, cfg.num_points)
+        self.cross_attn = nn.ModuleList(DeformableSampler(c, cfg.num_heads, levels, 1, hp.num_points)
                                         for _ in range(cfg.num_cross_layers))
         self.cross_norm = nn.ModuleList(nn.LayerNorm(c) for _ in range(cfg.num_cross_layers))
         self.self_attn = nn.Sequential(*(NeighbourhoodAttention3d(c, cfg.num_heads) for _ in range(cfg.num_cross_layers)))
         self.head = VoxelHead(c)
-        self.aux_weight = cfg.aux_weight
+        self.aux_weight = hp.aux_weight
 
     def reference_points(self) -> torch.Tensor:
         return self.centres[:, None]
