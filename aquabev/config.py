@@ -118,8 +118,8 @@ def moved_key(key: str, variant: Any) -> str:
     own = [p for p in places if isinstance(variant, str) and p.split(".")[1] == hparams.VARIANT_SECTIONS.get(variant)]
     if own or len(places) == 1:
         return f"model.{key} moved to {(own or places)[0]}"
-    field = places[0].rsplit(".", 1)[1]
-    return f"model.{key} moved to model.<variant>.{field} ({', '.join(p.split('.')[1] for p in places)})"
+    name = places[0].rsplit(".", 1)[1]
+    return f"model.{key} moved to model.<variant>.{name} ({', '.join(p.split('.')[1] for p in places)})"
 
 
 @dataclass(frozen=True)

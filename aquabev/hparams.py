@@ -12,8 +12,8 @@ everything else belongs to one variant, or to the family of variants that share 
 A table is one frozen dataclass here. The baselines' tables are assembled from a few shared
 groups of fields (``Volume``, ``LiftSplatDepth``, ...), so a field that several methods read
 has one default and one comment. This module imports no torch: loading a config must not need
-the model stack (the model registry, ``aquabev.model.registry``, checks that it and this
-table name the same variants).
+the model stack. ``aquabev.model.registry`` refuses to register a variant that
+``VARIANT_SECTIONS`` does not name.
 """
 
 from __future__ import annotations
