@@ -30,7 +30,7 @@ from uscenes_tools.errors import ConfigError
 from .checkpoint import load_model
 from .config import ExperimentConfig
 from .geometry import CameraGeometry, synthetic_geometry
-from .model.aquabev import BevModel
+from .model.interface import BevModel
 
 log = logging.getLogger(__name__)
 

@@ -32,8 +32,8 @@ from aquabev.checkpoint import load_model
 from aquabev.config import load_config
 from aquabev.deploy import OnnxPredictor
 from aquabev.export import GraphInputs, export_model
-from aquabev.model.aquabev import build_model
 from aquabev.model.baselines import TRANSFERRED
+from aquabev.model.registry import build_model
 from uscenes_tools.store import TargetsReader
 
 

@@ -14,9 +14,9 @@ from helpers.models import randomised
 from aquabev.camera import pinhole_camera
 from aquabev.config import load_config
 from aquabev.geometry import CameraGeometry
-from aquabev.model.aquabev import VARIANTS, build_model
 from aquabev.model.baselines import TRANSFERRED
 from aquabev.model.lifting import DeformableSampler, record_sampling
+from aquabev.model.registry import VARIANTS, build_model
 from uscenes_tools.config import GridConfig, PolarConfig
 from uscenes_tools.errors import ConfigError
 

@@ -17,8 +17,8 @@ from helpers.models import randomised
 from aquabev.checkpoint import save_checkpoint
 from aquabev.config import load_config
 from aquabev.export import check_export, export_model, sample_inputs
-from aquabev.model.aquabev import build_model
 from aquabev.model.baselines import TRANSFERRED
+from aquabev.model.registry import build_model
 from uscenes_tools.config import GridConfig, PolarConfig
 
 pytest.importorskip("onnxruntime")
@@ -27,7 +27,7 @@ pytest.importorskip("onnxscript")
 GRID = GridConfig(resolution=0.2)  # 50 x 75 cells: small graphs, fast exports
 SMALL = ['model.pretrained="none"', "data.image_height=32", "data.image_width=56"]
 NETWORK = ['model.encoder="resnet10t"', "model.embed_dim=16", "model.num_heads=2", "model.num_cross_layers=1",
-           "model.num_azimuth=24", "model.num_range=24"]
+           "model.aquabev.num_azimuth=24", "model.aquabev.num_range=24"]
 # config -> overrides: AquaBEV, its ablations and the prior (which must export), and the seven
 # transferred baselines at their tiny scale.
 VARIANTS = {**{name: SMALL + NETWORK for name in ("aquabev", "cartesian", "polar", "polar_survival",

@@ -15,7 +15,7 @@ from aquabev.camera import pinhole_camera, read_calibration
 from aquabev.checkpoint import save_checkpoint
 from aquabev.cli import main
 from aquabev.config import load_config
-from aquabev.model.aquabev import build_model
+from aquabev.model.registry import build_model
 from uscenes_tools.config import GridConfig, PolarConfig
 
 SMALL = ['model.encoder="resnet10t"', 'model.pretrained="none"', "model.embed_dim=16", "model.num_heads=2", "model.num_cross_layers=1",

@@ -17,7 +17,7 @@ from mcap_ros2.decoder import DecoderFactory
 from aquabev.checkpoint import save_checkpoint
 from aquabev.cli import main
 from aquabev.config import load_config
-from aquabev.model.aquabev import build_model
+from aquabev.model.registry import build_model
 from aquabev.predict_log import TOPIC_COMPARISON, TOPIC_PREDICTION, TOPIC_VISIBLE_IOU
 from uscenes_tools.build import build_session
 from uscenes_tools.sim.params import SynthParams

@@ -21,7 +21,7 @@ from uscenes_tools.errors import FormatError
 
 DOCS = Path(__file__).resolve().parents[2] / "docs" / "predictions_format.md"
 SMALL = ['model.encoder="resnet10t"', "model.embed_dim=16", "model.num_heads=2", "model.num_cross_layers=1",
-         "model.num_azimuth=24", "model.num_range=24", "data.image_height=32", "data.image_width=48",
+         "model.aquabev.num_azimuth=24", "model.aquabev.num_range=24", "data.image_height=32", "data.image_width=48",
          "train.eval_batch_size=4"]
 
 
@@ -35,7 +35,7 @@ def checkpoint(shard_root: Path, tmp_path_factory: pytest.TempPathFactory) -> Pa
     from aquabev.checkpoint import save_checkpoint
     from aquabev.config import load_config
     from aquabev.data import ShardDataset
-    from aquabev.model.aquabev import build_model
+    from aquabev.model.registry import build_model
 
     torch.manual_seed(0)
     cfg = load_config("tiny", SMALL)

@@ -20,8 +20,10 @@ import torch.nn.functional as F
 from torch import nn
 
 from ...geometry import CameraGeometry
-from ..aquabev import BevOutput, register_variant
+from ...hparams import MonoSceneParams
+from ..interface import BevOutput
 from ..lifting import sample_bilinear
+from ..registry import register_variant
 from .common import (
     ConvBlock3d,
     ProjectionBaseline,
@@ -88,10 +90,11 @@ def scene_class_affinity(logits: torch.Tensor, target: torch.Tensor, weight: tor
 class MonoScene(ProjectionBaseline):
     def __init__(self, cfg, grid, polar, image_size) -> None:
         super().__init__(cfg, grid, polar, image_size)
+        hp: MonoSceneParams = cfg.params
         c = cfg.embed_dim
-        self.register_voxel_centres(cfg.height_bins)
-        zf = 2 if cfg.height_bins >= 2 else 1
-        self.bottleneck_heights = cfg.height_bins // zf
+        self.register_voxel_centres(hp.height_bins)
+        zf = 2 if hp.height_bins >= 2 else 1
+        self.bottleneck_heights = hp.height_bins // zf
         self.enc1 = nn.Sequential(ConvBlock3d(c), ConvBlock3d(c))
         self.down = nn.Conv3d(c, c, (zf, 2, 2), stride=(zf, 2, 2))
         self.enc2 = ConvBlock3d(c)
@@ -99,7 +102,7 @@ class MonoScene(ProjectionBaseline):
         self.up = nn.ConvTranspose3d(c, c, (zf, 2, 2), stride=(zf, 2, 2))
         self.dec1 = ConvBlock3d(c)
         self.head = VoxelHead(c)
-        self.aux_weight = cfg.aux_weight
+        self.aux_weight = hp.aux_weight
 
     def reference_points(self) -> torch.Tensor:
         """``(N, 1, 3)``: the voxel centres FLoSP reads the image at."""
@@ -120,17 +123,14 @@ class MonoScene(ProjectionBaseline):
         up = self.up(x2)[..., : x1.shape[-2], : x1.shape[-1]]
         return self.head(self.dec1(up + x1)), {"relations": relations}
 
-    def loss(self, output: BevOutput, target: torch.Tensor, weight: torch.Tensor) -> dict[str, torch.Tensor]:
-        parts = super().loss(output, target, weight)
-        w = weight * self.valid
-        scal = scene_class_affinity(output.logits, target, w)
-        t, m = pooled_targets(target, w, 2 * self.stride)
+    def auxiliary_losses(self, output: BevOutput, target: torch.Tensor, weight: torch.Tensor
+                         ) -> dict[str, tuple[float, torch.Tensor]]:
+        scal = scene_class_affinity(output.logits, target, weight)
+        t, m = pooled_targets(target, weight, 2 * self.stride)
         relations, mask = relation_targets(t, m, self.bottleneck_heights)
         bce = F.binary_cross_entropy_with_logits(output.aux["relations"].float(), relations, reduction="none")
         relation = (bce * mask).sum() / (mask.sum() * len(RELATIONS)).clamp(min=1.0)
-        parts["loss"] = parts["loss"] + self.aux_weight * (scal + relation)
-        parts["scene_class"], parts["relation"] = scal.detach(), relation.detach()
-        return parts
+        return {"scene_class": (self.aux_weight, scal), "relation": (self.aux_weight, relation)}
 
 
 @register_variant("monoscene", "MonoScene")

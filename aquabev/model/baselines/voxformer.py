@@ -7,7 +7,7 @@ cross-attention around their projected centres (K and T); every other voxel hold
 mask token; MAE-like self-attention over the 3-D volume then completes the scene
 (``num_cross_layers`` layers of 3 x 3 x 3 neighbourhood attention, VoxFormer's deformable
 self-attention reduced to the voxel's real neighbourhood); a per-voxel head.
-Changed: stage 1's depth comes from a small depth-bin head (lift-splat, ``occformer.LiftSplat``)
+Changed: stage 1's depth comes from a small depth-bin head (lift-splat, ``lift_splat.LiftSplat``, as OccFormer's)
 trained end to end through stage 1's own occupancy loss (masked BCE of its max-over-z BEV on
 max-pooled targets; there is no depth ground truth and no pretrained depth network), and the
 proposals are the top ``num_proposals`` voxels by stage-1 score (a fixed count, so batches
@@ -21,9 +21,11 @@ import torch.nn.functional as F
 from torch import nn
 
 from ...geometry import CameraGeometry
+from ...hparams import VoxFormerParams
 from ...losses import masked_bce
-from ..aquabev import BevOutput, register_variant
+from ..interface import BevOutput
 from ..lifting import DeformableSampler
+from ..registry import register_variant
 from .common import (
     ChannelNorm3d,
     ConvBlock3d,
@@ -34,7 +36,7 @@ from .common import (
     pooled_targets,
     sincos_features,
 )
-from .occformer import lift_splat_for
+from .lift_splat import lift_splat_for
 
 
 class NeighbourhoodAttention3d(nn.Module):
@@ -72,10 +74,11 @@ class NeighbourhoodAttention3d(nn.Module):
 class VoxFormer(ProjectionBaseline):
     def __init__(self, cfg, grid, polar, image_size) -> None:
         super().__init__(cfg, grid, polar, image_size)
+        hp: VoxFormerParams = cfg.params
         c = cfg.embed_dim
-        self.register_voxel_centres(cfg.height_bins)
+        self.register_voxel_centres(hp.height_bins)
         self.register_buffer("position", sincos_features(self.centres, c, scale=1.0), persistent=False)
-        self.num_proposals = min(cfg.num_proposals, self.centres.shape[0])
+        self.num_proposals = min(hp.num_proposals, self.centres.shape[0])
         # Stage 1: depth -> lifted volume -> class-agnostic occupancy.
         self.lift = lift_splat_for(self, c)
         self.stage1 = nn.Sequential(ConvBlock3d(c), VoxelHead(c))
@@ -83,12 +86,12 @@ class VoxFormer(ProjectionBaseline):
         self.voxel_queries = nn.Parameter(torch.randn(self.centres.shape[0], c) * 0.02)
         self.mask_token = nn.Parameter(torch.zeros(c))
         levels = len(cfg.feature_levels)
-        self.cross_attn = nn.ModuleList(DeformableSampler(c, cfg.num_heads, levels, 1, cfg.num_points)
+        self.cross_attn = nn.ModuleList(DeformableSampler(c, cfg.num_heads, levels, 1, hp.num_points)
                                         for _ in range(cfg.num_cross_layers))
         self.cross_norm = nn.ModuleList(nn.LayerNorm(c) for _ in range(cfg.num_cross_layers))
         self.self_attn = nn.Sequential(*(NeighbourhoodAttention3d(c, cfg.num_heads) for _ in range(cfg.num_cross_layers)))
         self.head = VoxelHead(c)
-        self.aux_weight = cfg.aux_weight
+        self.aux_weight = hp.aux_weight
 
     def reference_points(self) -> torch.Tensor:
         return self.centres[:, None]
@@ -115,13 +118,10 @@ class VoxFormer(ProjectionBaseline):
         volume = volume.transpose(1, 2).reshape(b, c, *self.volume_shape)
         return self.head(self.self_attn(volume)), {"stage1": occupancy.amax(dim=1)}
 
-    def loss(self, output: BevOutput, target: torch.Tensor, weight: torch.Tensor) -> dict[str, torch.Tensor]:
-        parts = super().loss(output, target, weight)
-        t, w = pooled_targets(target, weight * self.valid, self.stride)
-        stage1 = masked_bce(output.aux["stage1"], t, w)
-        parts["loss"] = parts["loss"] + self.aux_weight * stage1
-        parts["stage1"] = stage1.detach()
-        return parts
+    def auxiliary_losses(self, output: BevOutput, target: torch.Tensor, weight: torch.Tensor
+                         ) -> dict[str, tuple[float, torch.Tensor]]:
+        t, w = pooled_targets(target, weight, self.stride)
+        return {"stage1": (self.aux_weight, masked_bce(output.aux["stage1"], t, w))}
 
 
 @register_variant("voxformer", "VoxFormer")
