@@ -56,15 +56,19 @@ def main() -> None:
     topics = read_back(args.mcap)
     t, prediction = topics["/aquabev/prediction"][args.frame]
     at = {name: dict(msgs).get(t) for name, msgs in topics.items()}
-    fig = plt.figure(figsize=(13, 6.2), constrained_layout=True)
-    grid = fig.add_gridspec(2, 4, height_ratios=[3, 1.2])
+    fig = plt.figure(figsize=(13, 4.8), constrained_layout=True)
+    grid = fig.add_gridspec(2, 4, height_ratios=[2.2, 1])
     panels = [("camera", camera_image(at["/uscenes/camera/image"]), None),
               ("prediction (p, %)", grid_image(prediction), "magma"),
-              ("target (0 free, 100 occupied)", grid_image(at["/uscenes/target/grid"]), "gray"),
+              ("target: black free, white occupied, grey unknown", grid_image(at["/uscenes/target/grid"]), "gray"),
               ("green hit, red miss, yellow false alarm", camera_image(at["/aquabev/comparison"]), None)]
     for k, (title, image, cmap) in enumerate(panels):
         ax = fig.add_subplot(grid[0, k])
-        ax.imshow(image, cmap=cmap, vmin=0 if cmap else None, vmax=100 if cmap else None)
+        colours = None
+        if cmap:
+            colours = plt.get_cmap(cmap).copy()
+            colours.set_bad("0.55" if cmap == "gray" else "white")  # unknown / outside the sector
+        ax.imshow(image, cmap=colours, vmin=0 if cmap else None, vmax=100 if cmap else None)
         ax.set_title(title, fontsize=9)
         ax.set_xticks([])
         ax.set_yticks([])
