@@ -13,7 +13,7 @@ from __future__ import annotations
 from importlib.metadata import version as _version
 from typing import TYPE_CHECKING
 
-from uscenes_tools._lazy import Exports, lazy_exports
+from uscenes_tools.lazy import Exports, lazy_exports
 
 # One distribution (uscenes-tools) ships both packages. The tests live in tests/model/: a test
 # folder named aquabev/ would shadow this package under plain `pytest` (tests/test_packaging.py).

@@ -19,9 +19,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Self
 
-from uscenes_tools._package_data import data_dir
 from uscenes_tools.config import apply_overrides, parse_section
 from uscenes_tools.errors import ConfigError
+from uscenes_tools.package_data import data_dir
 from uscenes_tools.sessions import DEFAULT_SPLIT
 
 from . import hparams

@@ -29,9 +29,9 @@ import jsonschema
 import numpy as np
 import zarr
 
-from uscenes_tools._package_data import load_schema
 from uscenes_tools.config import GridConfig
 from uscenes_tools.errors import FormatError
+from uscenes_tools.package_data import load_schema
 
 FORMAT_NAME = "aquabev-predictions"
 FORMAT_VERSION = 1

@@ -28,7 +28,7 @@ import numpy as np
 import torch
 
 from aquabev.camera import Lens, Undistorter, decode_resized
-from aquabev.checkpoint import load_model
+from aquabev.checkpoint import load_model, save_checkpoint
 from aquabev.config import load_config
 from aquabev.deploy import OnnxPredictor
 from aquabev.export import GraphInputs, export_model
@@ -116,14 +116,16 @@ def bench_model(label: str, model, cfg, frames: list[dict], repeats: int, workdi
             f"{end_to_end(True):.1f} | {max(diffs):.1e} | {100 * min(agree):.3f} |")
 
 
-def bench_log(checkpoint: Path, log_path: Path, workdir: Path) -> str:
+def bench_log(label: str, checkpoint: Path, log_path: Path, workdir: Path) -> str:
+    """``predict --log`` on ``log_path``: the prediction loop's frames/s (decode, predict, write
+    the MCAP), and the whole command's wall time (reading and aligning the log included)."""
     from aquabev.predict_log import predict_log
 
+    start = time.perf_counter()
     result = predict_log(checkpoint, log_path, workdir / "log.mcap", progress=False)
-    return (f"`predict --log` {log_path.name}: {result.predicted} frames in {result.seconds:.1f} s, "
-            f"{result.frames_per_s:.1f} frames/s against the camera's {result.camera_hz:.1f} Hz "
-            f"(real-time factor {result.real_time_factor:.2f}; reading and aligning the log come first, "
-            "untimed here)")
+    total = time.perf_counter() - start
+    return (f"| {label} | {result.predicted} | {result.frames_per_s:.1f} | {result.real_time_factor:.2f} | "
+            f"{total:.1f} |")
 
 
 def main() -> None:
@@ -148,16 +150,25 @@ def main() -> None:
     names = [] if args.baselines == "none" else list(TRANSFERRED) if args.baselines == "all" else args.baselines.split(",")
     with tempfile.TemporaryDirectory() as tmp:
         workdir = Path(tmp)
+        checkpoints: list[tuple[str, Path]] = []
         if args.checkpoint is not None:
             model, cfg, _ = load_model(args.checkpoint)
             print(bench_model("AquaBEV (checkpoint)", model, cfg, frames, args.repeats, workdir), flush=True)
+            checkpoints.append(("AquaBEV (checkpoint)", args.checkpoint))
         for name in names:
             torch.manual_seed(0)
             cfg = load_config(f"tiny_{name}", ['model.pretrained="none"'])
             model = build_model(cfg.model, grid, polar, cfg.data.image_size)
             print(bench_model(name, model, cfg, frames, args.repeats, workdir), flush=True)
-        if args.log is not None and args.checkpoint is not None:
-            print(bench_log(args.checkpoint, args.log, workdir))
+            save_checkpoint(workdir / f"{name}.pt", model, cfg, epoch=0)
+            checkpoints.append((name, workdir / f"{name}.pt"))
+        if args.log is not None:
+            print(f"\n`predict --log {args.log}` (torch):\n")
+            print("| model | frames predicted | frames/s (decode, predict, write) | real-time factor | "
+                  "command wall s (reading the log included) |")
+            print("|---|---|---|---|---|")
+            for label, path in checkpoints:
+                print(bench_log(label, path, args.log, workdir), flush=True)
 
 
 if __name__ == "__main__":

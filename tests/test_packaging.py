@@ -77,11 +77,12 @@ def test_every_import_of_the_toolkit_is_a_declared_dependency() -> None:
 
 
 def test_every_import_of_the_model_is_declared_in_the_base_or_the_model_extra() -> None:
-    assert _undeclared(_imports("aquabev"), DEPENDENCIES | EXTRAS["model"]) == []
+    """The deploy extra too: ONNX export and the onnxruntime predictor import onnx, onnxruntime."""
+    assert _undeclared(_imports("aquabev"), DEPENDENCIES | EXTRAS["model"] | EXTRAS["deploy"]) == []
 
 
 def test_every_import_of_the_tests_and_benchmarks_is_declared() -> None:
-    declared = DEPENDENCIES | EXTRAS["model"] | EXTRAS["dev"]
+    declared = DEPENDENCIES | EXTRAS["model"] | EXTRAS["dev"] | EXTRAS["deploy"]
     assert _undeclared(_imports("tests", "benchmarks"), declared) == []
 
 

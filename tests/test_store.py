@@ -13,9 +13,9 @@ import zarr
 from helpers.frame_cameras import level_camera
 
 from uscenes_tools import store
-from uscenes_tools._package_data import load_schema
 from uscenes_tools.config import PipelineConfig, StoreConfig
 from uscenes_tools.errors import FormatError
+from uscenes_tools.package_data import load_schema
 
 CFG = PipelineConfig()
 X, Y = CFG.grid.shape

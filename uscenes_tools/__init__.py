@@ -13,7 +13,7 @@ from __future__ import annotations
 
 from typing import TYPE_CHECKING
 
-from ._lazy import Exports, lazy_exports
+from .lazy import Exports, lazy_exports
 
 __version__ = "0.1.0"
 

@@ -30,8 +30,8 @@ from functools import cache, partial
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Self
 
-from ._package_data import data_dir, load_schema
 from .errors import ConfigError
+from .package_data import data_dir, load_schema
 from .records import tf2_frame_id
 
 if TYPE_CHECKING:

@@ -12,8 +12,8 @@ import jsonschema
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from .._package_data import load_schema
 from ..config import GridConfig, PolarConfig
+from ..package_data import load_schema
 
 
 def attrs_problems(attrs: dict[str, Any]) -> list[str]:
