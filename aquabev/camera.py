@@ -31,7 +31,6 @@ import cv2
 import numpy as np
 
 from uscenes_tools.errors import FormatError
-from uscenes_tools.store import decode_image
 
 
 def rescale_intrinsics(K: np.ndarray, from_wh: tuple[int, int], to_wh: tuple[int, int]) -> np.ndarray:
@@ -156,6 +155,9 @@ def decode_resized(data: bytes, encoding: str, width: int, height: int, size: tu
             raise FormatError(f"{encoding} image of {len(data)} bytes does not decode")
         rgb = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
     else:
+        # Imported here, not at the top: the GPU check imports this module without zarr.
+        from uscenes_tools.store import decode_image
+
         rgb = decode_image(data, encoding, width, height)
     if lens is not None and lens.model:
         rgb = (undistorter or Undistorter())(rgb, lens, (width, height))

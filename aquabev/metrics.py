@@ -172,18 +172,24 @@ class LogitSpread:
 
     def __init__(self, valid: np.ndarray) -> None:
         self.valid, self.count = valid, 0
+        self.reference: np.ndarray | None = None  # the first frame's logits (a shift: see update)
         self.total = np.zeros(int(valid.sum()))
         self.squares = np.zeros(int(valid.sum()))
 
     def update(self, probs: np.ndarray) -> None:
         """Add frames ``(B, X, Y)``. Summed frame by frame, so the value does not depend on how
-        the frames were batched (``aquabev score`` reads other batches than ``eval``)."""
+        the frames were batched (``aquabev score`` reads other batches than ``eval``), and
+        shifted by the first frame's logits, so that a model whose logits never change (the
+        prior) gets exactly 0 and long sums lose no precision."""
         p = np.clip(probs[:, self.valid].astype(np.float64), 1e-6, 1 - 1e-6)
         logits = np.log(p) - np.log1p(-p)
+        if self.reference is None and len(logits):
+            self.reference = logits[0].copy()
         self.count += len(logits)
         for frame in logits:
-            self.total += frame
-            self.squares += frame ** 2
+            shifted = frame - self.reference
+            self.total += shifted
+            self.squares += shifted ** 2
 
     def value(self) -> float:
         if self.count == 0:

@@ -17,7 +17,8 @@ R_REF_OPTICAL = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
 def level_camera(n: int, width: int, height: int, hfov_deg: float = 70.0) -> dict[str, np.ndarray]:
     """``camera_K``, ``camera_D``, ``T_ref_camera`` of ``n`` frames, for a ``TargetsBlock``."""
     fx = 0.5 * width / np.tan(np.radians(hfov_deg) / 2)
-    K = np.array([[fx, 0.0, width / 2], [0.0, fx, height / 2], [0.0, 0.0, 1.0]])
+    # Centred with integer pixel centres: the image spans [-0.5, width - 0.5].
+    K = np.array([[fx, 0.0, (width - 1) / 2], [0.0, fx, (height - 1) / 2], [0.0, 0.0, 1.0]])
     T = np.eye(4)
     T[:3, :3] = R_REF_OPTICAL
     return {"camera_K": np.tile(K, (n, 1, 1)), "camera_D": np.zeros((n, NUM_DISTORTION)),
