@@ -1,9 +1,17 @@
 """ONNX export: every variant through onnxruntime matches torch (logits within 1e-3, decisions
 on 99.9 % of valid cells) at another batch size than the export's, and ``predict --onnx`` runs
-where torch cannot be imported."""
+where torch cannot be imported.
+
+The exporter takes 10-60 s a model here, so the suite exports one variant of each kind of
+operator by default (AquaBEV, the Cartesian and metric-angular ablations, the prior; deformable
+attention, lift-splat with the closed-form K inverse, the Gaussians' 2 x 2 inverse), and all
+fifteen with ``AQUABEV_EXPORT_ALL=1``. ``benchmarks/bench_deploy.py`` checks every baseline at
+its full tiny size on the demo's frames (docs/benchmarks.md).
+"""
 
 from __future__ import annotations
 
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -41,7 +49,14 @@ def _model(config: str):
     return randomised(build_model(cfg.model, GRID, PolarConfig(), cfg.data.image_size)), cfg
 
 
-@pytest.mark.parametrize("config", sorted(VARIANTS))
+ONE_OF_EACH = {"aquabev", "cartesian", "polar_metric_angular", "prior", "tiny_bevformer", "tiny_occformer",
+               "tiny_gaussianformer"}
+EXPORT_ALL = bool(os.environ.get("AQUABEV_EXPORT_ALL"))
+
+
+@pytest.mark.parametrize("config", [
+    pytest.param(name, marks=[] if name in ONE_OF_EACH else pytest.mark.skipif(
+        not EXPORT_ALL, reason="set AQUABEV_EXPORT_ALL=1 to export every variant")) for name in sorted(VARIANTS)])
 def test_every_variant_exports_and_onnxruntime_matches_torch(config: str, tmp_path: Path) -> None:
     model, cfg = _model(config)
     path = export_model(model, cfg, tmp_path / "model.onnx")
