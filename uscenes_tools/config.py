@@ -72,21 +72,27 @@ def parse_section(cls: type, data: Any, where: str) -> Any:
 
 def _coerce(value: Any, default: Any, key: str) -> Any:
     """Check ``value`` against the type of the field's default, then ``_convert`` it."""
-    if default is dataclasses.MISSING or default is None:
-        pass  # no default to compare with
-    elif isinstance(default, bool):
-        if not isinstance(value, bool):
-            raise ConfigError(f"{key}: expected true/false, got {value!r}")
-    elif isinstance(default, float) and _is_number(value):
-        pass  # an int where a float is declared is fine: _convert makes it one
-    elif isinstance(default, tuple):
-        if not isinstance(value, list | tuple):
-            raise ConfigError(f"{key}: expected a list, got {value!r}")
-    elif not isinstance(value, type(default)):
-        raise ConfigError(
-            f"{key}: expected {type(default).__name__}, got {type(value).__name__} {value!r}"
-        )
+    problem = _type_problem(value, default)
+    if problem:
+        raise ConfigError(f"{key}: {problem}")
     return _convert(value, default)
+
+
+def _type_problem(value: Any, default: Any) -> str:
+    """What is wrong with ``value``'s type for a field whose default is ``default`` ("" if
+    nothing). No default: nothing to compare with. An int where a float is declared is fine:
+    ``_convert`` makes it one."""
+    if default is dataclasses.MISSING or default is None:
+        return ""
+    if isinstance(default, bool):
+        return "" if isinstance(value, bool) else f"expected true/false, got {value!r}"
+    if isinstance(default, float) and _is_number(value):
+        return ""
+    if isinstance(default, tuple):
+        return "" if isinstance(value, list | tuple) else f"expected a list, got {value!r}"
+    if not isinstance(value, type(default)):
+        return f"expected {type(default).__name__}, got {type(value).__name__} {value!r}"
+    return ""
 
 
 def _is_number(value: Any) -> bool:

@@ -37,6 +37,7 @@ from .source import (
     ReaderOptions,
     TopicInfo,
     check_format,
+    container_records,
 )
 
 # What the mcap package (mcap 1.2-1.6: reader.py, stream_reader.py, data_stream.py) raises on
@@ -199,14 +200,9 @@ class McapSource(LogSource):
         """Decoded messages of one file; container damage becomes a ``LogReadError``."""
         self._summary(reader, index)  # fails early (with the file name) when the index is bad
         last: RawMessage | None = None
-        records = reader.iter_messages(topics=wanted, log_time_order=True)
-        while True:
-            try:
-                schema, channel, message = next(records)
-            except StopIteration:
-                return
-            except _CONTAINER_ERRORS as exc:
-                raise self._damaged(index, exc, last) from None
+        records = container_records(reader.iter_messages(topics=wanted, log_time_order=True), _CONTAINER_ERRORS,
+                                    lambda exc: self._damaged(index, exc, last))
+        for schema, channel, message in records:
             decoded = self._decode(index, schema, channel, message)
             if decoded is not None:
                 last = decoded

@@ -27,6 +27,7 @@ from .source import (
     ReaderOptions,
     TopicInfo,
     check_format,
+    container_records,
 )
 
 if sys.version_info >= (3, 14):
@@ -86,14 +87,9 @@ class Rosbag1Source(LogSource):
         if not connections:
             return
         last: RawMessage | None = None
-        records = reader.messages(connections=connections)
-        while True:
-            try:
-                connection, log_time, raw = next(records)
-            except StopIteration:
-                return
-            except _CONTAINER_ERRORS as exc:
-                raise self.corrupt(f"damaged {self.kind} data", exc, last) from None
+        records = container_records(reader.messages(connections=connections), _CONTAINER_ERRORS,
+                                    lambda exc: self.corrupt(f"damaged {self.kind} data", exc, last))
+        for connection, log_time, raw in records:
             message = self._decode(connection, log_time, raw)
             if message is not None:
                 last = message

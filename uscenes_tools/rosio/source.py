@@ -127,6 +127,21 @@ def reader_options(command: Callable[..., Any]) -> Callable[..., Any]:
     return wrapped
 
 
+def container_records(records: Iterator[Any], errors: tuple[type[BaseException], ...],
+                      damaged: Callable[[BaseException], LogReadError]) -> Iterator[Any]:
+    """The records of a container library's iterator; an error of ``errors`` raised while the
+    library reads becomes ``damaged(exc)`` (a ``LogReadError`` naming the file and the last
+    message read), and decoding errors of the caller stay the caller's."""
+    while True:
+        try:
+            record = next(records)
+        except StopIteration:
+            return
+        except errors as exc:
+            raise damaged(exc) from None
+        yield record
+
+
 @dataclass(frozen=True, slots=True)
 class TopicInfo:
     """One topic of a log: its message type and the container's count of its messages."""
