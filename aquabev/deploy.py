@@ -20,8 +20,7 @@ from uscenes_tools.config import GridConfig
 from uscenes_tools.errors import ConfigError, FormatError
 
 from .camera import Calibration, Undistorter, load_image
-
-THRESHOLD = 0.5
+from .metrics import THRESHOLD
 
 
 class OnnxPredictor:

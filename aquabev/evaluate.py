@@ -33,14 +33,13 @@ from uscenes_tools.targets_format import encode_cells
 from . import metrics as metrics_mod
 from .checkpoint import load_model
 from .data import ShardDataset, batch_geometry, sequential_batches
-from .metrics import LogitSpread, MetricAccumulator, json_safe
+from .metrics import THRESHOLD, LogitSpread, MetricAccumulator, json_safe
 from .model.interface import BevModel
 from .model.registry import VARIANTS
 from .tables import results_table
 
 log = logging.getLogger(__name__)
 
-THRESHOLD = 0.5
 
 
 def autocast_for(device: torch.device, amp: bool):

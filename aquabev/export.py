@@ -30,13 +30,13 @@ from uscenes_tools.errors import ConfigError
 from .checkpoint import load_model
 from .config import ExperimentConfig
 from .geometry import CameraGeometry, synthetic_geometry
+from .metrics import THRESHOLD
 from .model.interface import BevModel
 
 log = logging.getLogger(__name__)
 
 METADATA_FORMAT = "aquabev-onnx"
 METADATA_VERSION = 1
-THRESHOLD = 0.5
 MAX_LOGIT_DIFFERENCE = 1e-3  # the export's tolerances against torch
 MIN_DECISION_AGREEMENT = 0.999
 

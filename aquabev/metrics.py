@@ -35,6 +35,7 @@ from scipy import ndimage
 from uscenes_tools.config import GridConfig
 from uscenes_tools.targets_format import OCCUPIED
 
+THRESHOLD = 0.5  # the paper's protocol: a cell is predicted occupied when p > 0.5
 FORWARD_BANDS: dict[str, tuple[float, float]] = {"near": (0.5, 3.0), "mid": (3.0, 6.0), "far": (6.0, 10.0)}
 REGIONS = ("visible", "observed", "near", "mid", "far")
 BOUNDARY_TOLERANCE_CELLS = 2.0

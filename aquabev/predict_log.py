@@ -60,19 +60,18 @@ from uscenes_tools.rosio.source import DEFAULT_OPTIONS, ReaderOptions
 from uscenes_tools.store import FrameCamera, TargetsReader
 from uscenes_tools.targets_format import OCCUPIED
 
-from .camera import Lens, Undistorter, decode_resized
+from .camera import Lens, Undistorter, decode_resized, rescale_intrinsics
 from .checkpoint import load_model
 from .evaluate import autocast_for, pick_device
 from .figures import display
 from .geometry import CameraGeometry
-from .metrics import confusion, iou
+from .metrics import THRESHOLD, confusion, iou
 
 log = logging.getLogger(__name__)
 
 TOPIC_PREDICTION = "/aquabev/prediction"
 TOPIC_COMPARISON = "/aquabev/comparison"
 TOPIC_VISIBLE_IOU = "/aquabev/visible_iou"
-THRESHOLD = 0.5
 # Comparison image, per visible cell: hit (both occupied), miss (target occupied, predicted
 # free), false alarm (predicted occupied, target not), agreement on free / unknown; black
 # outside the visible cells.
@@ -208,8 +207,6 @@ class _FramePredictor:
 
     def __init__(self, model, camera: FrameCamera, image_size: tuple[int, int], device: torch.device,
                  amp: bool) -> None:
-        from .camera import rescale_intrinsics
-
         self.model, self.device, self.amp, self.image_size = model, device, amp, image_size
         self.camera = camera
         self.lens = Lens(camera.K, camera.D, camera.distortion_model)

@@ -33,9 +33,10 @@ from uscenes_tools.config import GridConfig
 from uscenes_tools.errors import FormatError
 from uscenes_tools.package_data import load_schema
 
+from .metrics import THRESHOLD
+
 FORMAT_NAME = "aquabev-predictions"
 FORMAT_VERSION = 1
-THRESHOLD = 0.5  # the paper's protocol: occupied when p > 0.5
 
 # encoding -> dtype of ``occupancy``. uint8 holds round(255 p), float16 / float32 p, binary the
 # decision itself. USCenes at uint8 is 1.4 GB, at float32 5.8 GB.
