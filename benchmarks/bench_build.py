@@ -8,8 +8,15 @@ workers, and the machine's load (the machine is shared: compare figures at simil
 the session's scenes alone, to compare peak memory (it must not grow with session length). ``--read`` measures ``TargetsReader`` on the built session: whole-shard
 ``read_block``, sequential and random single-frame reads.
 
+``--marginal`` measures what a build costs in one process (``--workers 1``, so that every CPU
+second is counted): it builds the session's first scene alone and then all its scenes, each in a
+fresh process, ``--repeat`` times, and prints the steady-state CPU per frame (the extra CPU of
+the other scenes over their extra frames) and the start-up CPU (what the one-scene build costs
+beyond its frames: imports, definition, kernels). ``--stages`` adds the CPU of each stage of
+the all-scenes build (one more process, the stages' functions wrapped with CPU timers).
+
     .venv/bin/python benchmarks/bench_build.py [--raw-root DIR] [--session 4] [--workers 2]
-        [--scenes 4] [--seconds 30] [--memory-scaling] [--read]
+        [--scenes 4] [--seconds 30] [--memory-scaling] [--read] [--marginal [--repeat 3] [--stages]]
 """
 
 from __future__ import annotations
@@ -81,6 +88,93 @@ def report_build(label: str, r: dict[str, float]) -> None:
           f"peak RSS main {r['main_mib']:.0f} MiB, largest worker {r['worker_mib']:.0f} MiB  [{load()}]")
 
 
+# The stages of a one-process build, as (label, module, function) to wrap with a CPU timer. A
+# stage's figure is the CPU its calls take (nested stages are not subtracted: none of these
+# calls another).
+STAGES = (
+    ("read + decode the log", "uscenes_tools.build.workers", "_read"),
+    ("hash the log (sha256)", "uscenes_tools.build.workers", "sha256_of"),
+    ("align", "uscenes_tools.build.scene", "align_scene"),
+    ("accumulate", "uscenes_tools.frame_recipe", "accumulate"),
+    ("ray cast", "uscenes_tools.frame_recipe", "raycast_bev_indexed"),
+    ("diagnose", "uscenes_tools.build.scene", "diagnose_scene"),
+    ("write the scene part", "uscenes_tools.build.workers", "write_part"),
+    ("merge parts into the store", "uscenes_tools.build.session", "_part_block"),
+    ("write the index", "uscenes_tools.build.session", "write_index"),
+    ("manifest (hash the store)", "uscenes_tools.build.session", "make_manifest"),
+)
+STAGE_RUNNER = """
+import importlib, json, resource, sys, time
+from pathlib import Path
+t0 = time.process_time()
+from uscenes_tools.build import build_session
+from uscenes_tools.config import load_pipeline
+stages = json.loads(sys.argv[1])
+spent = {label: 0.0 for label, _, _ in stages}
+def timed(label, fn):
+    def wrapper(*args, **kwargs):
+        start = time.process_time()
+        try:
+            return fn(*args, **kwargs)
+        finally:
+            spent[label] += time.process_time() - start
+    return wrapper
+for label, module, name in stages:
+    m = importlib.import_module(module)
+    setattr(m, name, timed(label, getattr(m, name)))
+from uscenes_tools.store import writer  # the zarr writes: a method of the store's writer
+writer.TargetsWriter.append = timed("write the store (zarr)", writer.TargetsWriter.append)
+spent["write the store (zarr)"] = 0.0
+cfg = load_pipeline()
+t1 = time.process_time()
+s = build_session(int(sys.argv[2]), Path(sys.argv[3]), Path(sys.argv[4]), cfg, 1)
+t2 = time.process_time()
+print(json.dumps({"frames": s.frames_total, "startup": t1 - t0, "build": t2 - t1, "stages": spent}))
+"""
+
+
+def run_marginal(raw: Path, session: int, tmp: Path, repeat: int) -> tuple[float, float, list[str]]:
+    """(steady-state ms per frame, start-up s, lines): one-scene and all-scene builds, one process."""
+    first = tmp / "first_scene"
+    directory = first / session_dirname(session)
+    directory.mkdir(parents=True)
+    scene = discover_scenes(raw, session)[0]
+    (directory / scene.path.name).symlink_to(scene.path.resolve())
+    one, all_ = [], []
+    for k in range(repeat):
+        one.append(run_build(first, session, 1, tmp / f"out_one_{k}"))
+        all_.append(run_build(raw, session, 1, tmp / f"out_all_{k}"))
+    cpu_one = float(np.median([r["cpu_seconds"] for r in one]))
+    cpu_all = float(np.median([r["cpu_seconds"] for r in all_]))
+    frames_one, frames_all = one[0]["frames"], all_[0]["frames"]
+    steady_ms = (cpu_all - cpu_one) / (frames_all - frames_one) * 1e3
+    startup = cpu_one - frames_one * steady_ms / 1e3
+    runs = {label: ", ".join(f"{r['cpu_seconds']:.2f}" for r in builds) for label, builds in (("one", one), ("all", all_))}
+    lines = [f"one scene: {frames_one:.0f} frames, CPU {cpu_one:.2f} s (runs {runs['one']})",
+             f"all {len(discover_scenes(raw, session))} scenes: {frames_all:.0f} frames, CPU {cpu_all:.2f} s "
+             f"(runs {runs['all']})",
+             f"steady state: {steady_ms:.2f} ms CPU per frame; start-up: {startup:.2f} s CPU  [{load()}]"]
+    return steady_ms, startup, lines
+
+
+def run_stages(raw: Path, session: int, tmp: Path) -> list[str]:
+    """The CPU of each stage of one all-scenes build in one process, as table lines."""
+    out = tmp / "out_stages"
+    shutil.rmtree(out, ignore_errors=True)
+    result = subprocess.run([sys.executable, "-c", STAGE_RUNNER, json.dumps(STAGES), str(session), str(raw),
+                             str(out)], check=True, capture_output=True, text=True)
+    r = json.loads(result.stdout.strip().splitlines()[-1])
+    frames = r["frames"]
+    lines = ["| stage | CPU ms per frame |", "|---|---|"]
+    for label, seconds in r["stages"].items():
+        lines.append(f"| {label} | {seconds / frames * 1e3:.2f} |")
+    covered = sum(r["stages"].values())
+    lines.append(f"| the rest (rows, masks, collect, summary) | {(r['build'] - covered) / frames * 1e3:.2f} |")
+    lines.append(f"| **build, all stages** | **{r['build'] / frames * 1e3:.2f}** |")
+    lines.append(f"| start-up in this process (imports, definition) | {r['startup']:.2f} s |")
+    return lines
+
+
 def bench_read(session_dir: Path) -> None:
     reader = TargetsReader(session_dir)
     n = len(reader)
@@ -114,6 +208,9 @@ def main() -> None:
     parser.add_argument("--seconds", type=float, default=30.0, help="seconds per synthesized scene")
     parser.add_argument("--memory-scaling", action="store_true")
     parser.add_argument("--read", action="store_true")
+    parser.add_argument("--marginal", action="store_true", help="steady-state CPU per frame and start-up CPU")
+    parser.add_argument("--repeat", type=int, default=3, help="builds of each kind for --marginal")
+    parser.add_argument("--stages", action="store_true", help="with --marginal: CPU per stage")
     args = parser.parse_args()
     with tempfile.TemporaryDirectory(prefix="bench_build_") as tmp:
         tmp_path = Path(tmp)
@@ -124,6 +221,12 @@ def main() -> None:
         scenes = discover_scenes(raw, args.session)
         print(f"{len(scenes)} scenes in {raw / session_dirname(args.session)}; workers {args.workers}; "
               f"pipeline {load_pipeline().name}; {os.cpu_count()} CPUs")
+        if args.marginal:
+            _, _, lines = run_marginal(raw, args.session, tmp_path, args.repeat)
+            print("\n".join(lines))
+            if args.stages:
+                print("\n".join(run_stages(raw, args.session, tmp_path)))
+            return
         out = tmp_path / "out"
         report_build("build-targets", run_build(raw, args.session, args.workers, out))
         if args.memory_scaling:

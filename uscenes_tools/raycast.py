@@ -241,8 +241,6 @@ MAX_BINS = 1 << 14  # a sweep needs ~2.2 slope bins per column of distance to th
 # far more than the float rounding of the line's coordinates.
 CHAIN_GAP = 0.9
 NUM_GROUPS = 8  # per origin: axis (x, y) x direction (-, +) x slope (<= 0, > 0)
-_DE_BRUIJN_32 = np.array([0, 1, 28, 2, 29, 14, 24, 3, 30, 22, 20, 15, 25, 17, 4, 8, 31, 27,
-                          13, 23, 21, 19, 16, 7, 26, 12, 18, 6, 11, 5, 10, 9], dtype=np.int64)
 
 
 @njit(cache=True, nogil=True, inline="always")
@@ -349,30 +347,10 @@ def _walk_interior(free, b_o, a_o, slope, first, step, last_step, n_major, n_min
 # chain of such rays is the single interval from the first ray's cells to the last one's: only
 # the two end rays of each chain need computing. Slopes are binned (bins half the chain
 # tolerance CHAIN_GAP / |i - a_O| at the group's farthest column), rays leave when the sweep
-# passes their last interior column, and a bitset of non-empty bins gives the chains: runs of
-# non-empty bins, joined across empty bins when the exact slope gap is still small enough.
-
-
-@njit(cache=True, nogil=True, inline="always")
-def _lowest_bit(word):
-    """Index of the lowest set bit of a non-zero 32-bit value held in an int64."""
-    return _DE_BRUIJN_32[(((word & -word) * 0x077CB531) & 0xFFFFFFFF) >> 27]
-
-
-@njit(cache=True, nogil=True, inline="always")
-def _next_bin(words, position, nbins, alive):
-    """First bin >= position whose bit is ``alive`` (1) or not (0); nbins if there is none."""
-    w = position >> 5
-    if w >= words.size:
-        return nbins
-    bits = (words[w] if alive else ~words[w] & 0xFFFFFFFF) & (0xFFFFFFFF << (position & 31))
-    bits &= 0xFFFFFFFF
-    while bits == 0:
-        w += 1
-        if w == words.size:
-            return nbins
-        bits = words[w] if alive else ~words[w] & 0xFFFFFFFF
-    return min(w * 32 + _lowest_bit(bits), nbins)
+# passes their last interior column, and the list of non-empty bins gives the chains: runs of
+# consecutive non-empty bins, joined across empty bins when the exact slope gap is still small
+# enough. Within a bin, the rays still active are a prefix (rays reaching farthest come first),
+# so a bin's extreme active slopes are running extremes: O(1) per bin and column.
 
 
 @njit(cache=True, nogil=True, inline="always")
@@ -408,54 +386,82 @@ def _sweep_bundle(free, rays, keys, last_steps, sign, b_o, a_o, first, step, n_m
         max_step = max(max_step, last_steps[k])
     farthest = max(abs(first - a_o), abs(first + step * max_step - a_o)) + 2.0
     # Rays in the same or adjacent bins are less than 2 / nbins apart in slope: a chain.
-    nbins = (math.ceil(2.0 * farthest / CHAIN_GAP) + 31) // 32 * 32
+    nbins = math.ceil(2.0 * farthest / CHAIN_GAP)
     if nbins > MAX_BINS:
         return False
-    members, starts, reach = _bins_of(rays, keys, last_steps, nbins)
-    dropped, drop_starts = _group_members(reach, max_step + 1)  # bins by reach: when the sweep drops each
-    words = np.zeros(nbins // 32, dtype=np.int64)
+    members, starts, reach = _bins_of(_farthest_first(rays, last_steps, max_step), keys, last_steps,
+                                      nbins)
+    low, high = _prefix_extremes(members, starts, keys)
+    active_end = starts[1:].copy()  # bin b's active rays: members[starts[b]:active_end[b]]
+    member_bin = np.empty(members.size, dtype=np.int64)
     for b in range(nbins):
-        if reach[b] >= 0:
-            words[b >> 5] |= 1 << (b & 31)
+        member_bin[starts[b]:starts[b + 1]] = b
+    expiring, expiry_starts = _group_members(last_steps[members], max_step + 1)  # by last step
+    alive = np.flatnonzero(reach >= 0)  # non-empty bins, in slope order
+    num_alive = alive.size
     for d in range(max_step + 1):
-        if d > 0:  # bins whose rays all stopped at the previous column
-            for b in dropped[drop_starts[d - 1]:drop_starts[d]]:
-                words[b >> 5] &= ~(1 << (b & 31))
+        if d > 0:  # rays that stopped at the previous column; bins left without any go
+            for p in expiring[expiry_starts[d - 1]:expiry_starts[d]]:
+                active_end[member_bin[p]] -= 1
+            num_alive = _keep_reaching(alive, num_alive, reach, d)
         i = first + step * d
         tolerance = CHAIN_GAP / (abs(i - a_o) + 1.0)
-        _mark_chains(free, words, nbins, members, starts, keys, last_steps, d, tolerance, sign,
-                     b_o, a_o, i, n_major, n_minor, stride_major, stride_minor)
+        _mark_chains(free, alive[:num_alive], low, high, active_end, tolerance, sign, b_o, a_o, i,
+                     n_major, n_minor, stride_major, stride_minor)
     return True
 
 
 @njit(cache=True, nogil=True, inline="always")
-def _active_extreme(members, starts, keys, last_steps, b, d, highest):
-    """Lowest (or highest) key among the rays of bin b still active at step d."""
-    best = -1.0 if highest else 2.0
-    for k in members[starts[b]:starts[b + 1]]:
-        if last_steps[k] >= d:
-            best = max(best, keys[k]) if highest else min(best, keys[k])
-    return best
+def _keep_reaching(alive, num_alive, reach, d):
+    """Compact ``alive[:num_alive]`` in place to the bins with a ray reaching step d."""
+    kept = 0
+    for q in range(num_alive):
+        if reach[alive[q]] >= d:
+            alive[kept] = alive[q]
+            kept += 1
+    return kept
 
 
 @njit(cache=True, nogil=True, inline="always")
-def _mark_chains(free, words, nbins, members, starts, keys, last_steps, d, tolerance, sign, b_o,
-                 a_o, i, n_major, n_minor, stride_major, stride_minor):
-    """Column i: find the chains of close rays in the bitset and mark each one's interval."""
+def _farthest_first(rays, last_steps, max_step):
+    """``rays`` by last step, largest first (a counting sort: steps are at most a grid's size)."""
+    positions, _ = _group_members(last_steps[rays], max_step + 1)
+    return rays[positions[::-1]]
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _prefix_extremes(members, starts, keys):
+    """Per bin, the lowest and highest key of its first 1, 2, ... members (running min / max)."""
+    low = np.empty(members.size)
+    high = np.empty(members.size)
+    for b in range(starts.size - 1):
+        lo, hi = 2.0, -1.0
+        for p in range(starts[b], starts[b + 1]):
+            lo = min(lo, keys[members[p]])
+            hi = max(hi, keys[members[p]])
+            low[p], high[p] = lo, hi
+    return low, high
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _mark_chains(free, alive, low, high, active_end, tolerance, sign, b_o, a_o, i, n_major,
+                 n_minor, stride_major, stride_minor):
+    """Column i: find the chains of close rays among the non-empty bins and mark each one's
+    interval. A run of consecutive bins is one chain; a run joins the previous chain when its
+    lowest active slope is within ``tolerance`` of the chain's highest."""
     chain_low, chain_high = -1.0, -1.0
-    b = _next_bin(words, 0, nbins, 1)
-    while b < nbins:
-        end = _next_bin(words, b, nbins, 0) - 1
-        run_low = _active_extreme(members, starts, keys, last_steps, b, d, False)
-        run_high = _active_extreme(members, starts, keys, last_steps, end, d, True)
-        if chain_low >= 0.0 and run_low - chain_high >= tolerance:
-            _mark_chain(free, chain_low, chain_high, sign, b_o, a_o, i, n_major, n_minor,
-                        stride_major, stride_minor)
-            chain_low = -1.0
-        if chain_low < 0.0:
-            chain_low = run_low
-        chain_high = run_high
-        b = _next_bin(words, end + 1, nbins, 1)
+    previous = -2
+    for b in alive:
+        if b != previous + 1:  # a run starts
+            run_low = low[active_end[b] - 1]
+            if chain_low >= 0.0 and run_low - chain_high >= tolerance:
+                _mark_chain(free, chain_low, chain_high, sign, b_o, a_o, i, n_major, n_minor,
+                            stride_major, stride_minor)
+                chain_low = -1.0
+            if chain_low < 0.0:
+                chain_low = run_low
+        chain_high = high[active_end[b] - 1]
+        previous = b
     if chain_low >= 0.0:
         _mark_chain(free, chain_low, chain_high, sign, b_o, a_o, i, n_major, n_minor,
                     stride_major, stride_minor)
