@@ -180,3 +180,20 @@ def test_bad_input_is_refused() -> None:
         accumulate(scans, transforms, T0, dataclasses.replace(AccumulateConfig(), num_points=0), 0)
     with pytest.raises(ConfigError, match="z_min"):
         accumulate(scans, transforms, T0, dataclasses.replace(AccumulateConfig(), z_min=2.0, z_max=1.0), 0)
+
+
+@pytest.mark.parametrize("num_points", [4000, 16384, 40000])
+def test_unfiltered_path_moves_only_kept_points_and_matches_the_filtered_path(num_points: int) -> None:
+    """Without a filter, only the points kept are moved into the reference frame; the cloud is
+    the one the general path (move all, filter, subsample) makes, bit for bit. A band that
+    keeps every point but is too narrow for the no-filter bound takes the general path."""
+    scans, transforms = _window([-40, 0, 30, 70], count=7000)
+    fast = AccumulateConfig(num_points=num_points, max_scans=4)
+    general = dataclasses.replace(fast, z_min=-12.0, z_max=12.0)  # |z| < 12 m for every point here
+    seed = frame_seed(4, "scene_000", 7, T0)
+    a = accumulate(scans, transforms, T0, fast, seed)
+    b = accumulate(scans, transforms, T0, general, seed)
+    for name in ("points", "origins", "scan_index", "scan_stamps_ns"):
+        x, y = getattr(a, name), getattr(b, name)
+        assert x.dtype == y.dtype and x.tobytes() == y.tobytes(), name
+    assert (a.points_before, a.points_after) == (b.points_before, b.points_after)

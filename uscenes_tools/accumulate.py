@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import hashlib
 import logging
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -63,15 +64,19 @@ def accumulate(
     _check_config(cfg)
     transforms = _checked_transforms(scans, T_ref_sonar)
     order = nearest_first([s.stamp_ns for s in scans], ref_stamp_ns)
-    taken, points, scan_index = _take_scans(order, scans, transforms, cfg)
-    keep = _subsample(points.shape[0], cfg.num_points, seed)
+    if _nothing_filtered(order[: cfg.max_scans], scans, transforms, cfg):
+        taken, points, scan_index, available = _take_unfiltered(order, scans, transforms, cfg, seed)
+    else:
+        taken, every_point, every_index = _take_scans(order, scans, transforms, cfg)
+        keep = _subsample(every_point.shape[0], cfg.num_points, seed)
+        points, scan_index, available = every_point[keep], every_index[keep], every_point.shape[0]
     cloud = AccumulatedCloud(
-        points=points[keep],
+        points=points,
         origins=np.array([transforms[k][:3, 3] for k in taken], dtype=np.float32).reshape(-1, 3),
-        scan_index=scan_index[keep],
+        scan_index=scan_index,
         scan_stamps_ns=np.array([scans[k].stamp_ns for k in taken], dtype=np.int64),
-        points_before=int(points.shape[0]),
-        points_after=int(keep.size),
+        points_before=int(available),
+        points_after=int(points.shape[0]),
     )
     logger.debug("accumulated t=%s: %d scans, %d -> %d points", format_stamp(ref_stamp_ns),
                  cloud.num_scans, cloud.points_before, cloud.points_after)
@@ -109,9 +114,50 @@ def _take_scans(order, scans, transforms, cfg) -> tuple[list[int], np.ndarray, n
     return taken, points, scan_index
 
 
-def _to_reference(scan: SonarScan, T_ref_sonar: np.ndarray) -> np.ndarray:
-    """(N, 3) float32 sonar frame -> (N, 3) float32 reference frame (computed in float64)."""
-    return transform_points(T_ref_sonar, scan.points.astype(np.float64)).astype(np.float32)
+def _nothing_filtered(candidates: Sequence[int], scans: Sequence[SonarScan], transforms: Sequence[np.ndarray],
+                      cfg: AccumulateConfig) -> bool:
+    """Whether no filter can remove a point of the candidate scans: the outlier filter is off and
+    every point's height in the reference frame lies well inside the height band (bounded by
+    the point's distance from the sonar plus the scan origin's height, with room for rounding)."""
+    if cfg.outlier_radius > 0.0 and cfg.outlier_min_neighbours > 0:
+        return False
+    if not cfg.z_min < 0.0 < cfg.z_max:
+        return False
+    room = 0.5 * min(-cfg.z_min, cfg.z_max)
+    for k in candidates:
+        points = scans[k].points
+        reach = math.sqrt(3.0) * float(np.abs(points).max()) if points.size else 0.0
+        if not reach + abs(float(transforms[k][2, 3])) <= room:  # NaN: not within the band either
+            return False
+    return True
+
+
+def _take_unfiltered(order, scans, transforms, cfg, seed) -> tuple[list[int], np.ndarray, np.ndarray, int]:
+    """``_take_scans`` then ``_subsample`` when no filter applies, moving only the points kept
+    into the reference frame (the same points, bit for bit: each is transformed on its own).
+
+    -> taken scans, (n, 3) float32 points, (n,) int16 scan index, points available.
+    """
+    taken, sizes = [], []
+    for k in order[: cfg.max_scans]:
+        taken.append(k)
+        sizes.append(scans[k].points.shape[0])
+        if sum(sizes) >= cfg.num_points:
+            break
+    offsets = np.cumsum([0, *sizes])
+    keep = _subsample(int(offsets[-1]), cfg.num_points, seed)
+    bounds = np.searchsorted(keep, offsets)  # keep is sorted: scan j's points are one slice
+    clouds = [_to_reference(scans[k], transforms[k], keep[bounds[j]:bounds[j + 1]] - offsets[j])
+              for j, k in enumerate(taken)]
+    points = np.concatenate(clouds, axis=0) if clouds else np.empty((0, 3), dtype=np.float32)
+    scan_index = np.repeat(np.arange(len(taken), dtype=np.int16), np.diff(bounds))
+    return taken, points, scan_index, int(offsets[-1])
+
+
+def _to_reference(scan: SonarScan, T_ref_sonar: np.ndarray, rows: np.ndarray | None = None) -> np.ndarray:
+    """(N, 3) float32 sonar frame (``rows`` of it) -> float32 reference frame (computed in float64)."""
+    points = scan.points if rows is None else scan.points[rows]
+    return transform_points(T_ref_sonar, points.astype(np.float64)).astype(np.float32)
 
 
 def _height_band(points: np.ndarray, cfg: AccumulateConfig) -> np.ndarray:

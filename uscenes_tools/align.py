@@ -427,8 +427,8 @@ def align_scene(images: Sequence[ImageFrame], scans: Sequence[SonarScan],
     scan_stamps = scan_stamps[kept_scans]
     track = PoseTrack(pose_stamps, poses, cfg.time.max_pose_gap_ms * MS)
     extrinsics = find_extrinsics(static_transforms, cfg)
-    context = _Context(cfg, track, scan_stamps, extrinsics, camera_info, spans)
     order, repeat = _sorted_unique(image_stamps)
+    context = _Context(cfg, track, scan_stamps, extrinsics, camera_info, spans, image_stamps[order])
     frames = tuple(context.align(k, images[i], int(image_stamps[i]), bool(repeat[k]))
                    for k, i in enumerate(order))
     problems = _problems(extrinsics, camera_info, track, cfg)
@@ -452,11 +452,13 @@ def _problems(extrinsics: Extrinsics, camera_info: CameraInfo | None, track: Pos
 
 
 class _Context:
-    """What aligning one frame needs from its scene; scan poses are interpolated once."""
+    """What aligning one frame needs from its scene; scan and frame poses are interpolated once.
+
+    ``frame_stamps``: the (corrected) stamps of the scene's frames, in frame-index order."""
 
     def __init__(self, cfg: PipelineConfig, track: PoseTrack, scan_stamps: np.ndarray,
                  extrinsics: Extrinsics, camera_info: CameraInfo | None,
-                 jump_spans: Sequence[_JumpSpan] = ()) -> None:
+                 jump_spans: Sequence[_JumpSpan], frame_stamps: np.ndarray) -> None:
         self.cfg = cfg
         self.jump_spans = tuple(jump_spans)
         self.track = track
@@ -467,6 +469,9 @@ class _Context:
         self.before_ns = cfg.time.window_before_ms * MS
         self.after_ns = cfg.time.window_after_ms * MS
         self.T_world_sonar, self.scan_pose_ok = self._scan_poses()
+        # The vehicle's pose at every frame's stamp (frame k at row k), in one interpolation:
+        # per frame, the call would cost more than the interpolation itself.
+        self.frame_poses = track.at(frame_stamps)
 
     def near_jump(self, stamp_ns: int, span: _JumpSpan) -> bool:
         """Whether a frame at ``stamp_ns`` may use data from both sides of a clock jump: its
@@ -524,12 +529,13 @@ class _Context:
         if abs(residual) > self.tolerance_ns:
             return _replace(paired, drop_reason=DropReason.NO_SONAR_IN_TOLERANCE,
                             detail=f"nearest scan {residual / MS:+.1f} ms away")
-        at = self.track.at(np.array([t]))
-        if at.status[0] is not None:
-            return _replace(paired, drop_reason=at.status[0], pose_gap_ns=int(at.gap_ns[0]),
-                            detail=f"pose at the RGB stamp: {at.status[0].value}")
-        T_world_ref = at.T_world_base[0] @ self.extrinsics.T_base_sonar @ self.extrinsics.T_sonar_ref
-        return self._window(_replace(paired, pose_gap_ns=int(at.gap_ns[0]), T_world_ref=T_world_ref))
+        poses, k = self.frame_poses, base.frame_index
+        status, gap_ns, T_world_base = poses.status[k], int(poses.gap_ns[k]), poses.T_world_base[k]
+        if status is not None:
+            return _replace(paired, drop_reason=status, pose_gap_ns=gap_ns,
+                            detail=f"pose at the RGB stamp: {status.value}")
+        T_world_ref = T_world_base @ self.extrinsics.T_base_sonar @ self.extrinsics.T_sonar_ref
+        return self._window(_replace(paired, pose_gap_ns=gap_ns, T_world_ref=T_world_ref))
 
     def _nearest_scan(self, t: int) -> int:
         if self.scan_stamps.size == 0:
