@@ -19,7 +19,6 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.spatial import cKDTree
 
 from .config import AccumulateConfig
 from .errors import ConfigError, StageError, format_stamp
@@ -188,6 +187,8 @@ def _radius_inliers(points: np.ndarray, radius: float, min_neighbours: int) -> n
     """
     if min_neighbours <= 0:
         return np.ones(points.shape[0], dtype=bool)
+    from scipy.spatial import cKDTree  # here: the filter is off by default
+
     distance, _ = cKDTree(points).query(points, k=[min_neighbours + 1],
                                         distance_upper_bound=radius)
     return distance[:, 0] <= radius  # inf where fewer neighbours were found in range

@@ -16,7 +16,6 @@ from pathlib import Path
 from typing import IO, Any
 
 import numpy as np
-from wlsonar import range_image_protocol as rip
 
 from ..errors import LogReadError, format_stamp
 from ..records import SonarScan
@@ -75,6 +74,8 @@ class NativeSonarSource(LogSource):
 
     def _next_packet(self, stream: IO[bytes], last: RawMessage | None) -> Any:
         """The next protobuf message, ``_SKIPPED`` for a bad packet, ``None`` at the end."""
+        from wlsonar import range_image_protocol as rip  # here: ~0.15 s, for .sonar files only
+
         start = stream.tell()
         try:
             return rip.unpack(stream, max_packet_size=MAX_PACKET_BYTES)

@@ -8,7 +8,6 @@ from functools import cache
 from pathlib import Path
 from typing import Any
 
-import jsonschema
 import pyarrow as pa
 import pyarrow.parquet as pq
 
@@ -18,6 +17,8 @@ from ..package_data import load_schema
 
 def attrs_problems(attrs: dict[str, Any]) -> list[str]:
     """Every violation of ``schemas/targets.schema.json`` by group attributes ``attrs``."""
+    import jsonschema  # here: a build never validates attributes (~0.1 s of import)
+
     registry = _schema_registry()
     validator = jsonschema.Draft202012Validator(load_schema("targets"), registry=registry)
     errors = sorted(validator.iter_errors(attrs), key=lambda e: list(e.absolute_path))
