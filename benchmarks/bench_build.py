@@ -9,19 +9,21 @@ the session's scenes alone, to compare peak memory (it must not grow with sessio
 ``read_block``, sequential and random single-frame reads.
 
 ``--marginal`` measures what a build costs in one process (``--workers 1``, so that every CPU
-second is counted): it builds the session's first scene alone and then all its scenes, each in a
-fresh process, ``--repeat`` times, and prints the steady-state CPU per frame (the extra CPU of
-the other scenes over their extra frames) and the start-up CPU (what the one-scene build costs
-beyond its frames: imports, definition, kernels). ``--stages`` adds the CPU of each stage of
-the all-scenes build (one more process, the stages' functions wrapped with CPU timers).
+second is counted): ``--repeat`` builds, each in a fresh process, of a session of
+``--steady-scenes`` scenes (those of ``--session`` and the next sessions, linked into one), and
+prints the steady-state CPU per frame (the CPU between the end of the first scene and the end of
+the last, over their frames) and the start-up (the CPU that does not scale with frames: imports,
+definition, kernels, the session's index and manifest). ``--stages`` adds the CPU of each stage
+of one more such build, the stages' functions wrapped with CPU timers.
 
     .venv/bin/python benchmarks/bench_build.py [--raw-root DIR] [--session 4] [--workers 2]
-        [--scenes 4] [--seconds 30] [--memory-scaling] [--read] [--marginal [--repeat 3] [--stages]]
+        [--scenes 4] [--seconds 30] [--memory-scaling] [--read] [--marginal [--repeat 3] [--steady-scenes 6] [--stages]]
 """
 
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
 import os
 import shutil
@@ -99,17 +101,19 @@ STAGES = (
     ("ray cast", "uscenes_tools.frame_recipe", "raycast_bev_indexed"),
     ("diagnose", "uscenes_tools.build.scene", "diagnose_scene"),
     ("write the scene part", "uscenes_tools.build.workers", "write_part"),
-    ("merge parts into the store", "uscenes_tools.build.session", "_part_block"),
+    ("read the part back", "uscenes_tools.build.session", "_part_block"),
     ("write the index", "uscenes_tools.build.session", "write_index"),
     ("manifest (hash the store)", "uscenes_tools.build.session", "make_manifest"),
 )
-STAGE_RUNNER = """
-import importlib, json, resource, sys, time
+# One build in one process (``--workers 1``: every CPU second is this process's). Prints the CPU
+# spent before the build starts (imports, definition), after each scene (``progress``), at
+# the end, and, with stages given, each stage's CPU.
+RUNNER = """
+import importlib, json, sys, time
 from pathlib import Path
-t0 = time.process_time()
 from uscenes_tools.build import build_session
 from uscenes_tools.config import load_pipeline
-stages = json.loads(sys.argv[1])
+stages = json.loads(sys.argv[4])
 spent = {label: 0.0 for label, _, _ in stages}
 def timed(label, fn):
     def wrapper(*args, **kwargs):
@@ -122,56 +126,79 @@ def timed(label, fn):
 for label, module, name in stages:
     m = importlib.import_module(module)
     setattr(m, name, timed(label, getattr(m, name)))
-from uscenes_tools.store import writer  # the zarr writes: a method of the store's writer
-writer.TargetsWriter.append = timed("write the store (zarr)", writer.TargetsWriter.append)
-spent["write the store (zarr)"] = 0.0
+if stages:  # the zarr writes: a method of the store's writer
+    from uscenes_tools.store import writer
+    writer.TargetsWriter.append = timed("write the store (zarr)", writer.TargetsWriter.append)
+    spent["write the store (zarr)"] = 0.0
 cfg = load_pipeline()
-t1 = time.process_time()
-s = build_session(int(sys.argv[2]), Path(sys.argv[3]), Path(sys.argv[4]), cfg, 1)
-t2 = time.process_time()
-print(json.dumps({"frames": s.frames_total, "startup": t1 - t0, "build": t2 - t1, "stages": spent}))
+marks = []
+ready = time.process_time()
+s = build_session(int(sys.argv[1]), Path(sys.argv[2]), Path(sys.argv[3]), cfg, 1,
+                  progress=lambda scene, frames: marks.append((time.process_time(), frames)))
+print(json.dumps({"frames": s.frames_total, "ready": ready, "marks": marks, "end": time.process_time(),
+                  "stages": spent}))
 """
 
 
-def run_marginal(raw: Path, session: int, tmp: Path, repeat: int) -> tuple[float, float, list[str]]:
-    """(steady-state ms per frame, start-up s, lines): one-scene and all-scene builds, one process."""
-    first = tmp / "first_scene"
-    directory = first / session_dirname(session)
+def steady_raw_root(raw: Path, session: int, tmp: Path, scenes: int) -> tuple[Path, int]:
+    """A raw root whose session ``session`` holds ``scenes`` scenes: those of ``raw``'s sessions
+    from ``session`` on, as symlinks, so that a build has several steady-state scenes."""
+    root = tmp / "steady_raw"
+    directory = root / session_dirname(session)
+    if directory.is_dir():  # made by an earlier call
+        return root, len(discover_scenes(root, session))
     directory.mkdir(parents=True)
-    scene = discover_scenes(raw, session)[0]
-    (directory / scene.path.name).symlink_to(scene.path.resolve())
-    one, all_ = [], []
-    for k in range(repeat):
-        one.append(run_build(first, session, 1, tmp / f"out_one_{k}"))
-        all_.append(run_build(raw, session, 1, tmp / f"out_all_{k}"))
-    cpu_one = float(np.median([r["cpu_seconds"] for r in one]))
-    cpu_all = float(np.median([r["cpu_seconds"] for r in all_]))
-    frames_one, frames_all = one[0]["frames"], all_[0]["frames"]
-    steady_ms = (cpu_all - cpu_one) / (frames_all - frames_one) * 1e3
-    startup = cpu_one - frames_one * steady_ms / 1e3
-    runs = {label: ", ".join(f"{r['cpu_seconds']:.2f}" for r in builds) for label, builds in (("one", one), ("all", all_))}
-    lines = [f"one scene: {frames_one:.0f} frames, CPU {cpu_one:.2f} s (runs {runs['one']})",
-             f"all {len(discover_scenes(raw, session))} scenes: {frames_all:.0f} frames, CPU {cpu_all:.2f} s "
-             f"(runs {runs['all']})",
-             f"steady state: {steady_ms:.2f} ms CPU per frame; start-up: {startup:.2f} s CPU  [{load()}]"]
+    sources = [s for n in range(session, session + 20) if (raw / session_dirname(n)).is_dir()
+               for s in discover_scenes(raw, n)]
+    for k, scene in enumerate(sources[:scenes]):
+        (directory / f"scene_{k:03d}{scene.path.suffix}").symlink_to(scene.path.resolve())
+    return root, min(scenes, len(sources))
+
+
+def run_one_process(raw: Path, session: int, out: Path, stages: tuple = ()) -> dict:
+    shutil.rmtree(out, ignore_errors=True)
+    result = subprocess.run([sys.executable, "-c", RUNNER, str(session), str(raw), str(out), json.dumps(stages)],
+                            check=True, capture_output=True, text=True)
+    return json.loads(result.stdout.strip().splitlines()[-1])
+
+
+def steady_state(r: dict) -> tuple[float, float]:
+    """(ms of CPU per frame after the first scene, s of CPU that do not scale with frames)."""
+    marks = r["marks"]
+    cpu = sum(b[0] - a[0] for a, b in itertools.pairwise(marks))
+    frames = sum(frames for _, frames in marks[1:])
+    steady_ms = cpu / frames * 1e3
+    return steady_ms, r["end"] - r["frames"] * steady_ms / 1e3
+
+
+def run_marginal(raw: Path, session: int, tmp: Path, repeat: int, scenes: int) -> tuple[float, float, list[str]]:
+    """(steady-state ms per frame, start-up s, lines): ``repeat`` one-process builds of a session
+    of ``scenes`` scenes; medians over the builds."""
+    root, scenes = steady_raw_root(raw, session, tmp, scenes)
+    runs = [run_one_process(root, session, tmp / f"out_marginal_{k}") for k in range(repeat)]
+    steady = [steady_state(r) for r in runs]
+    steady_ms = float(np.median([ms for ms, _ in steady]))
+    startup = float(np.median([s for _, s in steady]))
+    ready = float(np.median([r["ready"] for r in runs]))
+    lines = [f"{repeat} builds of {scenes} scenes, {runs[0]['frames']} frames, one process each:",
+             f"steady state: {steady_ms:.2f} ms CPU per frame (runs {', '.join(f'{m:.2f}' for m, _ in steady)})",
+             f"start-up: {startup:.2f} s CPU that does not scale with frames (runs "
+             f"{', '.join(f'{s:.2f}' for _, s in steady)}), of which {ready:.2f} s before the build starts "
+             f"(imports, definition)  [{load()}]"]
     return steady_ms, startup, lines
 
 
-def run_stages(raw: Path, session: int, tmp: Path) -> list[str]:
-    """The CPU of each stage of one all-scenes build in one process, as table lines."""
-    out = tmp / "out_stages"
-    shutil.rmtree(out, ignore_errors=True)
-    result = subprocess.run([sys.executable, "-c", STAGE_RUNNER, json.dumps(STAGES), str(session), str(raw),
-                             str(out)], check=True, capture_output=True, text=True)
-    r = json.loads(result.stdout.strip().splitlines()[-1])
-    frames = r["frames"]
+def run_stages(raw: Path, session: int, tmp: Path, scenes: int) -> list[str]:
+    """The CPU of each stage of one build in one process, as table lines."""
+    root, _ = steady_raw_root(raw, session, tmp, scenes)
+    r = run_one_process(root, session, tmp / "out_stages", STAGES)
+    frames, build = r["frames"], r["end"] - r["ready"]
     lines = ["| stage | CPU ms per frame |", "|---|---|"]
     for label, seconds in r["stages"].items():
         lines.append(f"| {label} | {seconds / frames * 1e3:.2f} |")
-    covered = sum(r["stages"].values())
-    lines.append(f"| the rest (rows, masks, collect, summary) | {(r['build'] - covered) / frames * 1e3:.2f} |")
-    lines.append(f"| **build, all stages** | **{r['build'] / frames * 1e3:.2f}** |")
-    lines.append(f"| start-up in this process (imports, definition) | {r['startup']:.2f} s |")
+    lines.append(f"| the rest (rows, masks, collect, summary) | {(build - sum(r['stages'].values())) / frames * 1e3:.2f} |")
+    lines.append(f"| **build, all stages** | **{build / frames * 1e3:.2f}** |")
+    lines.append(f"| before the build (imports, definition) | {r['ready']:.2f} s |")
     return lines
 
 
@@ -211,6 +238,8 @@ def main() -> None:
     parser.add_argument("--marginal", action="store_true", help="steady-state CPU per frame and start-up CPU")
     parser.add_argument("--repeat", type=int, default=3, help="builds of each kind for --marginal")
     parser.add_argument("--stages", action="store_true", help="with --marginal: CPU per stage")
+    parser.add_argument("--steady-scenes", type=int, default=6,
+                        help="scenes of the --marginal builds (the given session's and the next ones')")
     args = parser.parse_args()
     with tempfile.TemporaryDirectory(prefix="bench_build_") as tmp:
         tmp_path = Path(tmp)
@@ -222,10 +251,10 @@ def main() -> None:
         print(f"{len(scenes)} scenes in {raw / session_dirname(args.session)}; workers {args.workers}; "
               f"pipeline {load_pipeline().name}; {os.cpu_count()} CPUs")
         if args.marginal:
-            _, _, lines = run_marginal(raw, args.session, tmp_path, args.repeat)
+            _, _, lines = run_marginal(raw, args.session, tmp_path, args.repeat, args.steady_scenes)
             print("\n".join(lines))
             if args.stages:
-                print("\n".join(run_stages(raw, args.session, tmp_path)))
+                print("\n".join(run_stages(raw, args.session, tmp_path, args.steady_scenes)))
             return
         out = tmp_path / "out"
         report_build("build-targets", run_build(raw, args.session, args.workers, out))
