@@ -125,7 +125,7 @@ def _nothing_filtered(candidates: Sequence[int], scans: Sequence[SonarScan], tra
     room = 0.5 * min(-cfg.z_min, cfg.z_max)
     for k in candidates:
         points = scans[k].points
-        reach = math.sqrt(3.0) * float(np.abs(points).max()) if points.size else 0.0
+        reach = math.sqrt(3.0) * max(float(points.max()), -float(points.min())) if points.size else 0.0
         if not reach + abs(float(transforms[k][2, 3])) <= room:  # NaN: not within the band either
             return False
     return True

@@ -215,7 +215,8 @@ def _checked_xy(xy: np.ndarray, name: str) -> np.ndarray:
     if arr.ndim != 2 or arr.shape[1] != 2:
         raise StageError(f"ray casting: {name} must be (N, 2), got shape {arr.shape}")
     arr = np.ascontiguousarray(arr, dtype=np.float64)
-    if arr.size and not np.abs(arr).max() <= MAX_ABS_METRES:  # NaN fails the comparison
+    # max and min rather than abs: no temporary array. NaN fails the comparisons.
+    if arr.size and not (arr.max() <= MAX_ABS_METRES and arr.min() >= -MAX_ABS_METRES):
         bad = int(np.flatnonzero(~(np.abs(arr) <= MAX_ABS_METRES).all(axis=1))[0])
         raise StageError(f"ray casting: {name} row {bad} is not finite or beyond "
                          f"{MAX_ABS_METRES:g} m: {arr[bad].tolist()}")

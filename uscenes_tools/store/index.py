@@ -8,6 +8,7 @@ from functools import cache
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
@@ -114,9 +115,38 @@ class FrameRow:
 def rows_to_table(rows: Sequence[FrameRow]) -> pa.Table:
     """Rows -> an Arrow table with exactly the index schema."""
     schema = index_schema()
-    columns = {name: [getattr(r, name) for r in rows] for name in schema.names}
-    columns["flags"] = [list(r.flags) for r in rows]
-    return pa.table(columns, schema=schema)
+    columns = [arrow_column([getattr(r, f.name) for r in rows], f.type) for f in schema]
+    return pa.Table.from_arrays(columns, schema=schema)
+
+
+_NUMPY_TYPES = {pa.int32(): np.int32, pa.int64(): np.int64, pa.float32(): np.float32,
+                pa.float64(): np.float64}
+
+
+def arrow_column(values: Sequence[Any], arrow_type: pa.DataType) -> pa.Array:
+    """Python values (None: null) -> an Arrow array of ``arrow_type``, from numpy buffers.
+
+    ``pa.array`` gives the same array, but where pandas is installed its first call imports
+    pandas (pyarrow checks every input for pandas types): half a second of a build's start-up.
+    Types: those of the index schema (ints, floats, bool, string, list<string>).
+    """
+    valid = np.array([v is not None for v in values], dtype=bool)
+    validity = None if valid.all() else pa.py_buffer(np.packbits(valid, bitorder="little"))
+    n = len(values)
+    if pa.types.is_list(arrow_type):
+        items = [item for v in values if v is not None for item in v]
+        offsets = np.cumsum([0, *(len(v) if v is not None else 0 for v in values)], dtype=np.int32)
+        child = arrow_column(items, arrow_type.value_type)
+        return pa.Array.from_buffers(arrow_type, n, [validity, pa.py_buffer(offsets)], children=[child])
+    if pa.types.is_string(arrow_type):
+        encoded = [v.encode() if v is not None else b"" for v in values]
+        offsets = np.cumsum([0, *map(len, encoded)], dtype=np.int32)
+        return pa.Array.from_buffers(arrow_type, n, [validity, pa.py_buffer(offsets), pa.py_buffer(b"".join(encoded))])
+    if pa.types.is_boolean(arrow_type):
+        bits = np.packbits(np.array([bool(v) for v in values], dtype=bool), bitorder="little")
+        return pa.Array.from_buffers(arrow_type, n, [validity, pa.py_buffer(bits)])
+    data = np.array([v if v is not None else 0 for v in values], dtype=_NUMPY_TYPES[arrow_type])
+    return pa.Array.from_buffers(arrow_type, n, [validity, pa.py_buffer(data)])
 
 
 def write_index(path: Path, rows: Sequence[FrameRow]) -> None:
