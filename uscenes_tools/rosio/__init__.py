@@ -8,9 +8,12 @@
 Formats and failure policy: docs/formats_raw.md.
 """
 
+from ..lazy import lazy_exports
 from .pointcloud2 import PointCloud2Error, decode_pointcloud2, encode_pointcloud2
 from .reader import LogSource, LogStreams, RawMessage, TopicInfo, open_log, read_streams
-from .writer import LogWriter
+
+# The writer (mcap's and rosbags' writers) only when used: reading a log never needs it.
+__getattr__, __dir__ = lazy_exports(__name__, {"LogWriter": "uscenes_tools.rosio.writer"})
 
 __all__ = [
     "LogSource",

@@ -30,7 +30,6 @@ from pathlib import Path
 from typing import Any
 
 import zstandard
-from ruamel.yaml import YAML, YAMLError
 
 from ..errors import LogReadError
 from .definitions import Definition, DefinitionError, decoder_or_reason
@@ -70,6 +69,8 @@ def read_metadata(directory: Path) -> Rosbag2Metadata:
     path = directory / "metadata.yaml"
     if not path.is_file():
         return _metadata_from_files(directory)
+    from ruamel.yaml import YAML, YAMLError  # here: only rosbag2 directories need it
+
     try:
         info = YAML(typ="safe").load(path.read_text())["rosbag2_bagfile_information"]
         version = int(info["version"])
