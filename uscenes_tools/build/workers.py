@@ -8,6 +8,7 @@ import logging
 import multiprocessing
 import os
 import signal
+import stat
 import sys
 import threading
 import time
@@ -17,6 +18,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+from threadpoolctl import threadpool_limits
 
 from ..config import PipelineConfig
 from ..errors import (
@@ -24,7 +26,7 @@ from ..errors import (
 )
 from ..files import sha256_of
 from ..raycast import raycast_bev_indexed
-from ..rosio.reader import LogStreams, read_streams
+from ..rosio.reader import LogStreams, open_log, read_streams
 from ..rosio.source import DEFAULT_OPTIONS, ReaderOptions
 from .inputs import SceneInput
 from .parts import PartMeta, read_part_meta, write_part
@@ -88,16 +90,21 @@ def scene_results(jobs: Sequence[SceneJob], workers: int) -> Iterator[Iterator[S
     Every job is submitted on entry, so the workers fork before this build opens its store;
     workers never use zarr, tqdm or any thread of the parent, so the state of threads an
     earlier build in the same process left behind (zarr's event loop) does not matter to them.
+
+    BLAS runs on one thread in the workers and, while the build runs, here: its matrices are
+    3 x 3 and 4 x 4, and its threads only spin (~10 % of a build's CPU with two workers).
     """
     if workers <= 1 or len(jobs) <= 1:
-        yield map(build_scene, jobs)
+        with threadpool_limits(limits=1, user_api="blas"):
+            yield map(build_scene, jobs)
         return
     method = "fork" if "fork" in multiprocessing.get_all_start_methods() else "spawn"
     if method == "fork":
         _load_kernels(jobs[0].cfg)
+        _load_decoders(jobs[0])
     context = multiprocessing.get_context(method)
     with ProcessPoolExecutor(max_workers=min(workers, len(jobs)), mp_context=context,
-                             initializer=die_with_parent, initargs=(os.getpid(),)) as pool:
+                             initializer=_init_worker, initargs=(os.getpid(),)) as pool:
         try:
             yield pool.map(build_scene, jobs)
         except BaseException:
@@ -110,6 +117,37 @@ def _load_kernels(cfg: PipelineConfig) -> None:
     that forked workers inherit them instead of each loading them again (~0.3 s CPU apiece)."""
     ray = np.array([[1.0, 0.0]])
     raycast_bev_indexed(ray, np.zeros((1, 2)), np.zeros(1, np.int64), cfg.grid)
+
+
+# Messages read from the first log, at most, to meet every topic once (``_load_decoders``).
+_WARM_UP_MESSAGES = 500
+
+
+def _load_decoders(job: SceneJob) -> None:
+    """Decode the first message of every topic of the first log in the parent, so that forked
+    workers inherit the message decoders (rosbags generates each type's code: ~0.3 s CPU per
+    worker otherwise). A log that fails here fails again, with its message, in a worker; one
+    that is not a regular file or directory (a FIFO) is left to the worker, which may block."""
+    path = job.scene.path
+    try:
+        if not (path.is_dir() or stat.S_ISREG(path.stat().st_mode)):
+            return
+    except OSError:
+        return
+    try:
+        with open_log(path, job.reader) as source:
+            unseen = set(source.topics())
+            for count, message in enumerate(source.messages()):
+                unseen.discard(message.topic)
+                if not unseen or count >= _WARM_UP_MESSAGES:
+                    break
+    except Exception:  # a warm-up: the worker reports the log's problem
+        log.debug("decoder warm-up on %s failed", path, exc_info=True)
+
+
+def _init_worker(parent_pid: int) -> None:
+    die_with_parent(parent_pid)
+    threadpool_limits(limits=1, user_api="blas")
 
 
 _PR_SET_PDEATHSIG = 1  # linux/prctl.h
