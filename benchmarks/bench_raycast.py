@@ -5,7 +5,11 @@ centimetres between scans, so some origins lie just behind the grid's x = 0 face
 inside the 90 deg sector, elevation up to +-20 deg folded into the horizontal range. The
 default 100 x 150 grid (0.1 m). JIT compilation is excluded (one warm-up call).
 
-    taskset -c 0 .venv/bin/python benchmarks/bench_raycast.py [--frames 300] [--sampler-frames 5]
+``--log LOG`` also times the frames of a recorded scene (e.g. the demo's
+``data/raw/session_02/scene_000.mcap``), accumulated by the build's own frame recipe: a real
+beam pattern, whose discrete beams and ranges give the sweep other work than uniform rays.
+
+    taskset -c 0 .venv/bin/python benchmarks/bench_raycast.py [--frames 300] [--sampler-frames 5] [--log LOG]
 """
 
 from __future__ import annotations
@@ -13,6 +17,7 @@ from __future__ import annotations
 import argparse
 import os
 import time
+from pathlib import Path
 
 import numpy as np
 
@@ -35,6 +40,25 @@ def synthetic_frame(rng: np.random.Generator, num_points: int = 16384):
     return endpoints.astype(np.float32), origins.astype(np.float32), scan_index.astype(np.int16)
 
 
+def recorded_frames(log: Path, limit: int) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    """(endpoints, origins, scan index) of up to ``limit`` written frames of a recorded scene."""
+    from uscenes_tools.align import align_scene
+    from uscenes_tools.config import load_pipeline
+    from uscenes_tools.frame_recipe import frame_cloud
+    from uscenes_tools.rosio import read_streams
+
+    cfg = load_pipeline()
+    streams = read_streams(log, cfg)
+    alignment = align_scene(streams.images, streams.scans, streams.poses, streams.static_transforms,
+                            streams.camera_info, cfg)
+    frames = []
+    for frame in alignment.frames:
+        cloud = None if frame.drop_reason else frame_cloud(alignment, frame, cfg, 0, log.stem)
+        if cloud is not None and len(frames) < limit:
+            frames.append((cloud.points[:, :2], cloud.origins[:, :2], cloud.scan_index))
+    return frames
+
+
 def median_ms(fn, frames) -> tuple[float, float]:
     """Median wall-clock and thread-CPU milliseconds per frame.
 
@@ -55,6 +79,7 @@ def main() -> None:
     parser.add_argument("--frames", type=int, default=300)
     parser.add_argument("--sampler-frames", type=int, default=5)
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--log", type=Path, help="also time the frames of this recorded scene")
     args = parser.parse_args()
     grid = GridConfig()
     rng = np.random.default_rng(args.seed)
@@ -77,6 +102,11 @@ def main() -> None:
               f"({frames_run} frames)")
     print(f"speed-up indexed vs sampler: {t_sampler[0] / t_indexed[0]:.0f}x wall, "
           f"{t_sampler[1] / t_indexed[1]:.0f}x CPU")
+    if args.log is not None:
+        recorded = [(*frame, grid) for frame in recorded_frames(args.log, args.frames)]
+        wall, cpu = median_ms(raycast_bev_indexed, recorded)
+        print(f"{'recorded frames':22s} median {wall:9.3f} ms wall {cpu:9.3f} ms CPU per frame "
+              f"({len(recorded)} frames of {args.log.name})")
 
 
 if __name__ == "__main__":

@@ -356,22 +356,25 @@ def _walk_interior(free, b_o, a_o, slope, first, step, last_step, n_major, n_min
 
 @njit(cache=True, nogil=True, inline="always")
 def _bins_of(rays, keys, last_steps, nbins):
-    """Rays by slope bin (CSR: members, starts) and each bin's reach (its rays' last step)."""
+    """Rays by slope bin (CSR: members, starts, keeping the order of ``rays`` within a bin), each
+    bin's reach (its rays' last step), and the bin of each ray of ``rays`` (by position)."""
     starts = np.zeros(nbins + 1, dtype=np.int64)
     reach = np.full(nbins, -1, dtype=np.int64)
-    for k in rays:
+    bin_of = np.empty(rays.size, dtype=np.int64)
+    for p in range(rays.size):
+        k = rays[p]
         b = min(int(keys[k] * nbins), nbins - 1)
+        bin_of[p] = b
         starts[b + 1] += 1
         reach[b] = max(reach[b], last_steps[k])
     for b in range(nbins):
         starts[b + 1] += starts[b]
     fill = starts[:-1].copy()
     members = np.empty(rays.size, dtype=np.int64)
-    for k in rays:
-        b = min(int(keys[k] * nbins), nbins - 1)
-        members[fill[b]] = k
-        fill[b] += 1
-    return members, starts, reach
+    for p in range(rays.size):
+        members[fill[bin_of[p]]] = rays[p]
+        fill[bin_of[p]] += 1
+    return members, starts, reach, bin_of
 
 
 @njit(cache=True, nogil=True)
@@ -390,25 +393,27 @@ def _sweep_bundle(free, rays, keys, last_steps, sign, b_o, a_o, first, step, n_m
     nbins = math.ceil(2.0 * farthest / CHAIN_GAP)
     if nbins > MAX_BINS:
         return False
-    members, starts, reach = _bins_of(_farthest_first(rays, last_steps, max_step), keys, last_steps,
-                                      nbins)
+    order = _farthest_first(rays, last_steps, max_step)
+    members, starts, reach, bin_of = _bins_of(order, keys, last_steps, nbins)
     low, high = _prefix_extremes(members, starts, keys)
     active_end = starts[1:].copy()  # bin b's active rays: members[starts[b]:active_end[b]]
-    member_bin = np.empty(members.size, dtype=np.int64)
-    for b in range(nbins):
-        member_bin[starts[b]:starts[b + 1]] = b
-    expiring, expiry_starts = _group_members(last_steps[members], max_step + 1)  # by last step
     alive = np.flatnonzero(reach >= 0)  # non-empty bins, in slope order
     num_alive = alive.size
+    run_last = np.empty(nbins, dtype=np.int64)  # per run of consecutive bins: its last's position
+    _mark_runs(alive, num_alive, run_last)
+    _, drop_starts = _group_members(reach, max_step + 1)  # bins by reach: when the sweep drops them
+    active = order.size  # rays order[:active] reach the current step (order: farthest first)
     for d in range(max_step + 1):
-        if d > 0:  # rays that stopped at the previous column; bins left without any go
-            for p in expiring[expiry_starts[d - 1]:expiry_starts[d]]:
-                active_end[member_bin[p]] -= 1
+        while active > 0 and last_steps[order[active - 1]] < d:  # stopped at the previous column
+            active -= 1
+            active_end[bin_of[active]] -= 1
+        if d > 0 and drop_starts[d] > drop_starts[d - 1]:  # bins left without an active ray go
             num_alive = _keep_reaching(alive, num_alive, reach, d)
+            _mark_runs(alive, num_alive, run_last)
         i = first + step * d
         tolerance = CHAIN_GAP / (abs(i - a_o) + 1.0)
-        _mark_chains(free, alive[:num_alive], low, high, active_end, tolerance, sign, b_o, a_o, i,
-                     n_major, n_minor, stride_major, stride_minor)
+        _mark_chains(free, alive, run_last, num_alive, low, high, active_end, tolerance, sign, b_o,
+                     a_o, i, n_major, n_minor, stride_major, stride_minor)
     return True
 
 
@@ -421,6 +426,19 @@ def _keep_reaching(alive, num_alive, reach, d):
             alive[kept] = alive[q]
             kept += 1
     return kept
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _mark_runs(alive, num_alive, run_last):
+    """``run_last[q]`` = position in ``alive`` of the last bin of the run of consecutive bins
+    that starts at position q (set for run starts only)."""
+    q = 0
+    while q < num_alive:
+        last = q
+        while last + 1 < num_alive and alive[last + 1] == alive[last] + 1:
+            last += 1
+        run_last[q] = last
+        q = last + 1
 
 
 @njit(cache=True, nogil=True, inline="always")
@@ -445,24 +463,24 @@ def _prefix_extremes(members, starts, keys):
 
 
 @njit(cache=True, nogil=True, inline="always")
-def _mark_chains(free, alive, low, high, active_end, tolerance, sign, b_o, a_o, i, n_major,
-                 n_minor, stride_major, stride_minor):
-    """Column i: find the chains of close rays among the non-empty bins and mark each one's
-    interval. A run of consecutive bins is one chain; a run joins the previous chain when its
-    lowest active slope is within ``tolerance`` of the chain's highest."""
+def _mark_chains(free, alive, run_last, num_alive, low, high, active_end, tolerance, sign, b_o, a_o,
+                 i, n_major, n_minor, stride_major, stride_minor):
+    """Column i: find the chains of close rays among the runs of non-empty bins and mark each
+    one's interval. A run is one chain; it joins the previous chain when its lowest active slope
+    is within ``tolerance`` of the chain's highest."""
     chain_low, chain_high = -1.0, -1.0
-    previous = -2
-    for b in alive:
-        if b != previous + 1:  # a run starts
-            run_low = low[active_end[b] - 1]
-            if chain_low >= 0.0 and run_low - chain_high >= tolerance:
-                _mark_chain(free, chain_low, chain_high, sign, b_o, a_o, i, n_major, n_minor,
-                            stride_major, stride_minor)
-                chain_low = -1.0
-            if chain_low < 0.0:
-                chain_low = run_low
-        chain_high = high[active_end[b] - 1]
-        previous = b
+    q = 0
+    while q < num_alive:
+        last = run_last[q]
+        run_low = low[active_end[alive[q]] - 1]  # the lowest active slope of the run's first bin
+        if chain_low >= 0.0 and run_low - chain_high >= tolerance:
+            _mark_chain(free, chain_low, chain_high, sign, b_o, a_o, i, n_major, n_minor,
+                        stride_major, stride_minor)
+            chain_low = -1.0
+        if chain_low < 0.0:
+            chain_low = run_low
+        chain_high = high[active_end[alive[last]] - 1]  # the highest of its last bin
+        q = last + 1
     if chain_low >= 0.0:
         _mark_chain(free, chain_low, chain_high, sign, b_o, a_o, i, n_major, n_minor,
                     stride_major, stride_minor)
