@@ -244,3 +244,21 @@ def test_writer_checks_declared_sizes(tmp_path: Path) -> None:
     writer.append(block)
     with pytest.raises(FormatError, match="declared 3 / "):
         writer.close()
+
+
+def test_index_columns_from_buffers_equal_pyarrows_own_conversion() -> None:
+    """``rows_to_table`` builds its columns from numpy buffers (no pandas import); the table is
+    the one ``pa.table`` makes of the same Python values, nulls, empty strings and lists included."""
+    import pyarrow as pa
+
+    rows = [*_rows(5), store.FrameRow(session=4, scene="", scene_index=1, frame_index=9, stamp_ns=2**62,
+                                      log_time_ns=-1, flags=("few_points", "", "clock_corrected:/x"),
+                                      frac_free=0.3, drop_reason="")]
+    schema = store.index_schema()
+    columns = {name: [getattr(r, name) for r in rows] for name in schema.names}
+    columns["flags"] = [list(r.flags) for r in rows]
+    expected = pa.table(columns, schema=schema)
+    table = store.rows_to_table(rows)
+    table.validate(full=True)
+    assert table.equals(expected)
+    assert store.rows_to_table([]).equals(pa.table({n: [] for n in schema.names}, schema=schema))
