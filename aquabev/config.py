@@ -135,6 +135,9 @@ class DataConfig:
     mixup_prob: float = 0.5  # fraction of training batches mixed
     mixup_alpha: float = 0.4  # Beta(alpha, alpha) mixing weight
     photometric: float = 0.0  # strength of random water (veil, colour, gamma, noise); 0 = off
+    # strength of physically modelled murkier water (extra attenuation over the ray's distance,
+    # veil, lamp falloff, haze, snow; ``aquabev.water``); 0 = off
+    water: float = 0.0
     num_workers: int = 4
     block_size: int = 16  # training order shuffles blocks of consecutive frames (fast reads)
 
@@ -159,6 +162,12 @@ class TrainConfig:
     eval_batch_size: int = 32
     max_steps_per_epoch: int = 0  # 0: the whole training set every epoch
     val_max_frames: int = 0  # 0: the whole validation set (evenly strided subset otherwise)
+    # Which epoch best.pt is: "best" (the highest validation Visible IoU) or "smoothed" (the
+    # highest mean over a window of selection_window epochs centred on it, truncated at the
+    # ends; the checkpoints of every epoch are kept for it). ``aquabev.train.select_epoch``.
+    selection: str = "best"
+    selection_window: int = 3
+    save_every_epoch: bool = False  # also keep RUN/epochs/epoch_NNN.pt (always with "smoothed")
 
 
 @dataclass(frozen=True)

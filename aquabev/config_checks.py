@@ -19,6 +19,7 @@ from typing import Any
 from uscenes_tools.errors import ConfigError
 
 INPUT_NORMS = ("dataset", "per_image", "retinex", "luminance")  # aquabev.model.encoder says what each does
+SELECTIONS = ("best", "smoothed")  # aquabev.train.select_epoch
 
 
 @dataclass(frozen=True)
@@ -66,11 +67,14 @@ CHECKS: tuple[Check, ...] = (
     probability("flip_prob"),
     probability("mixup_prob"),
     Check("mixup_alpha > 0", ("mixup_alpha",), lambda v: v > 0, "must be > 0"),
+    Check("water in [0, 1]", ("water",), lambda v: 0.0 <= v <= 1.0, "must be in [0, 1]"),
     # [train]
     *at_least_one("epochs", "batch_size", "eval_batch_size"),
     Check("lr > 0", ("lr",), lambda v: v > 0, "must be > 0"),
     Check("weight_decay >= 0", ("weight_decay",), lambda v: v >= 0, "must be >= 0"),
     Check("warmup_fraction in [0, 1)", ("warmup_fraction",), lambda v: 0 <= v < 1, "must be in [0, 1)"),
+    Check("a known selection rule", ("selection",), lambda v: v in SELECTIONS, f"must be one of {', '.join(SELECTIONS)}"),
+    *at_least_one("selection_window"),
 )
 
 

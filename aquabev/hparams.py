@@ -42,6 +42,12 @@ class AquaBEVParams:
     # Polar variants: learned attention logits that start each azimuth's queries on the image
     # columns of that azimuth (``aquabev.model.polar.AzimuthAttentionPrior``).
     azimuth_attention_prior: bool = False
+    # Polar variants, an option beyond the paper: a learned per-cell gate g in (0, 1) between the
+    # image logits and the training prior's logits, logits = prior + g (image - prior), predicted
+    # per polar cell from the decoder's features (so from the image) and returned in
+    # ``BevOutput.aux["gate"]``. Where the image says nothing the model can answer the prior.
+    # Needs train.init_from_prior (the prior it falls back to).
+    prior_gate: bool = False
 
 
 @dataclass(frozen=True, kw_only=True)

@@ -53,6 +53,7 @@ from .evaluate import autocast_for, evaluate_model, json_safe, pick_device
 from .model.interface import BevModel
 from .model.prior import PriorCounts, PriorModel
 from .model.registry import build_model
+from .water import water_augment
 
 log = logging.getLogger(__name__)
 
@@ -171,6 +172,9 @@ def _train(cfg: ExperimentConfig, shards: Path, run: Path, info: DistInfo, dev: 
         (run / "config.json").write_text(json.dumps(cfg.to_dict(), indent=2) + "\n")
     if not model.trainable:
         return _fit_prior(model, cfg, train_set, val_set, run, dev, info)
+    if getattr(cfg.model.params, "prior_gate", False) and not cfg.train.init_from_prior:
+        raise ConfigError("model.aquabev.prior_gate = true needs train.init_from_prior = true: the gate falls "
+                          "back to the training prior")
     if cfg.train.init_from_prior and not (resume and (run / "last.pt").exists()):
         model.init_from_prior(torch.from_numpy(prior_counts(train_set).frequency()).to(dev))
     return _optimise(model, cfg, train_set, val_set, run, dev, info, resume, progress)
@@ -260,14 +264,71 @@ def _optimise(model: BevModel, cfg: ExperimentConfig, train_set: ShardDataset, v
             dist.barrier()  # the other ranks wait for rank 0's validation and checkpoint
     if metrics_log is not None:
         metrics_log.close()
+    if info.is_main and tc.selection != "best":
+        apply_selection(run, tc.selection, tc.selection_window)
     return run / "best.pt"
+
+
+def smoothed_scores(scores: list[float], window: int) -> list[float]:
+    """Mean of ``scores`` over a window of ``window`` epochs centred on each (truncated at the
+    ends, NaN-free scores only)."""
+    half = window // 2
+    out = []
+    for k in range(len(scores)):
+        part = [v for v in scores[max(0, k - half):k + half + 1] if not math.isnan(v)]
+        out.append(sum(part) / len(part) if part else -math.inf)
+    return out
+
+
+def select_epoch(scores: list[float], rule: str = "best", window: int = 3) -> int:
+    """The 1-based epoch that ``rule`` picks from the validation ``scores`` of epochs 1..N:
+    "best" the highest score (the earliest of ties, as the training loop keeps the first),
+    "smoothed" the highest ``smoothed_scores`` (ties: the later epoch, whose own score is used
+    to break them first)."""
+    if not scores:
+        raise ValueError("no epochs to select from")
+    clean = [-math.inf if v is None or math.isnan(v) else float(v) for v in scores]
+    if rule == "best":
+        return max(range(len(clean)), key=lambda k: (clean[k], -k)) + 1
+    if rule == "smoothed":
+        smooth = smoothed_scores([math.nan if v == -math.inf else v for v in clean], window)
+        return max(range(len(clean)), key=lambda k: (smooth[k], clean[k], k)) + 1
+    raise ConfigError(f"train.selection: unknown rule {rule!r}")
+
+
+def epoch_checkpoint(run: Path, epoch: int) -> Path:
+    return run / "epochs" / f"epoch_{epoch:03d}.pt"
+
+
+def apply_selection(run: Path, rule: str, window: int) -> int:
+    """Make ``best.pt`` the epoch ``rule`` picks from ``metrics.jsonl`` (the per-epoch
+    checkpoints must exist); writes ``selection.json``; returns the epoch."""
+    rows = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines() if line.strip()]
+    by_epoch = {int(r["epoch"]): r for r in rows}  # a resumed run may repeat an epoch: the last row wins
+    epochs = sorted(by_epoch)
+    scores = [_score({SELECTION_METRIC: by_epoch[e].get(f"val_{SELECTION_METRIC}")}) for e in epochs]
+    chosen = epochs[select_epoch(scores, rule, window) - 1]
+    source = epoch_checkpoint(run, chosen)
+    payload = read_checkpoint(source)
+    tmp = run / "best.pt.tmp"
+    torch.save(payload, tmp)
+    tmp.replace(run / "best.pt")
+    (run / "selection.json").write_text(json.dumps(
+        {"rule": rule, "window": window, "epoch": chosen, "scores": scores,
+         "smoothed": smoothed_scores(scores, window) if rule == "smoothed" else None}, indent=2) + "\n")
+    log.info("selection %s (window %d): epoch %d", rule, window, chosen)
+    return chosen
 
 
 def _augment(batch: TrainBatch, cfg: ExperimentConfig, rng: np.random.Generator,
              photo_rng: torch.Generator, equal_geometry: bool = False) -> TrainBatch:
-    """Batch-level augmentation: random water (``photometric``), then MixUp with probability
+    """Batch-level augmentation: murkier water (``water``, ``aquabev.water``), random water
+    (``photometric``), then MixUp with probability
     ``mixup_prob`` (one Beta(alpha, alpha) weight, a random partner; with ``equal_geometry``,
     for projection-based models, a partner of the same camera geometry)."""
+    if cfg.data.water > 0:
+        batch = dataclasses.replace(batch, images=water_augment(batch.images, batch.geometry, cfg.data.water,
+                                                                photo_rng))
     if cfg.data.photometric > 0:
         batch = dataclasses.replace(batch, images=photometric_jitter(batch.images, cfg.data.photometric, photo_rng))
     if cfg.data.mixup_prob <= 0 or rng.random() >= cfg.data.mixup_prob:
@@ -307,6 +368,9 @@ def _end_of_epoch(model: BevModel, cfg: ExperimentConfig, val_set: ShardDataset,
     extra = {"epoch": row["epoch"], "step": row["step"], "val_metrics": json_safe(val)}
     if improved:
         save_checkpoint(run / "best.pt", model, cfg, **extra)
+    if cfg.train.save_every_epoch or cfg.train.selection != "best":
+        epoch_checkpoint(run, row["epoch"]).parent.mkdir(exist_ok=True)
+        save_checkpoint(epoch_checkpoint(run, row["epoch"]), model, cfg, **extra)
     save_checkpoint(run / "last.pt", model, cfg, **extra, best_score=best_score, **resume_state)
     return best_score
 

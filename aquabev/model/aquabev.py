@@ -23,7 +23,7 @@ from ..config import ModelConfig
 from ..geometry import CameraGeometry
 from ..hparams import AquaBEVParams
 from ..losses import survival_loss
-from .decoders import OccupancyHead, RangeDecoder, SpatialDecoder, prior_logits
+from .decoders import ChannelNorm, OccupancyHead, RangeDecoder, SpatialDecoder, prior_logits
 from .encoder import ImageEncoder
 from .interface import BevModel, BevOutput
 from .polar import (
@@ -55,8 +55,15 @@ class PolarBEVModel(BevModel):
         self.warp = PolarToCartesian(grid, polar)
         self.survival_weight = survival_weight
         self.cartesian_bias = nn.Parameter(torch.zeros(grid.shape)) if hp.cartesian_cell_bias else None
+        # The fallback to the prior (``prior_gate``, an option beyond the paper): a gate head per
+        # polar cell on the decoder's features, and the training prior's logits, fixed.
+        self.gate = GateHead(cfg.embed_dim, (polar.num_azimuth, polar.num_range)) if hp.prior_gate else None
+        if self.gate is not None:
+            self.register_buffer("prior_logits", torch.zeros(grid.shape))
 
     def init_from_prior(self, frequency: torch.Tensor) -> None:
+        if self.gate is not None:
+            self.prior_logits.copy_(prior_logits(frequency))
         if self.cartesian_bias is None:
             self.head.set_cell_prior(cartesian_to_polar(frequency, self.grid_spec, self.polar_spec))
             return
@@ -69,17 +76,42 @@ class PolarBEVModel(BevModel):
     def forward(self, images: torch.Tensor, geometry: CameraGeometry | None = None) -> BevOutput:
         tokens, columns = self.encoder.tokens_and_columns(images)
         prior = None if self.attention_prior is None else self.attention_prior(columns)
-        polar_logits = self.head(self.decoder(self.field(tokens, prior)))
+        features = self.decoder(self.field(tokens, prior))
+        polar_logits = self.head(features)
         logits = self.warp(polar_logits)
         if self.cartesian_bias is not None:
             logits = logits + self.cartesian_bias
-        return BevOutput(logits=logits, polar_logits=polar_logits)
+        if self.gate is None:
+            return BevOutput(logits=logits, polar_logits=polar_logits)
+        gate = torch.sigmoid(self.warp(self.gate(features)))
+        gated = self.prior_logits + gate * (logits - self.prior_logits)
+        return BevOutput(logits=gated, polar_logits=polar_logits, aux={"gate": gate, "image_logits": logits})
 
     def auxiliary_losses(self, output: BevOutput, target: torch.Tensor, weight: torch.Tensor
                          ) -> dict[str, tuple[float, torch.Tensor]]:
         if self.survival_weight <= 0:
             return {}
         return {"survival": (self.survival_weight, survival_loss(output.polar_logits, self.warp, weight))}
+
+
+class GateHead(nn.Module):
+    """Per polar cell, the logit of the gate between image and prior ``(B, C, A, R) -> (B, A, R)``:
+    a 1x1 head on the decoder's features plus a learned bias per cell. It starts at
+    ``initial_logit`` (gate 0.88: the image's answer, mostly) with small weights, so an
+    untrained gated model is the ungated one, scaled a little towards the prior."""
+
+    def __init__(self, dim: int, shape: tuple[int, int], initial_logit: float = 2.0) -> None:
+        super().__init__()
+        self.norm = ChannelNorm(dim)
+        self.hidden = nn.Conv2d(dim, dim // 2, 1)
+        self.logit = nn.Conv2d(dim // 2, 1, 1)
+        self.cell_bias = nn.Parameter(torch.zeros(shape))
+        nn.init.constant_(self.logit.bias, initial_logit)
+        with torch.no_grad():
+            self.logit.weight.mul_(0.1)
+
+    def forward(self, h: torch.Tensor) -> torch.Tensor:
+        return self.logit(F.gelu(self.hidden(self.norm(h)))).squeeze(1) + self.cell_bias
 
 
 class CartesianBEVModel(BevModel):
