@@ -1,6 +1,7 @@
 """Where and when a model falls below the prior (issue 24): per range band, per frame, against
 the image's visibility, per session; and, where a run kept every epoch's checkpoint
-(``train.save_every_epoch``), the gap between validation and test per epoch.
+(``train.save_every_epoch``), the gap between validation (as the selection saw it, from
+``RUN/metrics.jsonl``) and test per epoch.
 
 The per-epoch test scores look at the test session: they are a diagnostic of the protocol, never
 used to select anything.
@@ -125,7 +126,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--test-session", type=int, default=4)
     p.add_argument("--val-session", type=int, default=5)
     p.add_argument("--train-sessions", default="2,3,6,7,8")
-    p.add_argument("--epochs", action="store_true", help="also every RUN/epochs/epoch_NNN.pt (test and val)")
+    p.add_argument("--epochs", action="store_true",
+                   help="also every RUN/epochs/epoch_NNN.pt on the test session (validation: RUN/metrics.jsonl)")
     p.add_argument("--out", type=Path, required=True)
     p.add_argument("--figure", type=Path)
     p.add_argument("--title", default="")
@@ -147,14 +149,23 @@ def main(argv: list[str] | None = None) -> int:
     epoch_rows = []
     if args.epochs:
         for name, run in runs.items():
+            # Validation as the selection saw it (RUN/metrics.jsonl: train.val_max_frames frames of
+            # the validation session); the test session in full.
+            logged = {}
+            if (run / "metrics.jsonl").exists():
+                for line in (run / "metrics.jsonl").read_text().splitlines():
+                    r = json.loads(line)
+                    logged[int(r["epoch"])] = r
             for ckpt in sorted((run / "epochs").glob("epoch_*.pt")):
                 e = int(ckpt.stem.split("_")[1])
                 row = {"model": name, "epoch": e}
-                for s in eval_sessions:
-                    f = cached(args.out / f"frames_{name}_e{e}_s{s}.parquet",
-                               lambda ckpt=ckpt, s=s: frame_metrics(ckpt, args.shards, s, device))
-                    for band in ("visible", "observed", "far"):
-                        row[f"s{s}_{band}"] = summed_iou(f, band)
+                for band in ("visible", "observed", "far"):
+                    value = logged.get(e, {}).get(f"val_{band}_iou")
+                    row[f"s{args.val_session}_{band}"] = np.nan if value is None else 100 * value
+                f = cached(args.out / f"frames_{name}_e{e}_s{args.test_session}.parquet",
+                           lambda ckpt=ckpt: frame_metrics(ckpt, args.shards, args.test_session, device))
+                for band in ("visible", "observed", "far"):
+                    row[f"s{args.test_session}_{band}"] = summed_iou(f, band)
                 epoch_rows.append(row)
     md = report(args, vis, frames, names, epoch_rows)
     (args.out / "diagnosis.md").write_text(md)
