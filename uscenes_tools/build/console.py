@@ -34,8 +34,16 @@ def print_summary(summary: BuildSummary, min_written_fraction: float = 0.0, *, b
         counts = _detail_counts(summary) if brief else ""
         click.echo(f"{name}: {summary.frames_written} of {summary.frames_total} frames written to "
                    f"{summary.out_dir} in {summary.seconds:.1f} s ({summary.frames_per_s:.0f} frames/s; "
-                   f"{summary.scenes} scenes, {summary.scenes_reused} reused){counts}{low}")
+                   f"{summary.scenes} scenes, {summary.scenes_reused} reused{_retried(summary)}){counts}{low}")
     _print_details(summary, brief=brief)
+
+
+def _retried(summary: BuildSummary) -> str:
+    """``, 1 retried after its worker died``: only the Dask executor retries scenes."""
+    if not summary.scenes_retried:
+        return ""
+    its = "its worker" if summary.scenes_retried == 1 else "their workers"
+    return f", {summary.scenes_retried} retried after {its} died"
 
 
 def _detail_counts(summary: BuildSummary) -> str:

@@ -73,6 +73,7 @@ class BuildSummary:
     diagnoses: tuple[Diagnosis, ...] = ()
     skipped: tuple[str, ...] = ()  # "<entry>: <why>" for what in the session's folder is not a log
     clock_jumps: tuple[str, ...] = ()  # one line per clock jump: where, the step, the frames dropped
+    scenes_retried: int = 0  # scenes run again after their worker died (Dask executor)
 
     @property
     def frames_per_s(self) -> float:
@@ -127,45 +128,98 @@ def build_session(session: int, raw_root: Path = DEFAULT_RAW_ROOT, out_root: Pat
     temporary file is left, and finished scene parts are kept for the next run. ``reader``
     (message-size limits, ``msg_paths``) is not part of the resume key.
     """
-    cfg = cfg or load_pipeline()
-    notify = notify or log.warning
-    start = time.perf_counter()
-    scenes = discover_scenes(raw_root, session)
-    out_dir = Path(out_root) / session_dirname(session)
-    build_key = _build_key(scenes, cfg)
-    skipped = skipped_inputs(raw_root, session)
-    with _output_errors(out_dir):
-        _make_out_dir(out_dir)
-        with exclusive_lock(out_dir / LOCK_NAME, wait=wait, on_wait=lambda m: notify(f"{out_dir.name}: {m}")):
-            done = _up_to_date(out_dir, build_key, session, start, notify)
-            if done is None:
-                try:
-                    done = _build_locked(session, scenes, out_dir, cfg, workers, progress, command,
-                                         build_key, start, reader)
-                except BaseException:
-                    _remove_leftovers(out_dir)  # still under the lock: nobody else's files
-                    raise
-    return dataclasses.replace(done, skipped=skipped)
-
-
-def _build_locked(session: int, scenes: Sequence[SceneInput], out_dir: Path, cfg: PipelineConfig,
-                  workers: int, progress: ProgressFn | None, command: str, build_key: dict[str, Any],
-                  start: float, reader: ReaderOptions = DEFAULT_OPTIONS) -> BuildSummary:
-    """The build proper; the caller holds the session's lock."""
-    parts_dir = _prepare(out_dir)
-    jobs = [SceneJob(session, s, cfg, parts_dir, reader) for s in scenes]
-    with scene_results(jobs, workers) as results:
-        merger = _Merger(out_dir, cfg)
-        try:
-            for job, outcome in zip(jobs, results, strict=True):
-                merger.add(job.scene, outcome)  # in scene order, while later scenes still run
+    build = SessionBuild(session, raw_root, out_root, cfg or load_pipeline(), reader)
+    with output_errors(build.out_dir), build:
+        done = build.open(wait=wait, notify=notify or log.warning)
+        if done is not None:
+            return done
+        with scene_results(build.jobs, workers) as results:
+            build.start_merge()  # after the pool has forked: see scene_results
+            for outcome in results:
+                build.add(outcome)  # in scene order, while later scenes still run
                 if progress is not None:
                     progress(outcome.scene, len(outcome.meta.rows))
-            summary = merger.finish(session, scenes, command, build_key)
-        except BaseException:
-            merger.abort()
-            raise
-    return _finish(out_dir, summary, start, sum(o.reused for o in merger.outcomes))
+            return build.finish(command)
+
+
+class SessionBuild:
+    """One session's build in steps, so that an executor can hold many sessions at once
+    (the Dask executor submits every session's scenes before merging any):
+
+    ``open`` takes the lock and returns the summary of an up-to-date session (or None: build
+    it; ``jobs`` are then its scenes); ``start_merge``, then ``add`` each scene's outcome in
+    scene order, then ``finish``. Used as a context manager, the lock is released on exit,
+    and an exception on the way removes the temporary files (parts are kept). The caller
+    wraps the steps in ``output_errors(build.out_dir)``.
+    """
+
+    def __init__(self, session: int, raw_root: Path, out_root: Path, cfg: PipelineConfig,
+                 reader: ReaderOptions = DEFAULT_OPTIONS) -> None:
+        self.start = time.perf_counter()
+        self.session = session
+        self.cfg = cfg
+        self.reader = reader
+        self.scenes = discover_scenes(raw_root, session)  # ConfigError before anything is touched
+        self.out_dir = Path(out_root) / session_dirname(session)
+        self.build_key = _build_key(self.scenes, cfg)
+        self.skipped = skipped_inputs(raw_root, session)
+        self.jobs: list[SceneJob] = []
+        self._lock = contextlib.ExitStack()
+        self._locked = False
+        self._merger: _Merger | None = None
+
+    def __enter__(self) -> SessionBuild:
+        return self
+
+    def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
+                 tb: object) -> None:
+        if exc_type is not None:
+            self.abort()
+        self.close()
+
+    def open(self, *, wait: bool = True, notify: Callable[[str], None] = log.warning) -> BuildSummary | None:
+        """Take the lock; the summary of an up-to-date session, or None after preparing the
+        parts directory (``jobs`` set)."""
+        _make_out_dir(self.out_dir)
+        self._lock.enter_context(exclusive_lock(self.out_dir / LOCK_NAME, wait=wait,
+                                                on_wait=lambda m: notify(f"{self.out_dir.name}: {m}")))
+        self._locked = True
+        done = _up_to_date(self.out_dir, self.build_key, self.session, self.start, notify)
+        if done is not None:
+            return dataclasses.replace(done, skipped=self.skipped)
+        parts_dir = _prepare(self.out_dir)
+        self.jobs = [SceneJob(self.session, s, self.cfg, parts_dir, self.reader) for s in self.scenes]
+        return None
+
+    def start_merge(self) -> None:
+        """Open the store being written (the caller holds the lock and has called ``open``)."""
+        self._merger = _Merger(self.out_dir, self.cfg)
+
+    def add(self, outcome: SceneOutcome) -> None:
+        """The next scene's outcome, in scene order."""
+        assert self._merger is not None, "start_merge first"
+        self._merger.add(self.scenes[len(self._merger.outcomes)], outcome)
+
+    def finish(self, command: str, *, retried: int = 0) -> BuildSummary:
+        """Merge done: rename the store into place, write ``_SUCCESS``, remove the parts."""
+        assert self._merger is not None, "start_merge first"
+        summary = self._merger.finish(self.session, self.scenes, command, self.build_key)
+        reused = sum(o.reused for o in self._merger.outcomes)
+        summary = _finish(self.out_dir, summary, self.start, reused)
+        return dataclasses.replace(summary, skipped=self.skipped, scenes_retried=retried)
+
+    def abort(self) -> None:
+        """Remove the temporary store files and leftovers of this build (parts are kept);
+        only while the lock is held (never another build's files)."""
+        if self._merger is not None:
+            self._merger.abort()
+        if self._locked:
+            _remove_leftovers(self.out_dir)
+
+    def close(self) -> None:
+        """Release the lock (idempotent)."""
+        self._lock.close()
+        self._locked = False
 
 
 def _build_key(scenes: Sequence[SceneInput], cfg: PipelineConfig) -> dict[str, Any]:
@@ -175,7 +229,7 @@ def _build_key(scenes: Sequence[SceneInput], cfg: PipelineConfig) -> dict[str, A
 
 
 @contextlib.contextmanager
-def _output_errors(out_dir: Path) -> Iterator[None]:
+def output_errors(out_dir: Path) -> Iterator[None]:
     """An ``OSError`` writing the output (ENOSPC, EACCES, EROFS, ...) -> one ``OutputError``
     line naming the path and what to do; a worker's error arrives here re-raised by the pool.
     Errors reading the logs are ``LogReadError`` already and pass through."""
