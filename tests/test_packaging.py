@@ -70,10 +70,18 @@ def _undeclared(imports: dict[str, set[str]], declared: set[str]) -> list[str]:
             for name, files in sorted(imports.items()) if not _distributions(name) & declared]
 
 
+CLUSTER_MODULE = "uscenes_tools/build/cluster.py"  # the Dask executor: the cluster extra's only user
+
+
 def test_every_import_of_the_toolkit_is_a_declared_dependency() -> None:
     """uscenes_tools runs on the base install: each third-party import is in [project]
-    dependencies itself, not only as another package's dependency."""
-    assert _undeclared(_imports("uscenes_tools"), DEPENDENCIES) == []
+    dependencies itself, not only as another package's dependency. The Dask executor's
+    module may import the cluster extra too (console imports that module lazily)."""
+    imports = _imports("uscenes_tools")
+    base = {name: files - {CLUSTER_MODULE} for name, files in imports.items()}
+    assert _undeclared({name: files for name, files in base.items() if files}, DEPENDENCIES) == []
+    cluster = {name: {CLUSTER_MODULE} for name, files in imports.items() if CLUSTER_MODULE in files}
+    assert _undeclared(cluster, DEPENDENCIES | EXTRAS["cluster"]) == []
 
 
 def test_every_import_of_the_model_is_declared_in_the_base_or_the_model_extra() -> None:
@@ -82,8 +90,8 @@ def test_every_import_of_the_model_is_declared_in_the_base_or_the_model_extra() 
 
 
 def test_every_import_of_the_tests_and_benchmarks_is_declared() -> None:
-    declared = DEPENDENCIES | EXTRAS["model"] | EXTRAS["dev"] | EXTRAS["deploy"]
-    assert _undeclared(_imports("tests", "benchmarks"), declared) == []
+    declared = DEPENDENCIES | EXTRAS["model"] | EXTRAS["dev"] | EXTRAS["deploy"] | EXTRAS["cluster"]
+    assert _undeclared(_imports("tests", "benchmarks", "docs"), declared) == []
 
 
 def test_every_declared_dependency_is_imported() -> None:
