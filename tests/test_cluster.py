@@ -5,6 +5,7 @@ unreachable scheduler. Needs the cluster extra (skipped without it)."""
 
 from __future__ import annotations
 
+import importlib.util
 import logging
 import os
 import re
@@ -38,6 +39,7 @@ from uscenes_tools.build.cluster import (
 from uscenes_tools.cli import main
 from uscenes_tools.errors import LogReadError
 
+ROOT = Path(__file__).resolve().parents[1]
 SESSIONS = (2, 3)
 SETS = [arg for item in OVERRIDES for arg in ("--set", item)]
 
@@ -202,3 +204,28 @@ def test_help_and_plain_builds_do_not_import_dask(tmp_path: Path) -> None:
     assert result.returncode == 0, result.stderr
     assert "IMPORTED []" in result.stdout
     assert (tmp_path / "out" / "session_02" / store.SUCCESS_NAME).is_file()
+
+
+def test_the_slurm_launcher_writes_a_job_script_of_one_thread_workers() -> None:
+    """docs/cluster/slurm_launcher.py with dask-jobqueue: the job script SLURM would run (no
+    SLURM here); the sbatch equivalent is valid bash."""
+    pytest.importorskip("dask_jobqueue")
+    path = ROOT / "docs" / "cluster" / "slurm_launcher.py"
+    spec = importlib.util.spec_from_file_location("slurm_launcher", path)
+    launcher = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(launcher)
+    with launcher.make_cluster(queue="cpu", account="lab", cores=16, memory="64GB", walltime="04:00:00",
+                               venv="/shared/uscenes/.venv") as cluster:
+        script = cluster.job_script()
+    lines = script.splitlines()
+    for directive in ("#SBATCH -p cpu", "#SBATCH -A lab", "#SBATCH --cpus-per-task=16", "#SBATCH --mem=60G",
+                      "#SBATCH -t 04:00:00", "source /shared/uscenes/.venv/bin/activate",
+                      'export NUMBA_CACHE_DIR="${TMPDIR:-/tmp}/uscenes-numba"'):
+        assert directive in lines, script
+    worker = lines[-1]
+    assert worker.startswith("/shared/uscenes/.venv/bin/python -m distributed.cli.dask_worker tcp://"), worker
+    for option in ("--nthreads 1", "--nworkers 16", "--memory-limit 3.73GiB", "--nanny", "--local-directory $TMPDIR"):
+        assert option in worker, worker
+    with pytest.raises(SystemExit, match="under the 1.75 GiB"):
+        launcher.make_cluster(queue=None, account=None, cores=16, memory="16GB", walltime="1:00:00", venv="v")
+    subprocess.run(["bash", "-n", str(ROOT / "docs" / "cluster" / "build_targets.sbatch")], check=True)

@@ -90,11 +90,12 @@ class TaskResult:
     failure: SceneFailure | None
     worker: str  # address of the worker that ran it
     seconds: float
+    cpu_seconds: float  # of the worker process (one task at a time: one thread per worker)
 
 
 def run_scene(job: SceneJob, client_version: str) -> TaskResult:
     """The task: ``build_scene`` on a worker; errors of the data come back as a value."""
-    start = time.perf_counter()
+    start, cpu = time.perf_counter(), time.process_time()
     worker = _worker_address()
     _die_if_asked(job)
     outcome, failure = None, None
@@ -106,7 +107,8 @@ def run_scene(job: SceneJob, client_version: str) -> TaskResult:
             outcome = build_scene(job)
         except UScenesError as exc:
             failure = SceneFailure(type(exc).__name__, str(exc))
-    return TaskResult(job.session, job.scene.index, outcome, failure, worker, time.perf_counter() - start)
+    return TaskResult(job.session, job.scene.index, outcome, failure, worker, time.perf_counter() - start,
+                      time.process_time() - cpu)
 
 
 def _worker_address() -> str:
@@ -300,7 +302,9 @@ class DaskStats:
     submitted: int = 0  # scene tasks sent to the cluster (complete parts are not)
     workers: set[str] = field(default_factory=set)  # addresses that ran a scene
     task_seconds: float = 0.0  # sum over tasks of the time inside run_scene
+    task_cpu_seconds: float = 0.0  # ... and of their worker process's CPU time
     merge_seconds: float = 0.0  # client time in merging (the part of the build that is serial)
+    merge_cpu_seconds: float = 0.0  # ... and the client process's CPU time meanwhile (zarr's threads too)
 
 
 @dataclass
@@ -385,6 +389,7 @@ def _run(client: Client, pending: list[_Pending], command: str, progress: Progre
                 continue
             stats.workers.add(result.worker)
             stats.task_seconds += result.seconds
+            stats.task_cpu_seconds += result.cpu_seconds
             if result.failure is not None:
                 yield _fail(client, state, result.failure.exception())
                 continue
@@ -419,7 +424,7 @@ def _result(future: Future, state: _Pending) -> TaskResult | UScenesError:
 def _merge_ready(client: Client, state: _Pending, command: str, stats: DaskStats) -> Iterator[SessionResult]:
     """Merge the session's next scenes that are ready, in scene order; finish it when all are."""
     build = state.build
-    start = time.perf_counter()
+    start, cpu = time.perf_counter(), time.process_time()
     try:
         with output_errors(build.out_dir):
             while state.merged in state.ready:
@@ -433,6 +438,7 @@ def _merge_ready(client: Client, state: _Pending, command: str, stats: DaskStats
         return
     finally:
         stats.merge_seconds += time.perf_counter() - start
+        stats.merge_cpu_seconds += time.process_time() - cpu
     build.close()
     state.ended = True
     yield SessionResult(build.session, summary=summary)
