@@ -11,6 +11,10 @@ are reported. A first, unmeasured Dask build of one session fills the workers' n
 
     python benchmarks/bench_cluster.py --raw-root /tmp/demo/raw [--sessions all] [--out DIR]
         [--configs pool:1,pool:2,dask:1,dask:2] [--round-trips 200]
+    python benchmarks/bench_cluster.py --scene-memory RAW_ROOT [--scene-memory RAW_ROOT2]
+
+``--scene-memory`` measures how one scene task's peak memory grows with the scene's length
+(the first scene of each session of RAW_ROOT, in a fresh process).
 """
 
 from __future__ import annotations
@@ -62,6 +66,32 @@ print(json.dumps({"seconds": seconds, "with_startup": time.perf_counter() - t0,
                   "task_cpu_seconds": stats.task_cpu_seconds, "merge_seconds": stats.merge_seconds,
                   "merge_cpu_seconds": stats.merge_cpu_seconds}))
 """
+
+
+SCENE_MEMORY = """
+import json, sys, tempfile, time; from pathlib import Path
+from uscenes_tools.build import discover_scenes
+from uscenes_tools.build.workers import SceneJob, build_scene
+from uscenes_tools.config import load_pipeline
+def peak_mib():
+    return int(next(l for l in open("/proc/self/status") if l.startswith("VmHWM")).split()[1]) / 1024
+raw, session = Path(sys.argv[1]), int(sys.argv[2])
+scene = discover_scenes(raw, session)[0]
+cfg = load_pipeline()
+before = peak_mib()
+with tempfile.TemporaryDirectory() as parts:
+    t = time.process_time()
+    outcome = build_scene(SceneJob(session, scene, cfg, Path(parts)))
+    print(json.dumps({"frames": len(outcome.meta.rows), "log_mib": scene.path.stat().st_size / 2**20,
+                      "peak_mib": peak_mib(), "before_mib": before, "cpu_s": time.process_time() - t}))
+"""
+
+
+def scene_memory(raw: Path, session: int) -> dict:
+    """Peak memory of one scene task (a fresh process building the session's first scene)."""
+    result = subprocess.run([sys.executable, "-c", SCENE_MEMORY, str(raw), str(session)], check=True,
+                            capture_output=True, text=True)
+    return json.loads(result.stdout.strip().splitlines()[-1])
 
 
 def load() -> str:
@@ -148,7 +178,18 @@ def main() -> None:
     parser.add_argument("--out", type=Path, default=Path(tempfile.gettempdir()) / "bench_cluster")
     parser.add_argument("--configs", default="pool:1,pool:2,dask:1,dask:2")
     parser.add_argument("--round-trips", type=int, default=200)
+    parser.add_argument("--scene-memory", type=Path, action="append", metavar="RAW_ROOT",
+                        help="only: the peak memory of one scene task, for each session of RAW_ROOT (repeatable)")
     args = parser.parse_args()
+    if args.scene_memory:
+        for raw in args.scene_memory:
+            for directory in sorted(raw.glob("session_*")):
+                m = scene_memory(raw, int(directory.name.split("_")[1]))
+                grown = m["peak_mib"] - m["before_mib"]
+                print(f"{raw}/{directory.name}: first scene {m['frames']} frames, log {m['log_mib']:.0f} MiB: peak "
+                      f"{m['peak_mib']:.0f} MiB ({m['before_mib']:.0f} MiB after imports, +{grown:.0f} MiB = "
+                      f"{grown / m['frames'] * 1024:.0f} KiB a frame); {m['cpu_s']:.1f} CPU s", flush=True)
+        return
     sessions = parse_sessions(args.sessions)
     if args.sessions == "all":
         sessions = [s for s in sessions if (args.raw_root / session_dirname(s)).is_dir()]

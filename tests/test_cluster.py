@@ -58,7 +58,9 @@ def client(die_dir: Path) -> Iterator[Client]:
         with (dask.config.set(SCHEDULER_CONFIG),
               LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=":0",
                            silence_logs=logging.ERROR) as cluster,
-              connect(cluster.scheduler_address) as connection):
+              # numba's default cache, which the pool's builds have filled: one more compile of
+              # the ray caster (a minute of CPU) is not what these tests are about
+              connect(cluster.scheduler_address, node_numba_caches=False) as connection):
             yield connection.client
 
 
@@ -92,8 +94,8 @@ def test_a_local_cluster_builds_what_the_pool_builds(client: Client, reference: 
                                                      tmp_path: Path) -> None:
     raw, pool = reference
     stats = DaskStats()
-    results = _build(client, raw, tmp_path, stats)
-    assert [r.session for r in results] == list(SESSIONS) and all(r.error is None for r in results)
+    results = sorted(_build(client, raw, tmp_path, stats), key=lambda r: r.session)  # as they end
+    assert [r.session for r in results] == list(SESSIONS), results
     assert [r.summary.frames_written for r in results] == [80, 80]
     assert stats.submitted == 4  # one task per scene
     assert len(stats.workers) == 2  # scenes ran on both workers
@@ -115,8 +117,39 @@ def test_a_worker_killed_mid_scene_is_retried_and_the_store_is_complete(
     line = next(x for x in out.splitlines() if x.startswith("session_03:"))
     # Session 2 may say so too: a finished scene whose result the dead worker held is run again
     # (it then finds its part), and the scheduler counts that as a retry as well.
-    assert re.search(r"2 scenes, 0 reused, 1 retried after a worker died\)", line), out
+    # Session 3 says 2 when its other scene's result was on that worker (run again likewise).
+    assert re.search(r"2 scenes, 0 reused, [12] retried after a worker died\)", line), out
     _assert_identical(pool, tmp_path)
+
+
+def _set_allowed_failures(client: Client, limit: int) -> None:
+    def update(dask_scheduler, limit: int) -> None:
+        dask_scheduler.allowed_failures = limit
+
+    client.run_on_scheduler(update, limit=limit)
+
+
+def test_a_scene_whose_worker_dies_past_the_limit_is_one_error_line_naming_it(
+        client: Client, reference: tuple[Path, Path], die_dir: Path, tmp_path: Path,
+        capsys: pytest.CaptureFixture[str]) -> None:
+    raw, _ = reference
+    (die_dir / "session_02_scene_000").touch()
+    _set_allowed_failures(client, 0)  # the first death is past the limit
+    try:
+        with pytest.raises(SystemExit) as exit_info:
+            main(["build-targets", "--session", "2,3", "--raw-root", str(raw), "--out", str(tmp_path),
+                  "--executor", "dask", "--scheduler", client.scheduler.address, *SETS])
+    finally:
+        _set_allowed_failures(client, 3)
+    assert exit_info.value.code == 2
+    captured = capsys.readouterr()
+    errors = [line for line in captured.err.splitlines() if line.startswith("error:")]
+    assert errors == ["error: session_02 scene_000: its worker died while building it, 1 time "
+                      "(distributed.scheduler.allowed-failures = 0); out of memory? The workers' memory "
+                      "limit must hold one scene"], captured.err
+    assert "session_02: not built (ClusterError, below)" in captured.out
+    assert (tmp_path / "session_03" / store.SUCCESS_NAME).is_file()  # the other session is built
+    assert not (tmp_path / "session_02" / store.SUCCESS_NAME).exists()
 
 
 class _Stop(Exception):
@@ -185,7 +218,8 @@ def test_an_unreachable_scheduler_is_one_error_line_within_10_s(
     with pytest.raises(SystemExit) as exit_info:
         main(["build-targets", "--session", "2", "--raw-root", str(tmp_path / "raw"), "--out",
               str(tmp_path / "out"), "--executor", "dask", "--scheduler", address, *SETS])
-    assert time.monotonic() - start < 10
+    seconds = time.monotonic() - start
+    assert seconds < 10, seconds
     assert exit_info.value.code == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("error: cannot reach the Dask scheduler at " + address), err
@@ -229,3 +263,29 @@ def test_the_slurm_launcher_writes_a_job_script_of_one_thread_workers() -> None:
     with pytest.raises(SystemExit, match="under the 1.75 GiB"):
         launcher.make_cluster(queue=None, account=None, cores=16, memory="16GB", walltime="1:00:00", venv="v")
     subprocess.run(["bash", "-n", str(ROOT / "docs" / "cluster" / "build_targets.sbatch")], check=True)
+
+
+def test_every_node_gets_a_numba_cache_of_its_own(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:
+    """The worker plugin of remote clusters: ``$NUMBA_CACHE_DIR/<host>`` (or ``<tmp>/uscenes-numba/
+    <host>``), once, even when a restarted worker inherits the variable; it travels by value
+    (unpickling it imports nothing of the toolkit, which would be too late for numba)."""
+    import pickle
+
+    from distributed.protocol.pickle import dumps
+
+    from uscenes_tools.build.cluster import node_numba_cache
+
+    host = socket.gethostname()
+    plugin = node_numba_cache()
+    code = ("import pickle, sys; pickle.loads(sys.stdin.buffer.read())\n"
+            "print(sorted(m for m in sys.modules if m.startswith('uscenes_tools')))")
+    unpickled = subprocess.run([sys.executable, "-c", code], input=dumps(plugin), capture_output=True, timeout=60)
+    assert unpickled.stdout.decode().strip() == "[]", unpickled.stderr.decode()
+    monkeypatch.setenv("NUMBA_CACHE_DIR", str(tmp_path))
+    pickle.loads(dumps(plugin)).setup(None)
+    assert os.environ["NUMBA_CACHE_DIR"] == str(tmp_path / host)
+    plugin.setup(None)  # a restarted worker: the same directory
+    assert os.environ["NUMBA_CACHE_DIR"] == str(tmp_path / host)
+    monkeypatch.delenv("NUMBA_CACHE_DIR")
+    plugin.setup(None)
+    assert os.environ["NUMBA_CACHE_DIR"].endswith(f"uscenes-numba/{host}")

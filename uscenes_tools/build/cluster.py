@@ -40,7 +40,7 @@ from .workers import SceneJob, SceneOutcome, build_scene
 
 log = logging.getLogger(__name__)
 
-CONNECT_TIMEOUT_S = 5  # an unreachable scheduler is one error line well within 10 s
+CONNECT_TIMEOUT_S = 4  # an unreachable scheduler: one error line within 10 s, startup included
 GIB = 1024**3
 # A worker holds one scene's streams and targets (the demo's 350-frame scenes: ~210 MiB) on top
 # of what the reader may hold at once: one decompressed chunk and one message at their limits.
@@ -132,23 +132,31 @@ def _die_if_asked(job: SceneJob) -> None:
     os._exit(1)
 
 
-def node_numba_cache_dir() -> str:
-    """A numba cache of this node's own: concurrent writes of one cache from many nodes on a
-    shared filesystem race, and a kernel compiled for one node's CPU must not load on another."""
-    base = os.environ.get("NUMBA_CACHE_DIR") or str(Path(tempfile.gettempdir()) / "uscenes-numba")
-    return str(Path(base) / socket.gethostname())
+def node_numba_cache() -> WorkerPlugin:
+    """A worker plugin that gives every worker, restarted ones included, a numba cache of its
+    node's own (``$NUMBA_CACHE_DIR/<host>``, by default ``<tmp>/uscenes-numba/<host>``): many
+    nodes writing one cache on a shared filesystem race, and a kernel compiled for one node's
+    CPU must not load on another.
 
+    The variable must be set before the ray caster is imported: numba picks a kernel's cache
+    directory when the kernel is defined. So the plugin is a class defined here, in a function,
+    which cloudpickle sends by value: unpickling it on a worker imports nothing of the toolkit
+    (a class of this module would import the build package, and the ray caster with it).
+    """
 
-class NodeNumbaCache(WorkerPlugin):
-    """Sets ``NUMBA_CACHE_DIR`` to ``node_numba_cache_dir()`` on every worker, restarted ones
-    included, before a scene compiles or loads a kernel."""
+    class NodeNumbaCache(WorkerPlugin):
+        name = "uscenes-numba-cache"
 
-    name = "uscenes-numba-cache"
+        def setup(self, worker: Any) -> None:  # what it uses of this module's globals: the stdlib
+            base = os.environ.get("NUMBA_CACHE_DIR") or os.path.join(tempfile.gettempdir(), "uscenes-numba")
+            if os.path.basename(base) != socket.gethostname():  # a restarted worker's env has it already
+                os.environ["NUMBA_CACHE_DIR"] = os.path.join(base, socket.gethostname())
+            if "uscenes_tools.raycast" in sys.modules:  # too late for its kernels: say so in the worker's log
+                logging.getLogger("distributed.worker").warning(
+                    "uscenes-tools: the ray caster was imported before NUMBA_CACHE_DIR was set; "
+                    "its kernels use numba's default cache")
 
-    def setup(self, worker: Any) -> None:
-        os.environ["NUMBA_CACHE_DIR"] = node_numba_cache_dir()
-        if "numba" in sys.modules:  # imported already: numba read the variable at import
-            sys.modules["numba"].config.CACHE_DIR = os.environ["NUMBA_CACHE_DIR"]
+    return NodeNumbaCache()
 
 
 def _toolkit_version() -> str:
@@ -175,15 +183,21 @@ class Connection:
 
 @contextlib.contextmanager
 def connect(scheduler: str, reader: ReaderOptions = DEFAULT_OPTIONS,
-            notify: Callable[[str], None] = log.warning) -> Iterator[Connection]:
+            notify: Callable[[str], None] = log.warning, *,
+            node_numba_caches: bool | None = None) -> Iterator[Connection]:
     """A client of ``scheduler``: ``local:N`` starts a ``LocalCluster`` of N one-thread worker
     processes here; an address (``tcp://host:8786``) or a scheduler file (``*.json``) connects
     to a running scheduler within ``CONNECT_TIMEOUT_S``. Checks the workers' toolkit version
-    and memory limits, and gives every node its own numba cache."""
+    and memory limits, and gives every node of a cluster its own numba cache (``local:N``, all
+    on this node, keeps numba's default, warm from the process pool's builds;
+    ``node_numba_caches`` says otherwise)."""
     with contextlib.ExitStack() as stack:
         stack.enter_context(_quiet_dask_logs())
         client = stack.enter_context(_open_client(scheduler, reader))
-        client.register_plugin(NodeNumbaCache())
+        if node_numba_caches is None:
+            node_numba_caches = not scheduler.startswith("local:")
+        if node_numba_caches:  # before anything imports the ray caster on the workers
+            client.register_plugin(node_numba_cache())
         _check_workers(client, reader, notify)
         yield Connection(client, scheduler, _dashboard(client))
 
@@ -383,7 +397,7 @@ def _run(client: Client, pending: list[_Pending], command: str, progress: Progre
             state = owner[future.key]
             if state.ended:  # its session failed already: a cancelled scene
                 continue
-            result = _result(future, state)
+            result = _result(client, future, state)
             if isinstance(result, UScenesError):
                 yield _fail(client, state, result)
                 continue
@@ -406,7 +420,7 @@ def _run(client: Client, pending: list[_Pending], command: str, progress: Progre
         raise
 
 
-def _result(future: Future, state: _Pending) -> TaskResult | UScenesError:
+def _result(client: Client, future: Future, state: _Pending) -> TaskResult | UScenesError:
     """The task's result; a scene whose workers kept dying as an error naming it. Any other
     exception of the task is raised (an OSError writing a part as the session's OutputError)."""
     with output_errors(state.build.out_dir):
@@ -415,10 +429,22 @@ def _result(future: Future, state: _Pending) -> TaskResult | UScenesError:
         except KilledWorker:
             index = next(i for i, f in state.futures.items() if f.key == future.key)
             scene = state.build.scenes[index].name
-            limit = dask.config.get("distributed.scheduler.allowed-failures")
+            limit = _allowed_failures(client)
+            times = f"{limit + 1} time{'s' if limit else ''}"
             return ClusterError(f"{session_dirname(state.build.session)} {scene}: its worker died while "
-                                f"building it {limit + 1} times (distributed.scheduler.allowed-failures = "
-                                f"{limit}); out of memory? The workers' memory limit must hold one scene")
+                                f"building it, {times} (distributed.scheduler.allowed-failures = {limit}); "
+                                "out of memory? The workers' memory limit must hold one scene")
+
+
+def _allowed_failures(client: Client) -> int:
+    """The scheduler's own limit (its config, not this client's)."""
+    def allowed(dask_scheduler: Any) -> int:  # a local function: pickled by value
+        return dask_scheduler.allowed_failures
+
+    try:
+        return int(client.run_on_scheduler(allowed))
+    except Exception:  # a scheduler that refuses run_on_scheduler: the client's config
+        return int(dask.config.get("distributed.scheduler.allowed-failures"))
 
 
 def _merge_ready(client: Client, state: _Pending, command: str, stats: DaskStats) -> Iterator[SessionResult]:
