@@ -82,7 +82,9 @@ before = peak_mib()
 with tempfile.TemporaryDirectory() as parts:
     t = time.process_time()
     outcome = build_scene(SceneJob(session, scene, cfg, Path(parts)))
+    part_mib = sum(f.stat().st_size for f in Path(parts).iterdir()) / 2**20
     print(json.dumps({"frames": len(outcome.meta.rows), "log_mib": scene.path.stat().st_size / 2**20,
+                      "part_mib": part_mib,
                       "peak_mib": peak_mib(), "before_mib": before, "cpu_s": time.process_time() - t}))
 """
 
@@ -173,7 +175,7 @@ def _hms(seconds: float) -> str:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--raw-root", type=Path, required=True)
+    parser.add_argument("--raw-root", type=Path, help="the sessions to build (not with --scene-memory)")
     parser.add_argument("--sessions", default="all")
     parser.add_argument("--out", type=Path, default=Path(tempfile.gettempdir()) / "bench_cluster")
     parser.add_argument("--configs", default="pool:1,pool:2,dask:1,dask:2")
@@ -188,8 +190,11 @@ def main() -> None:
                 grown = m["peak_mib"] - m["before_mib"]
                 print(f"{raw}/{directory.name}: first scene {m['frames']} frames, log {m['log_mib']:.0f} MiB: peak "
                       f"{m['peak_mib']:.0f} MiB ({m['before_mib']:.0f} MiB after imports, +{grown:.0f} MiB = "
-                      f"{grown / m['frames'] * 1024:.0f} KiB a frame); {m['cpu_s']:.1f} CPU s", flush=True)
+                      f"{grown / m['frames'] * 1024:.0f} KiB a frame); part {m['part_mib']:.0f} MiB; {m['cpu_s']:.1f} CPU s",
+                      flush=True)
         return
+    if args.raw_root is None:
+        parser.error("--raw-root is required")
     sessions = parse_sessions(args.sessions)
     if args.sessions == "all":
         sessions = [s for s in sessions if (args.raw_root / session_dirname(s)).is_dir()]
