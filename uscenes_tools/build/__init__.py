@@ -25,8 +25,12 @@ shard of pending rows per array.
 One module per job: ``inputs`` (what a session folder holds), ``scene`` (one scene's
 targets), ``producers`` (what each per-frame array of ``targets_format.ARRAYS`` holds for a
 written frame, and the buffers that collect them), ``parts`` (a finished scene on disk),
-``workers`` (the process pool), ``session`` (lock, resume, merge, ``_SUCCESS``), ``console``
-(the command and its output). Everything public is importable from ``uscenes_tools.build``.
+``workers`` (the process pool), ``cluster`` (the Dask executor: every scene of every session
+one task on a Dask cluster; ``docs/cluster.md``), ``session`` (lock, resume, merge,
+``_SUCCESS``; ``SessionBuild`` is one session's build in steps, which both executors drive),
+``console`` (the command and its output). Everything public is importable from
+``uscenes_tools.build``, except ``cluster``: it imports dask (the ``cluster`` extra), so only
+``console`` imports it, and only for ``--executor dask``.
 """
 
 from __future__ import annotations
@@ -62,6 +66,7 @@ from .session import (
     BuildSummary,
     EmptySessionError,
     ProgressFn,
+    SessionBuild,
     build_session,
     check_out_dir,
 )
@@ -83,6 +88,7 @@ __all__ = [
     "SceneJob",
     "SceneOutcome",
     "SceneTargets",
+    "SessionBuild",
     "build_scene",
     "build_session",
     "build_targets_command",
