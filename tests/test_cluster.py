@@ -289,3 +289,18 @@ def test_every_node_gets_a_numba_cache_of_its_own(monkeypatch: pytest.MonkeyPatc
     monkeypatch.delenv("NUMBA_CACHE_DIR")
     plugin.setup(None)
     assert os.environ["NUMBA_CACHE_DIR"].endswith(f"uscenes-numba/{host}")
+
+
+def test_a_worker_of_another_version_fails_its_scenes_with_one_line(reference: tuple[Path, Path],
+                                                                    tmp_path: Path) -> None:
+    """A worker that joins after the check on connect, with another uscenes-tools: its scene
+    comes back as a failure naming both versions (run here, in this process)."""
+    from uscenes_tools.build import SceneJob
+    from uscenes_tools.build.cluster import run_scene
+
+    raw, _ = reference
+    job = SceneJob(2, discover_scenes(raw, 2)[0], CFG, tmp_path)
+    result = run_scene(job, "0.0.1")
+    assert result.outcome is None and not list(tmp_path.iterdir())
+    error = result.failure.exception()
+    assert f"runs uscenes-tools {uscenes_tools.__version__}, the client 0.0.1" in str(error)

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import json
 import logging
 import os
 import socket
@@ -28,6 +29,7 @@ from typing import Any
 import dask
 from distributed import Client, Future, KilledWorker, LocalCluster, as_completed, get_worker
 from distributed.diagnostics.plugin import WorkerPlugin
+from distributed.system import MEMORY_LIMIT
 
 from .. import __version__, errors
 from ..config import PipelineConfig
@@ -220,7 +222,7 @@ def _quiet_dask_logs() -> Iterator[None]:
 def _open_client(scheduler: str, reader: ReaderOptions) -> Iterator[Client]:
     if scheduler.startswith("local:"):
         workers = _local_workers(scheduler)
-        memory = max(worker_memory_bytes(reader), _total_memory() // workers)
+        memory = max(worker_memory_bytes(reader), int(MEMORY_LIMIT) // workers)
         # Quiet: a worker killed and restarted is reported in the summary, not as a log storm.
         with (dask.config.set(SCHEDULER_CONFIG),
               LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, memory_limit=memory,
@@ -228,17 +230,32 @@ def _open_client(scheduler: str, reader: ReaderOptions) -> Iterator[Client]:
               Client(cluster) as client):
             yield client
         return
+    address = _scheduler_file_address(Path(scheduler)) if scheduler.endswith(".json") else scheduler
     try:
-        if scheduler.endswith(".json"):
-            client = Client(scheduler_file=scheduler, timeout=CONNECT_TIMEOUT_S)
-        else:
-            client = Client(scheduler, timeout=CONNECT_TIMEOUT_S)
-    except (OSError, TimeoutError, ValueError, TypeError) as exc:
+        client = Client(address, timeout=CONNECT_TIMEOUT_S)
+    except (OSError, TimeoutError, ValueError) as exc:  # ValueError: an address of no known protocol
         why = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
-        raise ClusterError(f"cannot reach the Dask scheduler at {scheduler} within {CONNECT_TIMEOUT_S} s "
-                           f"({why}); check --scheduler, or start a scheduler (docs/cluster.md)") from None
+        within = "" if isinstance(exc, ValueError) else f" within {CONNECT_TIMEOUT_S} s"
+        raise ClusterError(f"cannot reach the Dask scheduler at {scheduler}{within} ({why}); "
+                           "check --scheduler, or start a scheduler (docs/cluster.md)") from None
     with client:
         yield client
+
+
+def _scheduler_file_address(path: Path) -> str:
+    """The address in a scheduler file (``dask scheduler --scheduler-file``), waiting up to
+    ``CONNECT_TIMEOUT_S`` for a scheduler that is starting to write it (distributed's own
+    ``Client(scheduler_file=...)`` waits for the file forever)."""
+    deadline = time.monotonic() + CONNECT_TIMEOUT_S
+    while True:
+        try:
+            return str(json.loads(path.read_text())["address"])
+        except (OSError, ValueError, KeyError, TypeError) as exc:
+            if time.monotonic() > deadline:
+                why = exc.strerror if isinstance(exc, OSError) else "no scheduler address in it"
+                raise ClusterError(f"cannot read the Dask scheduler file {path} within {CONNECT_TIMEOUT_S} s "
+                                   f"({why}); check --scheduler, or start a scheduler (docs/cluster.md)") from None
+            time.sleep(0.2)
 
 
 def _local_workers(scheduler: str) -> int:
@@ -249,10 +266,13 @@ def _local_workers(scheduler: str) -> int:
     return int(count)
 
 
-def _total_memory() -> int:
-    from distributed.system import MEMORY_LIMIT
-
-    return int(MEMORY_LIMIT)
+def _workers(client: Client) -> dict[str, dict[str, Any]]:
+    """Every worker's record (``scheduler_info`` lists 5 unless asked for all; older
+    distributed, before ``n_workers``, lists all)."""
+    try:
+        return client.scheduler_info(n_workers=-1)["workers"]
+    except TypeError:
+        return client.scheduler_info()["workers"]
 
 
 def _check_workers(client: Client, reader: ReaderOptions, notify: Callable[[str], None]) -> None:
@@ -268,7 +288,7 @@ def _check_workers(client: Client, reader: ReaderOptions, notify: Callable[[str]
         raise ClusterError(f"the workers run another uscenes-tools than this client ({__version__}): "
                            f"{'; '.join(other[:3])}{' ...' if len(other) > 3 else ''}; install one version on every node")
     needed = worker_memory_bytes(reader)
-    workers = client.scheduler_info(n_workers=-1)["workers"]
+    workers = _workers(client)
     small = sorted(a for a, w in workers.items() if 0 < (w.get("memory_limit") or 0) < needed)
     if small:
         notify(f"dask: {len(small)} worker(s) have a memory limit under {needed / GIB:.2f} GiB (the reader's "
@@ -277,13 +297,13 @@ def _check_workers(client: Client, reader: ReaderOptions, notify: Callable[[str]
 
 
 def _dashboard(client: Client) -> str | None:
-    services = client.scheduler_info(n_workers=0).get("services", {})
+    services = client.scheduler_info().get("services", {})
     return client.dashboard_link if "dashboard" in services else None
 
 
 def workers_line(connection: Connection) -> str:
     """``dask: 2 workers (2 threads) at local:2; dashboard http://...``, for the console."""
-    workers = connection.client.scheduler_info(n_workers=-1)["workers"]
+    workers = _workers(connection.client)
     threads = sum(w.get("nthreads", 0) for w in workers.values())
     where = connection.address
     if not where.startswith("local:"):
