@@ -23,7 +23,7 @@ from ..config import ModelConfig
 from ..geometry import CameraGeometry
 from ..hparams import AquaBEVParams
 from ..losses import survival_loss
-from .decoders import ChannelNorm, OccupancyHead, RangeDecoder, SpatialDecoder, prior_logits
+from .decoders import OccupancyHead, RangeDecoder, SpatialDecoder, prior_logits
 from .encoder import ImageEncoder
 from .interface import BevModel, BevOutput
 from .polar import (
@@ -94,24 +94,16 @@ class PolarBEVModel(BevModel):
         return {"survival": (self.survival_weight, survival_loss(output.polar_logits, self.warp, weight))}
 
 
-class GateHead(nn.Module):
+class GateHead(OccupancyHead):
     """Per polar cell, the logit of the gate between image and prior ``(B, C, A, R) -> (B, A, R)``:
-    a 1x1 head on the decoder's features plus a learned bias per cell. It starts at
-    ``initial_logit`` (gate 0.88: the image's answer, mostly) with small weights, so an
-    untrained gated model is the ungated one, scaled a little towards the prior."""
+    the occupancy head's shape (a 1x1 head on the decoder's features plus a learned bias per
+    cell). It starts at ``initial_logit`` (gate 0.88: the image's answer, mostly) with small
+    weights, so an untrained gated model is the ungated one, scaled a little towards the prior."""
 
     def __init__(self, dim: int, shape: tuple[int, int], initial_logit: float = 2.0) -> None:
-        super().__init__()
-        self.norm = ChannelNorm(dim)
-        self.hidden = nn.Conv2d(dim, dim // 2, 1)
-        self.logit = nn.Conv2d(dim // 2, 1, 1)
-        self.cell_bias = nn.Parameter(torch.zeros(shape))
-        nn.init.constant_(self.logit.bias, initial_logit)
+        super().__init__(dim, shape, initial_logit)
         with torch.no_grad():
             self.logit.weight.mul_(0.1)
-
-    def forward(self, h: torch.Tensor) -> torch.Tensor:
-        return self.logit(F.gelu(self.hidden(self.norm(h)))).squeeze(1) + self.cell_bias
 
 
 class CartesianBEVModel(BevModel):
