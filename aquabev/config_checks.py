@@ -55,6 +55,8 @@ CHECKS: tuple[Check, ...] = (
           f"must be one of {', '.join(INPUT_NORMS)}"),
     # [model.aquabev]
     *at_least_one("num_azimuth", "num_range", "decoder_kernel", "cartesian_stride"),
+    Check("prior_gate_gain > 0", ("prior_gate_gain",), lambda v: v > 0, "must be > 0"),
+    Check("prior_gate_visibility_bands >= 0", ("prior_gate_visibility_bands",), lambda v: v >= 0, "must be >= 0"),
     # [model.prior]
     Check("threshold in (0, 1)", ("threshold",), lambda v: 0.0 < v < 1.0, "must be in (0, 1)"),
     # the baselines' tables

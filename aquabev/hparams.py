@@ -48,6 +48,13 @@ class AquaBEVParams:
     # ``BevOutput.aux["gate"]``. Where the image says nothing the model can answer the prior.
     # Needs train.init_from_prior (the prior it falls back to).
     prior_gate: bool = False
+    # The gate's logit is ``prior_gate_gain`` x its head, with its parameters divided as much: under
+    # Adam they then move the logit that many times as far per step (``aquabev.model.gate``; at 1
+    # the gate stayed at its start in 500 steps).
+    prior_gate_gain: float = 1.0
+    # With N > 0 the gate also reads the raw image's contrast in N bands of rows plus the whole
+    # image, measured before the encoder's per-image normalisation removes it (0: not).
+    prior_gate_visibility_bands: int = 0
 
 
 @dataclass(frozen=True, kw_only=True)

@@ -25,6 +25,7 @@ from ..hparams import AquaBEVParams
 from ..losses import survival_loss
 from .decoders import OccupancyHead, RangeDecoder, SpatialDecoder, prior_logits
 from .encoder import ImageEncoder
+from .gate import GateHead
 from .interface import BevModel, BevOutput
 from .polar import (
     AzimuthAttentionPrior,
@@ -55,9 +56,10 @@ class PolarBEVModel(BevModel):
         self.warp = PolarToCartesian(grid, polar)
         self.survival_weight = survival_weight
         self.cartesian_bias = nn.Parameter(torch.zeros(grid.shape)) if hp.cartesian_cell_bias else None
-        # The fallback to the prior (``prior_gate``, an option beyond the paper): a gate head per
-        # polar cell on the decoder's features, and the training prior's logits, fixed.
-        self.gate = GateHead(cfg.embed_dim, (polar.num_azimuth, polar.num_range)) if hp.prior_gate else None
+        # The fallback to the prior (``prior_gate``, an option beyond the paper, ``gate.py``): a
+        # gate head per polar cell, and the training prior's logits, fixed.
+        self.gate = (GateHead(cfg.embed_dim, (polar.num_azimuth, polar.num_range), gain=hp.prior_gate_gain,
+                              visibility_bands=hp.prior_gate_visibility_bands) if hp.prior_gate else None)
         if self.gate is not None:
             self.register_buffer("prior_logits", torch.zeros(grid.shape))
 
@@ -83,7 +85,7 @@ class PolarBEVModel(BevModel):
             logits = logits + self.cartesian_bias
         if self.gate is None:
             return BevOutput(logits=logits, polar_logits=polar_logits)
-        gate = torch.sigmoid(self.warp(self.gate(features)))
+        gate = torch.sigmoid(self.warp(self.gate(features, images)))
         gated = self.prior_logits + gate * (logits - self.prior_logits)
         return BevOutput(logits=gated, polar_logits=polar_logits, aux={"gate": gate, "image_logits": logits})
 
@@ -92,18 +94,6 @@ class PolarBEVModel(BevModel):
         if self.survival_weight <= 0:
             return {}
         return {"survival": (self.survival_weight, survival_loss(output.polar_logits, self.warp, weight))}
-
-
-class GateHead(OccupancyHead):
-    """Per polar cell, the logit of the gate between image and prior ``(B, C, A, R) -> (B, A, R)``:
-    the occupancy head's shape (a 1x1 head on the decoder's features plus a learned bias per
-    cell). It starts at ``initial_logit`` (gate 0.88: the image's answer, mostly) with small
-    weights, so an untrained gated model is the ungated one, scaled a little towards the prior."""
-
-    def __init__(self, dim: int, shape: tuple[int, int], initial_logit: float = 2.0) -> None:
-        super().__init__(dim, shape, initial_logit)
-        with torch.no_grad():
-            self.logit.weight.mul_(0.1)
 
 
 class CartesianBEVModel(BevModel):

@@ -154,3 +154,40 @@ def test_cli_smoothed_selection_keeps_every_epoch_and_picks_one(shard_root: Path
     best = torch.load(run / "best.pt", weights_only=True)
     assert best["epoch"] == chosen["epoch"]
     assert apply_selection(run, "best", 1) == select_epoch(chosen["scores"], "best")
+
+
+# --- the gate's gain and its contrast input ---------------------------------------------------
+
+
+def test_band_contrast_sees_a_flattened_far_image() -> None:
+    from aquabev.model.gate import band_contrast
+
+    images = torch.rand(1, 3, *SIZE, generator=torch.Generator().manual_seed(0)) * 200 + 20
+    flat_top = images.clone()
+    flat_top[:, :, : SIZE[0] // 2] = 0.1 * flat_top[:, :, : SIZE[0] // 2] + 100
+    before, after = band_contrast(images, 4)[0], band_contrast(flat_top, 4)[0]
+    assert after.shape == (5,) and torch.isfinite(after).all()
+    assert torch.all(after[:2] < before[:2] - 1.0), "the flattened top bands lose their contrast"
+    assert torch.allclose(after[2:4], before[2:4]), "the bottom bands are untouched"
+    assert after[4] < before[4], "and the whole image some"
+
+
+def test_gain_and_visibility_leave_the_untrained_gate_alone_and_learn() -> None:
+    extra = ["model.aquabev.prior_gate_gain=10.0", "model.aquabev.prior_gate_visibility_bands=4"]
+    cfg = load_config("tiny", ['model.encoder="resnet10t"', "model.embed_dim=16", "model.num_heads=2",
+                               "model.num_cross_layers=1", "model.aquabev.num_azimuth=12",
+                               "model.aquabev.num_range=12", "model.aquabev.prior_gate=true", *extra])
+    torch.manual_seed(0)
+    strong = build_model(cfg.model, GridConfig(resolution=0.2), PolarConfig(), SIZE)
+    plain = _gated()
+    frequency = torch.rand(plain.grid_spec.shape)
+    plain.init_from_prior(frequency)
+    strong.init_from_prior(frequency)
+    images = torch.rand(2, 3, *SIZE) * 255
+    assert torch.allclose(strong(images).aux["gate"], plain(images).aux["gate"], atol=1e-5), \
+        "the same start at every gain, and the contrast weights start at zero"
+    out = strong(images)
+    strong.loss(out, torch.rand_like(out.logits).round(), torch.ones_like(out.logits))["loss"].backward()
+    assert float(strong.gate.visibility_weight.grad.abs().sum()) > 0
+    with pytest.raises(ConfigError, match="prior_gate_gain"):
+        load_config("tiny", ["model.aquabev.prior_gate_gain=0.0"])
