@@ -22,6 +22,7 @@ import json
 import logging
 import math
 import os
+import shutil
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -35,6 +36,7 @@ from torch.utils.data import DataLoader
 from tqdm import tqdm
 
 from uscenes_tools.errors import ConfigError
+from uscenes_tools.files import atomic_output, write_text_atomic
 from uscenes_tools.targets_format import OCCUPIED
 
 from .checkpoint import read_checkpoint, save_checkpoint
@@ -300,20 +302,26 @@ def epoch_checkpoint(run: Path, epoch: int) -> Path:
     return run / "epochs" / f"epoch_{epoch:03d}.pt"
 
 
+def metrics_by_epoch(run: Path) -> dict[int, dict[str, Any]]:
+    """``RUN/metrics.jsonl`` by epoch (empty where there is none); a resumed run may repeat an
+    epoch: the last row wins."""
+    log_path = run / "metrics.jsonl"
+    if not log_path.exists():
+        return {}
+    rows = [json.loads(line) for line in log_path.read_text().splitlines() if line.strip()]
+    return {int(r["epoch"]): r for r in rows}
+
+
 def apply_selection(run: Path, rule: str, window: int) -> int:
     """Make ``best.pt`` the epoch ``rule`` picks from ``metrics.jsonl`` (the per-epoch
     checkpoints must exist); writes ``selection.json``; returns the epoch."""
-    rows = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines() if line.strip()]
-    by_epoch = {int(r["epoch"]): r for r in rows}  # a resumed run may repeat an epoch: the last row wins
+    by_epoch = metrics_by_epoch(run)
     epochs = sorted(by_epoch)
     scores = [_score({SELECTION_METRIC: by_epoch[e].get(f"val_{SELECTION_METRIC}")}) for e in epochs]
     chosen = epochs[select_epoch(scores, rule, window) - 1]
-    source = epoch_checkpoint(run, chosen)
-    payload = read_checkpoint(source)
-    tmp = run / "best.pt.tmp"
-    torch.save(payload, tmp)
-    tmp.replace(run / "best.pt")
-    (run / "selection.json").write_text(json.dumps(
+    with atomic_output(run / "best.pt") as tmp:
+        shutil.copyfile(epoch_checkpoint(run, chosen), tmp)
+    write_text_atomic(run / "selection.json", json.dumps(
         {"rule": rule, "window": window, "epoch": chosen, "scores": scores,
          "smoothed": smoothed_scores(scores, window) if rule == "smoothed" else None}, indent=2) + "\n")
     log.info("selection %s (window %d): epoch %d", rule, window, chosen)

@@ -31,7 +31,7 @@ from __future__ import annotations
 
 import torch
 
-from .geometry import CameraGeometry
+from .geometry import CameraGeometry, pinhole_inverse
 
 GAMMA = 2.2  # the simulator's sRGB-like camera curve, inverted to work on (near) linear radiance
 MAX_EXTRA_ATTENUATION = 0.35  # 1/m per channel at strength 1 and murkiness 1
@@ -58,7 +58,7 @@ def seabed_distance(geometry: CameraGeometry, size: tuple[int, int], altitude: t
     v, u = torch.meshgrid(torch.arange(h, device=dev, dtype=torch.float32),
                           torch.arange(w, device=dev, dtype=torch.float32), indexing="ij")
     pixels = torch.stack([u, v, torch.ones_like(u)], dim=-1).reshape(1, -1, 3)  # (1, HW, 3)
-    rays = pixels @ torch.linalg.inv(geometry.K).transpose(1, 2)  # camera frame, (B, HW, 3)
+    rays = pixels @ pinhole_inverse(geometry.K).transpose(1, 2)  # camera frame, (B, HW, 3)
     rays = rays @ geometry.T_ref_camera[:, :3, :3].transpose(1, 2)  # reference frame
     rays = rays / rays.norm(dim=-1, keepdim=True)
     pitch = torch.deg2rad(torch.tensor(reference_pitch_deg))

@@ -38,6 +38,8 @@ from aquabev.checkpoint import load_model
 from aquabev.data import ShardDataset, batch_geometry, sequential_batches
 from aquabev.evaluate import pick_device
 from aquabev.metrics import FORWARD_BANDS, THRESHOLD, MetricAccumulator, band_masks, iou
+from aquabev.model.encoder import LUMA
+from aquabev.train import metrics_by_epoch
 from uscenes_tools.targets_format import encode_cells
 
 VIS_SIZE = (128, 224)
@@ -52,7 +54,7 @@ def visibility(shards: Path, sessions: list[int]) -> pd.DataFrame:
         for batch in loader:
             images = batch["image"].permute(0, 2, 3, 1).numpy().astype(np.float32)
             for k, img in enumerate(images):
-                lum = img @ np.array([0.299, 0.587, 0.114], np.float32)
+                lum = img @ np.array(LUMA, np.float32)
                 top = lum[: lum.shape[0] // 2]
                 scaled = img / max(float(np.percentile(img, 99)), 1.0)
                 dark = cv2.erode(scaled.min(axis=2), np.ones((7, 7), np.uint8))
@@ -151,11 +153,7 @@ def main(argv: list[str] | None = None) -> int:
         for name, run in runs.items():
             # Validation as the selection saw it (RUN/metrics.jsonl: train.val_max_frames frames of
             # the validation session); the test session in full.
-            logged = {}
-            if (run / "metrics.jsonl").exists():
-                for line in (run / "metrics.jsonl").read_text().splitlines():
-                    r = json.loads(line)
-                    logged[int(r["epoch"])] = r
+            logged = metrics_by_epoch(run)
             for ckpt in sorted((run / "epochs").glob("epoch_*.pt")):
                 e = int(ckpt.stem.split("_")[1])
                 row = {"model": name, "epoch": e}

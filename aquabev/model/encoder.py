@@ -27,6 +27,7 @@ from .pretrained import INPUT_SCALING, packaged_backbone, parse_package_source
 log = logging.getLogger(__name__)
 
 IMAGENET_MEAN, IMAGENET_STD = (0.485, 0.456, 0.406), (0.229, 0.224, 0.225)
+LUMA = (0.299, 0.587, 0.114)  # Rec. 601 luminance weights (the "luminance" input, the gate's contrast)
 
 
 def backbone_scaling(timm_name: str, backbone: nn.Module) -> tuple[torch.Tensor, torch.Tensor]:
@@ -153,7 +154,7 @@ class ImageEncoder(nn.Module):
         imagenet_mean, imagenet_std = torch.tensor(IMAGENET_MEAN) * 255.0, torch.tensor(IMAGENET_STD) * 255.0
         self.register_buffer("range_mean", ((imagenet_mean - mean) / std).view(1, 3, 1, 1), persistent=False)
         self.register_buffer("range_std", (imagenet_std / std).view(1, 3, 1, 1), persistent=False)
-        self.register_buffer("luma", torch.tensor([0.299, 0.587, 0.114]).view(1, 3, 1, 1), persistent=False)  # Rec. 601
+        self.register_buffer("luma", torch.tensor(LUMA).view(1, 3, 1, 1), persistent=False)
 
     @classmethod
     def from_config(cls, cfg: ModelConfig, image_size: tuple[int, int]) -> ImageEncoder:

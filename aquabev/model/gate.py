@@ -25,9 +25,8 @@ import torch.nn.functional as F
 from torch import nn
 
 from .decoders import OccupancyHead
+from .encoder import LUMA
 
-# Rec. 601 luminance weights, as the encoder's "luminance" input.
-LUMA = (0.299, 0.587, 0.114)
 # Contrast is measured at a quarter of the input size, so that pixel noise and marine snow
 # (which raise a frame's standard deviation without showing anything) count for little.
 CONTRAST_POOL = 4
