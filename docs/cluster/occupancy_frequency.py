@@ -22,6 +22,7 @@ import xarray as xr
 import zarr
 
 from uscenes_tools.sessions import DEFAULT_SPLIT, session_dirname
+from uscenes_tools.store import SUCCESS_NAME, ZARR_NAME
 from uscenes_tools.targets_format import OCCUPIED
 
 
@@ -34,9 +35,9 @@ def open_sessions(targets: Path, sessions: tuple[int, ...]) -> xr.Dataset:
     paths = []
     for session in sessions:
         directory = targets / session_dirname(session)
-        if not (directory / "_SUCCESS").is_file():
-            raise SystemExit(f"{directory}: incomplete session (no _SUCCESS); build it first")
-        paths.append(directory / "targets.zarr")
+        if not (directory / SUCCESS_NAME).is_file():
+            raise SystemExit(f"{directory}: incomplete session (no {SUCCESS_NAME}); build it first")
+        paths.append(directory / ZARR_NAME)
     # One dask chunk per shard: chunks={} would give one per Zarr chunk (a frame), thousands of
     # tasks of microseconds each.
     shard = zarr.open_array(paths[0] / "grid", mode="r").shards[0]

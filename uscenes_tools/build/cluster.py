@@ -348,12 +348,11 @@ class _Pending:
     build: SessionBuild
     futures: dict[int, Future] = field(default_factory=dict)  # scene index -> its task
     ready: dict[int, SceneOutcome] = field(default_factory=dict)  # finished, waiting for earlier scenes
-    merged: int = 0
     ended: bool = False  # finished or failed: later results of its tasks are ignored
 
     @property
     def complete(self) -> bool:
-        return self.merged == len(self.build.scenes)
+        return self.build.merged == len(self.build.scenes)
 
 
 ProgressFn = Callable[[int, str, int], None]  # (session, scene, frames) per finished scene
@@ -473,9 +472,8 @@ def _merge_ready(client: Client, state: _Pending, command: str, stats: DaskStats
     start, cpu = time.perf_counter(), time.process_time()
     try:
         with output_errors(build.out_dir):
-            while state.merged in state.ready:
-                build.add(state.ready.pop(state.merged))
-                state.merged += 1
+            while build.merged in state.ready:
+                build.add(state.ready.pop(build.merged))
             if not state.complete:
                 return
             summary = build.finish(command, retried=_retried(client, state.futures.values()))

@@ -180,7 +180,7 @@ def _build_on_dask(sessions: list[int], scene_counts: dict[int, int], raw_root: 
                 with tqdm.external_write_mode():  # the lines above the bar, which goes on
                     if result.summary is not None:
                         report.built(result.summary)
-                    elif result.error is not None:
+                    else:
                         report.failed(result.session, result.error)
 
 

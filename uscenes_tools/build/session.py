@@ -198,7 +198,12 @@ class SessionBuild:
     def add(self, outcome: SceneOutcome) -> None:
         """The next scene's outcome, in scene order."""
         assert self._merger is not None, "start_merge first"
-        self._merger.add(self.scenes[len(self._merger.outcomes)], outcome)
+        self._merger.add(self.scenes[self.merged], outcome)
+
+    @property
+    def merged(self) -> int:
+        """How many scenes are merged so far (the next ``add`` is scene ``merged``)."""
+        return 0 if self._merger is None else len(self._merger.outcomes)
 
     def finish(self, command: str, *, retried: int = 0) -> BuildSummary:
         """Merge done: rename the store into place, write ``_SUCCESS``, remove the parts."""
