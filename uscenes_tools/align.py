@@ -3,7 +3,7 @@
 For each RGB frame (stamps corrected per topic by ``clocks``):
 
 - the paired sonar scan: the nearest scan in time, ``|t_sonar - t_rgb| <= sonar_tolerance_ms``;
-- the pose ``T_world_base`` at the RGB stamp: linear translation, ``scipy`` ``Slerp`` rotation
+- the pose ``T_world_base`` at the RGB stamp: linear translation, slerp rotation (``rotations.QuaternionSlerp``, scipy's)
   between the two samples around it, never extrapolated, refused across gaps larger than
   ``max_pose_gap_ms``;
 - the scans in the half-open window ``[t - window_before_ms, t + window_after_ms)``, each with
@@ -31,13 +31,13 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
-from scipy.spatial.transform import Rotation, Slerp
 
 from .clocks import MS, ClockReport, aligned_stamps, clock_report
 from .config import PipelineConfig, StaticTransformConfig
 from .errors import format_stamp
 from .geometry import flu_reference_rotation, invert_transform, make_transform, rpy_to_quat
 from .records import CameraInfo, ImageFrame, PoseSample, SonarScan, Transform, tf2_frame_id
+from .rotations import QuaternionSlerp, quat_to_matrix
 
 log = logging.getLogger(__name__)
 
@@ -256,11 +256,11 @@ class PoseTrack:
         self.max_gap_ns = int(max_gap_ns)
         self._slerp = self._make_slerp()
 
-    def _make_slerp(self) -> Slerp | None:
+    def _make_slerp(self) -> QuaternionSlerp | None:
         if self.stamps_ns.size < 2:
             return None
         rel = (self.stamps_ns - self.stamps_ns[0]).astype(np.float64)  # exact: small offsets
-        return Slerp(rel, Rotation.from_quat(self._quats))
+        return QuaternionSlerp(rel, self._quats)
 
     def __len__(self) -> int:
         return int(self.stamps_ns.size)
@@ -290,14 +290,14 @@ class PoseTrack:
         """(K,) stamps inside the track, (K,) right bracket indices -> (K, 4, 4)."""
         T = np.tile(np.eye(4), (query.size, 1, 1))
         if self._slerp is None:  # a single sample, hit exactly
-            T[:, :3, :3] = Rotation.from_quat(self._quats[0]).as_matrix()
+            T[:, :3, :3] = quat_to_matrix(self._quats[0])
             T[:, :3, 3] = self.translations[0]
             return T
         t0, t1 = self.stamps_ns[hi - 1], self.stamps_ns[hi]
         w = ((query - t0) / (t1 - t0).astype(np.float64))[:, None]
         T[:, :3, 3] = (1.0 - w) * self.translations[hi - 1] + w * self.translations[hi]
         rel = (query - self.stamps_ns[0]).astype(np.float64)
-        T[:, :3, :3] = self._slerp(rel).as_matrix()
+        T[:, :3, :3] = self._slerp.matrices(rel)
         return T
 
 

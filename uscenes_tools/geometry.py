@@ -1,4 +1,5 @@
-"""Rigid-body helpers. Rotations go through ``scipy.spatial.transform.Rotation``.
+"""Rigid-body helpers. Rotations go through ``rotations`` (scipy's formulas in numpy, without
+importing scipy).
 
 Naming: ``T_a_b`` is a (4, 4) float64 homogeneous transform mapping points expressed in frame
 ``b`` into frame ``a``, so ``points_a = transform_points(T_a_b, points_b)`` and
@@ -8,15 +9,15 @@ Naming: ``T_a_b`` is a (4, 4) float64 homogeneous transform mapping points expre
 from __future__ import annotations
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 from .records import PoseSample, Transform
+from .rotations import matrix_to_quat, quat_to_matrix
 
 
 def make_transform(translation: np.ndarray, rotation_xyzw: np.ndarray) -> np.ndarray:
     """(3,), (4,) -> (4, 4) float64 ``T_parent_child``."""
     T = np.eye(4)
-    T[:3, :3] = Rotation.from_quat(np.asarray(rotation_xyzw, dtype=np.float64)).as_matrix()
+    T[:3, :3] = quat_to_matrix(rotation_xyzw)
     T[:3, 3] = np.asarray(translation, dtype=np.float64)
     return T
 
@@ -28,16 +29,15 @@ def transform_of(record: Transform | PoseSample) -> np.ndarray:
 
 def split_transform(T: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(4, 4) -> translation (3,), quaternion (4,) xyzw with w >= 0 (canonical sign)."""
-    q = Rotation.from_matrix(T[:3, :3]).as_quat()
+    q = matrix_to_quat(T[:3, :3])
     if q[3] < 0:
         q = -q
     return T[:3, 3].copy(), q
 
 
 def split_transforms(Ts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(N, 4, 4) -> translations (N, 3), quaternions (N, 4) xyzw with w >= 0, in one scipy call
-    (the per-matrix ``split_transform`` costs ~0.5 ms of call overhead each)."""
-    q = Rotation.from_matrix(Ts[:, :3, :3]).as_quat()
+    """(N, 4, 4) -> translations (N, 3), quaternions (N, 4) xyzw with w >= 0, in one call."""
+    q = matrix_to_quat(Ts[:, :3, :3])
     q[q[:, 3] < 0] *= -1
     return Ts[:, :3, 3].copy(), q
 
@@ -60,6 +60,8 @@ def transform_points(T: np.ndarray, points: np.ndarray) -> np.ndarray:
 
 def rpy_to_quat(roll: float, pitch: float, yaw: float) -> np.ndarray:
     """Fixed-axis roll/pitch/yaw in radians (ROS convention) -> quaternion (4,) xyzw."""
+    from scipy.spatial.transform import Rotation  # only for a definition's rpy transforms
+
     return Rotation.from_euler("xyz", [roll, pitch, yaw]).as_quat()
 
 
