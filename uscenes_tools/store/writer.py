@@ -8,7 +8,7 @@ from typing import Any
 
 import numpy as np
 import zarr
-from zarr.codecs import Crc32cCodec, ZstdCodec
+from zarr.codecs import Crc32cCodec
 
 from .. import targets_format
 from ..config import GridConfig, PipelineConfig, StoreConfig
@@ -20,6 +20,7 @@ from ..targets_format import (
     FORMAT_VERSION,
     FRAME_COORDINATES,
 )
+from .codecs import InlineZstdCodec
 from .index import grid_attrs, polar_attrs
 from .layout import (
     RGB_CHUNK_BYTES,
@@ -129,7 +130,7 @@ class TargetsWriter:
                        ) -> dict[str, _ShardAlignedAppender]:
         """Every array of ``targets_format.ARRAYS``, with its Zarr v3 ``dimension_names``; the
         static ones (sector mask, cell-centre coordinates) are written at once."""
-        codecs = (ZstdCodec(level=cfg.compression_level), Crc32cCodec())
+        codecs = (InlineZstdCodec(level=cfg.compression_level), Crc32cCodec())  # zstd's metadata and bytes
         appenders = {}
         for spec in targets_format.ARRAYS:
             shape = spec.shape(frames=0, grid_shape=grid.shape)

@@ -1,0 +1,110 @@
+"""A fixed fallback to the prior, chosen on validation: logits ``g * model + (1 - g) * prior``.
+
+For each trained model, the blend weight ``g`` (one for the whole map, and one per range band)
+is chosen on the validation session alone (highest Visible IoU; ties go to the larger ``g``),
+and the test session is then scored at the chosen weight, and at every weight as a diagnostic
+of the protocol (it looks at the test session, and chooses nothing). ``g = 1`` is the model,
+``g = 0`` the prior (its logits carry its own threshold, so the 0.5 decision is the prior's).
+
+    python benchmarks/prior_blend.py --shards DATA/targets --prior RUNS/prior/seed_0/run \\
+        --models RUNS/tiny_pretrained/seed_{0,1,2}/run --out OUT.json
+
+Metrics as ``aquabev eval`` computes them (``MetricAccumulator``, threshold 0.5); the valid
+cells are the model's.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch.utils.data import DataLoader
+
+from aquabev.checkpoint import load_model
+from aquabev.data import ShardDataset, batch_geometry, sequential_batches
+from aquabev.metrics import THRESHOLD, MetricAccumulator, band_masks
+from uscenes_tools.targets_format import encode_cells
+
+WEIGHTS = tuple(np.round(np.linspace(0.0, 1.0, 11), 2))
+KEYS = ("visible_iou", "observed_iou", "near_iou", "mid_iou", "far_iou")
+
+
+def session_logits(run: Path, shards: Path, session: int) -> tuple[np.ndarray, dict[str, np.ndarray], np.ndarray]:
+    """(N, X, Y) float32 logits of ``run/best.pt`` on a session, its targets, its valid cells."""
+    model, cfg, _ = load_model(run / "best.pt", torch.device("cpu"))
+    ds = ShardDataset(shards, [session], cfg.data.image_size)
+    loader = DataLoader(ds, batch_sampler=sequential_batches(list(range(len(ds))), 32), num_workers=0)
+    logits, targets = [], {"occupied": [], "observed": [], "visible": []}
+    model.eval()
+    with torch.inference_mode():
+        for batch in loader:
+            logits.append(model(batch["image"].float(), batch_geometry(batch, torch.device("cpu"))).logits.float().numpy())
+            for key in targets:
+                targets[key].append(batch[key].numpy())
+    valid = model.valid.cpu().numpy() & ds.sector
+    return np.concatenate(logits), {k: np.concatenate(v) for k, v in targets.items()}, valid
+
+
+def scores(logits: np.ndarray, targets: dict[str, np.ndarray], valid: np.ndarray, grid) -> dict[str, float]:
+    acc = MetricAccumulator(grid)
+    for k in range(len(logits)):
+        observed = targets["observed"][k]
+        acc.update(logits[k] > np.log(THRESHOLD / (1 - THRESHOLD)), encode_cells(targets["occupied"][k], observed),
+                   observed, targets["visible"][k], valid)
+    summary = acc.summary()
+    return {key: 100 * summary[key] for key in KEYS}
+
+
+def blended(model: np.ndarray, prior: np.ndarray, weight: np.ndarray) -> np.ndarray:
+    return weight * model + (1 - weight) * prior
+
+
+def per_band_weights(choice: dict[str, float], bands: dict[str, np.ndarray]) -> np.ndarray:
+    """An (X, Y) weight map from one weight per range band (cells outside every band: 1)."""
+    out = np.ones(next(iter(bands.values())).shape, np.float32)
+    for name, mask in bands.items():
+        out[mask] = choice[name]
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--shards", type=Path, required=True)
+    p.add_argument("--prior", type=Path, required=True, help="the prior's run directory (best.pt)")
+    p.add_argument("--models", type=Path, nargs="+", required=True, help="run directories (best.pt)")
+    p.add_argument("--val-session", type=int, default=5)
+    p.add_argument("--test-session", type=int, default=4)
+    p.add_argument("--out", type=Path, required=True, help="JSON of every score")
+    args = p.parse_args(argv)
+    torch.set_num_threads(1)
+    sessions = {"val": args.val_session, "test": args.test_session}
+    grid = ShardDataset(args.shards, [args.val_session], (64, 64)).grid
+    bands = {name: mask for name, mask in band_masks(grid).items() if name in ("near", "mid", "far")}
+    prior = {split: session_logits(args.prior, args.shards, s)[0][0] for split, s in sessions.items()}
+    results = []
+    for run in args.models:
+        data = {split: session_logits(run, args.shards, s) for split, s in sessions.items()}
+        table = {split: {str(w): scores(blended(logits, prior[split], w), targets, valid, grid)
+                         for w in WEIGHTS} for split, (logits, targets, valid) in data.items()}
+        val = table["val"]
+        g = max(WEIGHTS, key=lambda w: (round(val[str(w)]["visible_iou"], 6), w))
+        band_choice = {name: max(WEIGHTS, key=lambda w, n=name: (round(val[str(w)][f"{n}_iou"], 6), w)) for name in bands}
+        weight_map = per_band_weights(band_choice, bands)
+        banded = {split: scores(blended(logits, prior[split], weight_map), targets, valid, grid)
+                  for split, (logits, targets, valid) in data.items()}
+        results.append({"run": str(run), "chosen_weight": float(g), "chosen_band_weights": band_choice,
+                        "by_weight": table, "band_weights": banded})
+        print(f"{run}: g = {g} (val Vis {val[str(g)]['visible_iou']:.2f}); test at g: "
+              + ", ".join(f"{k} {table['test'][str(g)][k]:.2f}" for k in KEYS)
+              + f"; model alone: test Vis {table['test']['1.0']['visible_iou']:.2f} Obs {table['test']['1.0']['observed_iou']:.2f}"
+              + f" Far {table['test']['1.0']['far_iou']:.2f}; per band {band_choice}: test "
+              + ", ".join(f"{k} {banded['test'][k]:.2f}" for k in KEYS), flush=True)
+    args.out.write_text(json.dumps(results, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
