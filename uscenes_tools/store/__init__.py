@@ -19,7 +19,8 @@ Layout (``docs/targets_format.md`` is the prose version, ``schemas/`` the machin
   missing one as damage instead of reading zeros (``missing_shards``, ``DamagedStoreError``).
 
 One module per job: ``layout`` (names and chunking), ``index`` (frames.parquet and the
-attribute schemas), ``records`` (``TargetsBlock``, ``FrameCamera``), ``writer``, ``arrays``
+attribute schemas), ``records`` (``TargetsBlock``, ``FrameCamera``), ``writer`` (with ``codecs``: zstd on the
+calling thread), ``arrays``
 (the arrays opened for reading, their shard files, reads that locate damage: the one way the
 reader and ``validate`` read), ``integrity`` (the manifest), ``reader`` (``TargetsReader``).
 Everything public is importable from ``uscenes_tools.store``.
