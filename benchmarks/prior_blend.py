@@ -10,7 +10,10 @@ of the protocol (it looks at the test session, and chooses nothing). ``g = 1`` i
         --models RUNS/tiny_pretrained/seed_{0,1,2}/run --out OUT.json
 
 Metrics as ``aquabev eval`` computes them (``MetricAccumulator``, threshold 0.5); the valid
-cells are the model's.
+cells are the model's. ``--figure`` draws validation and test Visible / Observed IoU against
+``g`` for the runs of one or more earlier outputs:
+
+    python benchmarks/prior_blend.py --plot OUT1.json OUT2.json --figure docs/img/robust_blend.png
 """
 
 from __future__ import annotations
@@ -70,15 +73,51 @@ def per_band_weights(choice: dict[str, float], bands: dict[str, np.ndarray]) -> 
     return out
 
 
+def figure(outputs: list[Path], path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    runs = [run for out in outputs for run in json.loads(out.read_text())]
+    fig, axes = plt.subplots(1, len(runs), figsize=(2.6 * len(runs), 2.8), sharex=True, squeeze=False)
+    for ax, run in zip(axes[0], runs, strict=True):
+        weights = [float(w) for w in run["by_weight"]["val"]]
+        for split, style in (("val", "--"), ("test", "-")):
+            for key, colour in (("visible_iou", "tab:blue"), ("observed_iou", "tab:orange")):
+                values = [run["by_weight"][split][w][key] for w in run["by_weight"][split]]
+                ax.plot(weights, np.array(values) - values[0], style, color=colour,
+                        label=f"{split} {key.split('_')[0]}")
+        ax.axhline(0, color="grey", lw=0.6)
+        ax.axvline(run["chosen_weight"], color="black", lw=0.8, ls=":")
+        parts = Path(run["run"]).parts
+        ax.set_title(f"{parts[-5] if len(parts) >= 5 else ''}\n{parts[-3]} {parts[-2]}", fontsize=7)
+        ax.set_xlabel("g (1 = model, 0 = prior)", fontsize=7)
+        ax.tick_params(labelsize=6)
+    axes[0][0].set_ylabel("IoU minus the prior's (points)", fontsize=7)
+    axes[0][0].legend(fontsize=5)
+    fig.tight_layout()
+    fig.savefig(path, dpi=130)
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--shards", type=Path, required=True)
-    p.add_argument("--prior", type=Path, required=True, help="the prior's run directory (best.pt)")
-    p.add_argument("--models", type=Path, nargs="+", required=True, help="run directories (best.pt)")
+    p.add_argument("--shards", type=Path)
+    p.add_argument("--prior", type=Path, help="the prior's run directory (best.pt)")
+    p.add_argument("--models", type=Path, nargs="+", help="run directories (best.pt)")
     p.add_argument("--val-session", type=int, default=5)
     p.add_argument("--test-session", type=int, default=4)
-    p.add_argument("--out", type=Path, required=True, help="JSON of every score")
+    p.add_argument("--out", type=Path, help="JSON of every score")
+    p.add_argument("--plot", type=Path, nargs="+", help="earlier --out files to draw (no evaluation)")
+    p.add_argument("--figure", type=Path, help="with --plot: the PNG to write")
     args = p.parse_args(argv)
+    if args.plot:
+        if args.figure is None:
+            p.error("--plot needs --figure")
+        figure(args.plot, args.figure)
+        return 0
+    if not (args.shards and args.prior and args.models and args.out):
+        p.error("--shards, --prior, --models and --out are required (or --plot)")
     torch.set_num_threads(1)
     sessions = {"val": args.val_session, "test": args.test_session}
     grid = ShardDataset(args.shards, [args.val_session], (64, 64)).grid
