@@ -80,8 +80,12 @@ def figure(outputs: list[Path], path: Path) -> None:
     import matplotlib.pyplot as plt
 
     runs = [run for out in outputs for run in json.loads(out.read_text())]
-    fig, axes = plt.subplots(1, len(runs), figsize=(2.6 * len(runs), 2.8), sharex=True, squeeze=False)
-    for ax, run in zip(axes[0], runs, strict=True):
+    cols = min(4, len(runs))
+    rows = -(-len(runs) // cols)
+    fig, axes = plt.subplots(rows, cols, figsize=(2.8 * cols, 2.6 * rows), sharex=True, squeeze=False)
+    for ax in axes.flat[len(runs):]:
+        ax.axis("off")
+    for ax, run in zip(axes.flat, runs):  # noqa: B905 (the spare axes are off)
         weights = [float(w) for w in run["by_weight"]["val"]]
         for split, style in (("val", "--"), ("test", "-")):
             for key, colour in (("visible_iou", "tab:blue"), ("observed_iou", "tab:orange")):
@@ -94,7 +98,8 @@ def figure(outputs: list[Path], path: Path) -> None:
         ax.set_title(f"{parts[-5] if len(parts) >= 5 else ''}\n{parts[-3]} {parts[-2]}", fontsize=7)
         ax.set_xlabel("g (1 = model, 0 = prior)", fontsize=7)
         ax.tick_params(labelsize=6)
-    axes[0][0].set_ylabel("IoU minus the prior's (points)", fontsize=7)
+    for row in axes:
+        row[0].set_ylabel("IoU minus the prior's (points)", fontsize=7)
     axes[0][0].legend(fontsize=5)
     fig.tight_layout()
     fig.savefig(path, dpi=130)
