@@ -3,9 +3,9 @@
 For each RGB frame (stamps corrected per topic by ``clocks``):
 
 - the paired sonar scan: the nearest scan in time, ``|t_sonar - t_rgb| <= sonar_tolerance_ms``;
-- the pose ``T_world_base`` at the RGB stamp: linear translation, slerp rotation (``rotations.QuaternionSlerp``, scipy's)
-  between the two samples around it, never extrapolated, refused across gaps larger than
-  ``max_pose_gap_ms``;
+- the pose ``T_world_base`` at the RGB stamp: linear translation, slerp rotation
+  (``rotations.QuaternionSlerp``, scipy's) between the two samples around it, never
+  extrapolated, refused across gaps larger than ``max_pose_gap_ms``;
 - the scans in the half-open window ``[t - window_before_ms, t + window_after_ms)``, each with
   ``T_ref_sonar`` (the scan's sonar frame in the reference frame). Scans whose own pose cannot
   be interpolated are left out of the window (flag ``window_scan_without_pose``).

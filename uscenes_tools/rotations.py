@@ -5,8 +5,9 @@ Why not scipy itself: importing ``scipy.spatial.transform`` imports all of ``sci
 (k-d trees, qhull, ``scipy.sparse``), about 0.3 s of every build's start-up, for three
 formulas. The operations below are scipy's, in scipy's order, and the transcendental functions
 are the C library's (``math``, which scipy's compiled code also calls, rather than numpy's
-SIMD versions, which may differ in the last bit), so the poses a build stores do not change.
-Quaternions are ``(x, y, z, w)``.
+SIMD versions, which may differ in the last bit), so the poses a build stored with scipy did not
+change. A build's poses now also stay the same whichever scipy is installed. Quaternions are
+``(x, y, z, w)``.
 """
 
 from __future__ import annotations
