@@ -262,3 +262,23 @@ def test_index_columns_from_buffers_equal_pyarrows_own_conversion() -> None:
     table.validate(full=True)
     assert table.equals(expected)
     assert store.rows_to_table([]).equals(pa.table({n: [] for n in schema.names}, schema=schema))
+
+
+def test_inline_zstd_writes_what_zarrs_zstd_writes(tmp_path: Path) -> None:
+    """The writer's zstd (no thread hand-off per chunk) keeps zstd's metadata and bytes, and a
+    plain zarr reads it back."""
+    from zarr.codecs import Crc32cCodec, ZstdCodec
+
+    from uscenes_tools.store.codecs import InlineZstdCodec
+
+    values = np.random.default_rng(0).integers(0, 3, size=(8, 20, 30), dtype=np.uint8)
+    for name, codec in (("ours", InlineZstdCodec(level=3)), ("zarrs", ZstdCodec(level=3))):
+        root = zarr.open_group(tmp_path / f"{name}.zarr", mode="w-", zarr_format=3)
+        array = root.create_array("grid", shape=values.shape, chunks=(1, 20, 30), shards=(4, 20, 30),
+                                  dtype="uint8", compressors=(codec, Crc32cCodec()))
+        array[...] = values
+    ours, theirs = tmp_path / "ours.zarr" / "grid", tmp_path / "zarrs.zarr" / "grid"
+    assert json.loads((ours / "zarr.json").read_text()) == json.loads((theirs / "zarr.json").read_text())
+    shards = sorted(p.relative_to(theirs) for p in theirs.rglob("*") if p.is_file() and p.name != "zarr.json")
+    assert shards and all((ours / p).read_bytes() == (theirs / p).read_bytes() for p in shards)
+    assert np.array_equal(zarr.open_array(ours, mode="r")[...], values)
