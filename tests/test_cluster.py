@@ -6,7 +6,6 @@ unreachable scheduler. Needs the cluster extra (skipped without it)."""
 from __future__ import annotations
 
 import importlib.util
-import logging
 import os
 import re
 import socket
@@ -20,16 +19,14 @@ import pytest
 
 pytest.importorskip("distributed")
 
-import dask
 import zarr
-from distributed import Client, LocalCluster
+from distributed import Client
 from helpers.wall_scene import CFG, OVERRIDES, assert_same_arrays, write_session
 
 import uscenes_tools
 from uscenes_tools import store
 from uscenes_tools.build import build_session, discover_scenes, read_part_meta
 from uscenes_tools.build.cluster import (
-    SCHEDULER_CONFIG,
     TEST_DIE_DIR_ENV,
     DaskStats,
     SessionResult,
@@ -51,16 +48,13 @@ def die_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 @pytest.fixture(scope="module")
 def client(die_dir: Path) -> Iterator[Client]:
-    """One LocalCluster of 2 one-thread worker processes for the module; its workers see the
-    test hook's directory (a file there makes one attempt of that scene end its worker)."""
+    """The cluster ``build-targets --executor dask`` starts by default (``connect("local:2")``:
+    a LocalCluster of 2 one-thread worker processes), for the module; its workers see the test
+    hook's directory (a file there makes one attempt of that scene end its worker). A local
+    cluster keeps numba's default cache, which the pool's builds have filled."""
     with pytest.MonkeyPatch.context() as patch:
         patch.setenv(TEST_DIE_DIR_ENV, str(die_dir))
-        with (dask.config.set(SCHEDULER_CONFIG),
-              LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=":0",
-                           silence_logs=logging.ERROR) as cluster,
-              # numba's default cache, which the pool's builds have filled: one more compile of
-              # the ray caster (a minute of CPU) is not what these tests are about
-              connect(cluster.scheduler_address, node_numba_caches=False) as connection):
+        with connect("local:2") as connection:
             yield connection.client
 
 
