@@ -51,6 +51,13 @@ def session_logits(run: Path, shards: Path, session: int) -> tuple[np.ndarray, d
     return np.concatenate(logits), {k: np.concatenate(v) for k, v in targets.items()}, valid
 
 
+def prior_logits(run: Path) -> np.ndarray:
+    """(X, Y) logits of the prior ``run/best.pt``: one map for every frame, whatever its image."""
+    model, cfg, _ = load_model(run / "best.pt", torch.device("cpu"))
+    with torch.inference_mode():
+        return model(torch.zeros(1, 3, *cfg.data.image_size)).logits[0].float().numpy()
+
+
 def scores(logits: np.ndarray, targets: dict[str, np.ndarray], valid: np.ndarray, grid) -> dict[str, float]:
     acc = MetricAccumulator(grid)
     for k in range(len(logits)):
@@ -127,17 +134,17 @@ def main(argv: list[str] | None = None) -> int:
     sessions = {"val": args.val_session, "test": args.test_session}
     grid = ShardDataset(args.shards, [args.val_session], (64, 64)).grid
     bands = {name: mask for name, mask in band_masks(grid).items() if name in ("near", "mid", "far")}
-    prior = {split: session_logits(args.prior, args.shards, s)[0][0] for split, s in sessions.items()}
+    prior = prior_logits(args.prior)
     results = []
     for run in args.models:
         data = {split: session_logits(run, args.shards, s) for split, s in sessions.items()}
-        table = {split: {str(w): scores(blended(logits, prior[split], w), targets, valid, grid)
+        table = {split: {str(w): scores(blended(logits, prior, w), targets, valid, grid)
                          for w in WEIGHTS} for split, (logits, targets, valid) in data.items()}
         val = table["val"]
         g = max(WEIGHTS, key=lambda w: (round(val[str(w)]["visible_iou"], 6), w))
         band_choice = {name: max(WEIGHTS, key=lambda w, n=name: (round(val[str(w)][f"{n}_iou"], 6), w)) for name in bands}
         weight_map = per_band_weights(band_choice, bands)
-        banded = {split: scores(blended(logits, prior[split], weight_map), targets, valid, grid)
+        banded = {split: scores(blended(logits, prior, weight_map), targets, valid, grid)
                   for split, (logits, targets, valid) in data.items()}
         results.append({"run": str(run), "chosen_weight": float(g), "chosen_band_weights": band_choice,
                         "by_weight": table, "band_weights": banded})
