@@ -9,6 +9,11 @@ of the protocol (it looks at the test session, and chooses nothing). ``g = 1`` i
     python benchmarks/prior_blend.py --shards DATA/targets --prior RUNS/prior/seed_0/run \\
         --models RUNS/tiny_pretrained/seed_{0,1,2}/run --out OUT.json
 
+``--val-water S`` adds an out-of-domain validation: the validation session re-imaged through
+murkier water (``aquabev.water.water_augment`` at strength ``S``, seeded, the same water for
+every model), its targets untouched, and a second choice of ``g`` by its Visible IoU. It is
+built from the validation session alone; the test session still chooses nothing.
+
 Metrics as ``aquabev eval`` computes them (``MetricAccumulator``, threshold 0.5); the valid
 cells are the model's. ``--figure`` draws validation and test Visible / Observed IoU against
 ``g`` for the runs of one or more earlier outputs:
@@ -29,14 +34,19 @@ from torch.utils.data import DataLoader
 from aquabev.checkpoint import load_model
 from aquabev.data import ShardDataset, batch_geometry, sequential_batches
 from aquabev.metrics import THRESHOLD, MetricAccumulator, band_masks
+from aquabev.water import water_augment
 from uscenes_tools.targets_format import encode_cells
 
 WEIGHTS = tuple(np.round(np.linspace(0.0, 1.0, 11), 2))
 KEYS = ("visible_iou", "observed_iou", "near_iou", "mid_iou", "far_iou")
 
 
-def session_logits(run: Path, shards: Path, session: int) -> tuple[np.ndarray, dict[str, np.ndarray], np.ndarray]:
-    """(N, X, Y) float32 logits of ``run/best.pt`` on a session, its targets, its valid cells."""
+def session_logits(run: Path, shards: Path, session: int, water: float = 0.0,
+                   water_seed: int = 0) -> tuple[np.ndarray, dict[str, np.ndarray], np.ndarray]:
+    """(N, X, Y) float32 logits of ``run/best.pt`` on a session, its targets, its valid cells;
+    with ``water`` > 0 the images first go through ``water_augment`` (a generator seeded with
+    ``water_seed``, fresh per call, so every model sees the same water)."""
+    generator = torch.Generator().manual_seed(water_seed)
     model, cfg, _ = load_model(run / "best.pt", torch.device("cpu"))
     ds = ShardDataset(shards, [session], cfg.data.image_size)
     loader = DataLoader(ds, batch_sampler=sequential_batches(list(range(len(ds))), 32), num_workers=0)
@@ -44,7 +54,10 @@ def session_logits(run: Path, shards: Path, session: int) -> tuple[np.ndarray, d
     model.eval()
     with torch.inference_mode():
         for batch in loader:
-            logits.append(model(batch["image"].float(), batch_geometry(batch, torch.device("cpu"))).logits.float().numpy())
+            images, geometry = batch["image"].float(), batch_geometry(batch, torch.device("cpu"))
+            if water > 0:
+                images = water_augment(images, geometry, water, generator)
+            logits.append(model(images, geometry).logits.float().numpy())
             for key in targets:
                 targets[key].append(batch[key].numpy())
     valid = model.valid.cpu().numpy() & ds.sector
@@ -119,6 +132,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--models", type=Path, nargs="+", help="run directories (best.pt)")
     p.add_argument("--val-session", type=int, default=5)
     p.add_argument("--test-session", type=int, default=4)
+    p.add_argument("--val-water", type=float, default=0.0,
+                   help="also score the validation session through murkier water of this strength (0: off)")
+    p.add_argument("--val-water-seed", type=int, default=0)
     p.add_argument("--out", type=Path, help="JSON of every score")
     p.add_argument("--plot", type=Path, nargs="+", help="earlier --out files to draw (no evaluation)")
     p.add_argument("--figure", type=Path, help="with --plot: the PNG to write")
@@ -138,6 +154,8 @@ def main(argv: list[str] | None = None) -> int:
     results = []
     for run in args.models:
         data = {split: session_logits(run, args.shards, s) for split, s in sessions.items()}
+        if args.val_water > 0:
+            data["val_water"] = session_logits(run, args.shards, args.val_session, args.val_water, args.val_water_seed)
         table = {split: {str(w): scores(blended(logits, prior, w), targets, valid, grid)
                          for w in WEIGHTS} for split, (logits, targets, valid) in data.items()}
         val = table["val"]
@@ -146,13 +164,23 @@ def main(argv: list[str] | None = None) -> int:
         weight_map = per_band_weights(band_choice, bands)
         banded = {split: scores(blended(logits, prior, weight_map), targets, valid, grid)
                   for split, (logits, targets, valid) in data.items()}
-        results.append({"run": str(run), "chosen_weight": float(g), "chosen_band_weights": band_choice,
-                        "by_weight": table, "band_weights": banded})
+        result = {"run": str(run), "chosen_weight": float(g), "chosen_band_weights": band_choice,
+                  "by_weight": table, "band_weights": banded}
+        if "val_water" in table:
+            murky = table["val_water"]
+            result["chosen_weight_water"] = float(max(WEIGHTS, key=lambda w: (round(murky[str(w)]["visible_iou"], 6), w)))
+            result["val_water_strength"] = args.val_water
+        results.append(result)
         print(f"{run}: g = {g} (val Vis {val[str(g)]['visible_iou']:.2f}); test at g: "
               + ", ".join(f"{k} {table['test'][str(g)][k]:.2f}" for k in KEYS)
               + f"; model alone: test Vis {table['test']['1.0']['visible_iou']:.2f} Obs {table['test']['1.0']['observed_iou']:.2f}"
               + f" Far {table['test']['1.0']['far_iou']:.2f}; per band {band_choice}: test "
               + ", ".join(f"{k} {banded['test'][k]:.2f}" for k in KEYS), flush=True)
+        if "chosen_weight_water" in result:
+            gw = str(result["chosen_weight_water"])
+            print(f"  murky validation: model alone Vis {table['val_water']['1.0']['visible_iou']:.2f}; g = {gw}"
+                  f" (Vis {table['val_water'][gw]['visible_iou']:.2f}); test at g: "
+                  + ", ".join(f"{k} {table['test'][gw][k]:.2f}" for k in KEYS), flush=True)
     args.out.write_text(json.dumps(results, indent=1))
     return 0
 
