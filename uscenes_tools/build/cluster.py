@@ -200,8 +200,9 @@ def connect(scheduler: str, reader: ReaderOptions = DEFAULT_OPTIONS,
             node_numba_caches = not scheduler.startswith("local:")
         if node_numba_caches:  # before anything imports the ray caster on the workers
             client.register_plugin(node_numba_cache())
-        _check_workers(client, reader, notify)
-        yield Connection(client, scheduler, _dashboard(client))
+        info = _scheduler_info(client)  # asked once: on a large cluster the reply is not small
+        _check_workers(client, info["workers"], reader, notify)
+        yield Connection(client, scheduler, _dashboard(client, info))
 
 
 @contextlib.contextmanager
@@ -266,16 +267,17 @@ def _local_workers(scheduler: str) -> int:
     return int(count)
 
 
-def _workers(client: Client) -> dict[str, dict[str, Any]]:
-    """Every worker's record (``scheduler_info`` lists 5 unless asked for all; older
-    distributed, before ``n_workers``, lists all)."""
+def _scheduler_info(client: Client) -> dict[str, Any]:
+    """The scheduler's record with every worker in it (``scheduler_info`` lists 5 unless asked
+    for all; older distributed, before ``n_workers``, lists all)."""
     try:
-        return client.scheduler_info(n_workers=-1)["workers"]
+        return client.scheduler_info(n_workers=-1)
     except TypeError:
-        return client.scheduler_info()["workers"]
+        return client.scheduler_info()
 
 
-def _check_workers(client: Client, reader: ReaderOptions, notify: Callable[[str], None]) -> None:
+def _check_workers(client: Client, workers: dict[str, dict[str, Any]], reader: ReaderOptions,
+                   notify: Callable[[str], None]) -> None:
     """Other toolkit versions on the workers: an error. Workers that may not hold one scene at
     the reader's limits: a warning (they would be restarted mid-scene, then KilledWorker)."""
     try:
@@ -288,7 +290,6 @@ def _check_workers(client: Client, reader: ReaderOptions, notify: Callable[[str]
         raise ClusterError(f"the workers run another uscenes-tools than this client ({__version__}): "
                            f"{'; '.join(other[:3])}{' ...' if len(other) > 3 else ''}; install one version on every node")
     needed = worker_memory_bytes(reader)
-    workers = _workers(client)
     small = sorted(a for a, w in workers.items() if 0 < (w.get("memory_limit") or 0) < needed)
     if small:
         notify(f"dask: {len(small)} worker(s) have a memory limit under {needed / GIB:.2f} GiB (the reader's "
@@ -296,14 +297,14 @@ def _check_workers(client: Client, reader: ReaderOptions, notify: Callable[[str]
                f"{small[0]}: a large scene may get its worker restarted; give workers more memory")
 
 
-def _dashboard(client: Client) -> str | None:
-    services = client.scheduler_info().get("services", {})
+def _dashboard(client: Client, info: dict[str, Any]) -> str | None:
+    services = info.get("services", {})
     return client.dashboard_link if "dashboard" in services else None
 
 
 def workers_line(connection: Connection) -> str:
     """``dask: 2 workers (2 threads) at local:2; dashboard http://...``, for the console."""
-    workers = _workers(connection.client)
+    workers = _scheduler_info(connection.client)["workers"]  # now: workers may have joined since connect
     threads = sum(w.get("nthreads", 0) for w in workers.values())
     where = connection.address
     if not where.startswith("local:"):
