@@ -81,6 +81,12 @@ def scores(logits: np.ndarray, targets: dict[str, np.ndarray], valid: np.ndarray
     return {key: 100 * summary[key] for key in KEYS}
 
 
+def best_weight(by_weight: dict[str, dict[str, float]], key: str = "visible_iou") -> float:
+    """The weight of the highest ``key`` (rounded, so that float noise does not decide); ties go
+    to the larger weight, the model's side."""
+    return float(max(WEIGHTS, key=lambda w: (round(by_weight[str(w)][key], 6), w)))
+
+
 def blended(model: np.ndarray, prior: np.ndarray, weight: np.ndarray) -> np.ndarray:
     return weight * model + (1 - weight) * prior
 
@@ -159,16 +165,15 @@ def main(argv: list[str] | None = None) -> int:
         table = {split: {str(w): scores(blended(logits, prior, w), targets, valid, grid)
                          for w in WEIGHTS} for split, (logits, targets, valid) in data.items()}
         val = table["val"]
-        g = max(WEIGHTS, key=lambda w: (round(val[str(w)]["visible_iou"], 6), w))
-        band_choice = {name: max(WEIGHTS, key=lambda w, n=name: (round(val[str(w)][f"{n}_iou"], 6), w)) for name in bands}
+        g = best_weight(val)
+        band_choice = {name: best_weight(val, f"{name}_iou") for name in bands}
         weight_map = per_band_weights(band_choice, bands)
         banded = {split: scores(blended(logits, prior, weight_map), targets, valid, grid)
-                  for split, (logits, targets, valid) in data.items()}
-        result = {"run": str(run), "chosen_weight": float(g), "chosen_band_weights": band_choice,
+                  for split, (logits, targets, valid) in data.items() if split in sessions}
+        result = {"run": str(run), "chosen_weight": g, "chosen_band_weights": band_choice,
                   "by_weight": table, "band_weights": banded}
         if "val_water" in table:
-            murky = table["val_water"]
-            result["chosen_weight_water"] = float(max(WEIGHTS, key=lambda w: (round(murky[str(w)]["visible_iou"], 6), w)))
+            result["chosen_weight_water"] = best_weight(table["val_water"])
             result["val_water_strength"] = args.val_water
         results.append(result)
         print(f"{run}: g = {g} (val Vis {val[str(g)]['visible_iou']:.2f}); test at g: "
