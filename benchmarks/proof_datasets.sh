@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# The CPU proof on the demo and on the two standing extra simulated datasets of issue 24
+# The CPU proof on the demo and on the two standing extra simulated datasets
 # (docs/aquabev.md, "Robustness to an unseen site"): simulate, build, validate, then
 # `aquabev benchmark` the prior and CONFIGS (default: tiny_pretrained) with 3 seeds on each.
 # The datasets' seeds and lengths were fixed before any of them was built; do not change them.
@@ -7,7 +7,8 @@
 #   benchmarks/proof_datasets.sh ROOT [CONFIGS] [SEEDS]
 #
 # ROOT/<dataset>/{raw,targets} and ROOT/<dataset>/proof (the benchmark's tables). Resumes: a
-# built session and a finished entry x seed are reused. About 2,000 CPU s per training.
+# built session and a finished entry x seed are reused. A seed of tiny_pretrained took about
+# 1,900 CPU s on the demo at 5 epochs (training, evaluation, shuffle test); it now trains 10.
 set -euo pipefail
 ROOT=${1:?usage: proof_datasets.sh ROOT [CONFIGS] [SEEDS]}
 CONFIGS=${2:-prior,tiny_pretrained}
